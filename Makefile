@@ -1,0 +1,38 @@
+# The two commands of the README:
+#   make demo   the whole pipeline on the synthetic world (provisions libtorch on first use)
+#   make test   the whole test suite, formatting and lints included
+# Both provision libtorch 2.11.0 from PyPI into a cache shared by every clone on this machine.
+SHELL := bash
+CARGO ?= cargo
+
+.PHONY: setup demo test build release lint fmt clean-demo
+
+setup:
+	@scripts/setup-libtorch.sh
+
+build: setup
+	$(CARGO) build --workspace --bins
+
+release: setup
+	$(CARGO) build --workspace --release --bins
+
+demo: release
+	@scripts/demo.sh
+
+# Binaries first: the end-to-end tests in tests/ drive them (cargo builds another package's
+# binaries only for that package's own tests).
+test: setup
+	$(CARGO) fmt --all -- --check
+	$(CARGO) build --workspace --bins
+	$(CARGO) test --workspace
+	$(CARGO) clippy --workspace --all-targets -- -D warnings
+
+lint: setup
+	$(CARGO) fmt --all -- --check
+	$(CARGO) clippy --workspace --all-targets -- -D warnings
+
+fmt:
+	$(CARGO) fmt --all
+
+clean-demo:
+	rm -rf demo

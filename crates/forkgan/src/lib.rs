@@ -1,0 +1,1 @@
+//! ForkGAN day→adverse-condition translators (md4all).

@@ -1,0 +1,208 @@
+//! Adam and AdamW over tensors, with per-group learning rates.
+//!
+//! libtorch's optimizers keep their moments in C++ where tch cannot save them, so a resumed run
+//! would restart its moments at zero. Ours keep them as tensors, saved into the checkpoint under
+//! `{prefix}.{param}.exp_avg` / `.exp_avg_sq` / `.step`. The update is libtorch's own
+//! (`torch/csrc/api/src/optim/adam.cpp`, `adamw.cpp`), so both agree step by step:
+//! - Adam: g ← g + wd·p (L2); AdamW: p ← p·(1 − lr·wd) (decoupled);
+//! - m ← β₁m + (1 − β₁)g; v ← β₂v + (1 − β₂)g²;
+//! - p ← p − lr/(1 − β₁ᵗ) · m / (√v / √(1 − β₂ᵗ) + ε).
+use crate::checkpoint::{Checkpoint, CheckpointError};
+use serde::{Deserialize, Serialize};
+use tch::{nn::VarStore, Kind, Tensor};
+
+/// Hyper-parameters of Adam / AdamW.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AdamConfig {
+    /// Base learning rate (the schedule scales it). Default 1e-3, PyTorch's.
+    pub lr: f64,
+    /// First-moment decay β₁. Default 0.9.
+    pub beta1: f64,
+    /// Second-moment decay β₂. Default 0.999.
+    pub beta2: f64,
+    /// Added to the denominator. Default 1e-8.
+    pub eps: f64,
+    /// Weight decay: L2 on the gradient (Adam) or decoupled (AdamW). Default 0.
+    pub weight_decay: f64,
+    /// `true` for AdamW's decoupled weight decay. Default false.
+    pub decoupled: bool,
+}
+
+impl Default for AdamConfig {
+    fn default() -> Self {
+        Self { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.0, decoupled: false }
+    }
+}
+
+impl AdamConfig {
+    pub fn adam(lr: f64, beta1: f64, beta2: f64) -> Self {
+        Self { lr, beta1, beta2, ..Self::default() }
+    }
+    pub fn adamw(lr: f64, weight_decay: f64) -> Self {
+        Self { lr, weight_decay, decoupled: true, ..Self::default() }
+    }
+}
+
+/// Parameters that share a learning rate: `lr = base_lr · lr_scale`.
+pub struct ParamGroup {
+    pub name: String,
+    pub lr_scale: f64,
+    pub params: Vec<(String, Tensor)>,
+}
+
+impl ParamGroup {
+    /// The trainable variables of `vs` whose names satisfy `keep`, sorted by name.
+    pub fn from_var_store(name: &str, vs: &VarStore, lr_scale: f64, keep: impl Fn(&str) -> bool) -> Self {
+        let mut params: Vec<(String, Tensor)> =
+            vs.variables().into_iter().filter(|(n, t)| t.requires_grad() && keep(n)).collect();
+        params.sort_by(|a, b| a.0.cmp(&b.0));
+        Self { name: name.into(), lr_scale, params }
+    }
+}
+
+struct ParamState {
+    name: String,
+    var: Tensor,
+    exp_avg: Tensor,
+    exp_avg_sq: Tensor,
+    /// Updates this parameter received (PyTorch counts per parameter: one without a gradient
+    /// in a step is skipped and its count does not advance).
+    step: i64,
+}
+
+struct Group {
+    name: String,
+    lr_scale: f64,
+    lr: f64,
+    params: Vec<ParamState>,
+}
+
+/// Adam or AdamW (see the module docs) over named parameter groups.
+pub struct Adam {
+    config: AdamConfig,
+    groups: Vec<Group>,
+}
+
+impl Adam {
+    pub fn new(config: AdamConfig, groups: Vec<ParamGroup>) -> Self {
+        let groups = groups
+            .into_iter()
+            .map(|g| Group {
+                lr: config.lr * g.lr_scale,
+                name: g.name,
+                lr_scale: g.lr_scale,
+                params: g
+                    .params
+                    .into_iter()
+                    .map(|(name, var)| ParamState {
+                        exp_avg: var.zeros_like().detach(),
+                        exp_avg_sq: var.zeros_like().detach(),
+                        name,
+                        var,
+                        step: 0,
+                    })
+                    .collect(),
+            })
+            .collect();
+        Self { config, groups }
+    }
+
+    /// One group holding every trainable variable of `vs`.
+    pub fn for_var_store(config: AdamConfig, vs: &VarStore) -> Self {
+        Self::new(config, vec![ParamGroup::from_var_store("all", vs, 1.0, |_| true)])
+    }
+
+    pub fn config(&self) -> &AdamConfig {
+        &self.config
+    }
+
+    /// Sets every group's learning rate to `base_lr · lr_scale`.
+    pub fn set_lr(&mut self, base_lr: f64) {
+        for g in &mut self.groups {
+            g.lr = base_lr * g.lr_scale;
+        }
+    }
+
+    /// Sets β₁ (one-cycle schedules cycle it like SGD momentum).
+    pub fn set_beta1(&mut self, beta1: f64) {
+        self.config.beta1 = beta1;
+    }
+
+    /// `(group name, learning rate)` of every group.
+    pub fn lrs(&self) -> Vec<(&str, f64)> {
+        self.groups.iter().map(|g| (g.name.as_str(), g.lr)).collect()
+    }
+
+    pub fn zero_grad(&mut self) {
+        for p in self.groups.iter_mut().flat_map(|g| g.params.iter_mut()) {
+            let mut grad = p.var.grad();
+            if grad.defined() {
+                let _ = grad.detach_();
+                let _ = grad.zero_();
+            }
+        }
+    }
+
+    /// Applies one update to every parameter that has a gradient.
+    pub fn step(&mut self) {
+        let AdamConfig { beta1, beta2, eps, weight_decay, decoupled, .. } = self.config;
+        let _guard = tch::no_grad_guard();
+        for g in &mut self.groups {
+            let lr = g.lr;
+            for p in &mut g.params {
+                let grad = p.var.grad();
+                if !grad.defined() {
+                    continue;
+                }
+                p.step += 1;
+                let bias_correction1 = 1.0 - beta1.powi(p.step as i32);
+                let bias_correction2 = 1.0 - beta2.powi(p.step as i32);
+                let grad =
+                    if weight_decay != 0.0 && !decoupled { &grad + &p.var * weight_decay } else { grad };
+                if weight_decay != 0.0 && decoupled {
+                    let _ = p.var.g_mul_scalar_(1.0 - lr * weight_decay);
+                }
+                let _ = p.exp_avg.g_mul_scalar_(beta1);
+                let _ = p.exp_avg.g_add_(&(&grad * (1.0 - beta1)));
+                let _ = p.exp_avg_sq.g_mul_scalar_(beta2);
+                let _ = p.exp_avg_sq.g_add_(&(&grad * &grad * (1.0 - beta2)));
+                let denom = (p.exp_avg_sq.sqrt() / bias_correction2.sqrt()) + eps;
+                let step_size = lr / bias_correction1;
+                let _ = p.var.g_sub_(&(&p.exp_avg / denom * step_size));
+            }
+        }
+    }
+
+    /// The optimizer state as named tensors for a checkpoint.
+    pub fn state_tensors(&self, prefix: &str) -> Vec<(String, Tensor)> {
+        let mut out = Vec::new();
+        for p in self.groups.iter().flat_map(|g| g.params.iter()) {
+            out.push((format!("{prefix}.{}.exp_avg", p.name), p.exp_avg.shallow_clone()));
+            out.push((format!("{prefix}.{}.exp_avg_sq", p.name), p.exp_avg_sq.shallow_clone()));
+            out.push((format!("{prefix}.{}.step", p.name), Tensor::from(p.step)));
+        }
+        out
+    }
+
+    /// Restores the state written by [`Adam::state_tensors`]; every tensor is checked first.
+    pub fn load_state(&mut self, ck: &Checkpoint, prefix: &str) -> Result<(), CheckpointError> {
+        for p in self.groups.iter().flat_map(|g| g.params.iter()) {
+            let shape = p.var.size();
+            ck.tensor(&format!("{prefix}.{}.exp_avg", p.name), Some(&shape))?;
+            ck.tensor(&format!("{prefix}.{}.exp_avg_sq", p.name), Some(&shape))?;
+            ck.tensor(&format!("{prefix}.{}.step", p.name), Some(&[]))?;
+        }
+        let _guard = tch::no_grad_guard();
+        for p in self.groups.iter_mut().flat_map(|g| g.params.iter_mut()) {
+            let device = p.var.device();
+            let kind = p.exp_avg.kind();
+            let m = &ck.tensors[&format!("{prefix}.{}.exp_avg", p.name)];
+            let v = &ck.tensors[&format!("{prefix}.{}.exp_avg_sq", p.name)];
+            p.exp_avg.copy_(&m.to_kind(kind).to_device(device));
+            p.exp_avg_sq.copy_(&v.to_kind(kind).to_device(device));
+            p.step = ck.tensors[&format!("{prefix}.{}.step", p.name)].to_kind(Kind::Int64).int64_value(&[]);
+        }
+        Ok(())
+    }
+}

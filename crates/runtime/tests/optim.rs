@@ -1,0 +1,213 @@
+//! Our Adam/AdamW against libtorch's own (tch `nn::Adam` / `nn::AdamW`), and exact resume.
+use md4all_runtime::checkpoint::{named_variables, Checkpoint};
+use md4all_runtime::device::{seed_all, step_seed};
+use md4all_runtime::{Adam, AdamConfig, LrSchedule, ParamGroup};
+use std::collections::BTreeMap;
+use tch::nn::{self, OptimizerConfig};
+use tch::{Device, Kind, Tensor};
+
+/// libtorch's generator is global to the process and the test harness runs tests on parallel
+/// threads: every test here seeds it, so they take turns.
+static GLOBAL_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn rng_lock() -> std::sync::MutexGuard<'static, ()> {
+    GLOBAL_RNG.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+struct Toy {
+    conv: nn::Conv2D,
+    bn: nn::BatchNorm,
+    head: nn::Linear,
+}
+
+/// A small conv net; `head` sits in optimizer group 1 (for per-group learning rates).
+fn toy(vs: &nn::Path) -> Toy {
+    let conv =
+        nn::conv2d(vs / "features" / "conv", 3, 4, 3, nn::ConvConfig { padding: 1, ..Default::default() });
+    let bn = nn::batch_norm2d(vs / "features" / "bn", 4, Default::default());
+    let head = nn::linear((vs / "head").set_group(1), 4, 2, Default::default());
+    Toy { conv, bn, head }
+}
+
+impl Toy {
+    fn forward(&self, x: &Tensor, train: bool) -> Tensor {
+        let h = x.apply(&self.conv).apply_t(&self.bn, train).relu().dropout(0.2, train);
+        h.mean_dim([2i64, 3].as_slice(), false, Kind::Float).apply(&self.head)
+    }
+}
+
+fn copy_vars(from: &nn::VarStore, to: &nn::VarStore) {
+    let src = from.variables();
+    tch::no_grad(|| {
+        for (name, mut v) in to.variables() {
+            v.copy_(&src[&name]);
+        }
+    });
+}
+
+fn batch(step: u64) -> (Tensor, Tensor) {
+    tch::manual_seed(step_seed(11, step) as i64);
+    let x = Tensor::randn([4, 3, 6, 6], (Kind::Float, Device::Cpu));
+    let y = Tensor::randn([4, 2], (Kind::Float, Device::Cpu));
+    (x, y)
+}
+
+fn loss(model: &Toy, step: u64) -> Tensor {
+    let (x, y) = batch(step);
+    (model.forward(&x, false) - y).square().mean(Kind::Float)
+}
+
+fn max_param_diff(a: &nn::VarStore, b: &nn::VarStore) -> f64 {
+    let bv = b.variables();
+    a.variables().iter().map(|(n, t)| (t - &bv[n]).abs().max().double_value(&[])).fold(0.0, f64::max)
+}
+
+/// Runs 12 steps with tch's optimizer on one copy and ours on another; returns the largest
+/// parameter difference seen after any step.
+fn compare(ours_cfg: AdamConfig, theirs: impl OptimizerConfig, head_lr_scale: f64) -> f64 {
+    tch::manual_seed(3);
+    let vs_ref = nn::VarStore::new(Device::Cpu);
+    let m_ref = toy(&vs_ref.root());
+    let vs = nn::VarStore::new(Device::Cpu);
+    let m = toy(&vs.root());
+    copy_vars(&vs_ref, &vs);
+    let mut opt_ref = theirs.build(&vs_ref, ours_cfg.lr).unwrap();
+    opt_ref.set_lr_group(1, ours_cfg.lr * head_lr_scale);
+    let mut opt = Adam::new(
+        ours_cfg,
+        vec![
+            ParamGroup::from_var_store("features", &vs, 1.0, |n| n.starts_with("features.")),
+            ParamGroup::from_var_store("head", &vs, head_lr_scale, |n| n.starts_with("head.")),
+        ],
+    );
+    let mut worst: f64 = 0.0;
+    for step in 0..12 {
+        opt_ref.backward_step(&loss(&m_ref, step));
+        opt.zero_grad();
+        loss(&m, step).backward();
+        opt.step();
+        worst = worst.max(max_param_diff(&vs_ref, &vs));
+    }
+    // The comparison is meaningful only if the parameters actually moved.
+    tch::manual_seed(3);
+    let vs0 = nn::VarStore::new(Device::Cpu);
+    let _m0 = toy(&vs0.root());
+    assert!(max_param_diff(&vs0, &vs) > 1e-3, "parameters did not move");
+    worst
+}
+
+#[test]
+fn adam_matches_libtorch_step_by_step() {
+    let _rng = rng_lock();
+    let cfg =
+        AdamConfig { lr: 1e-2, beta1: 0.5, beta2: 0.999, eps: 1e-8, weight_decay: 0.0, decoupled: false };
+    let d = compare(cfg, nn::Adam { beta1: 0.5, beta2: 0.999, wd: 0.0, eps: 1e-8, amsgrad: false }, 0.1);
+    assert!(d < 1e-6, "max difference {d}");
+}
+
+#[test]
+fn adam_with_l2_weight_decay_matches_libtorch() {
+    let _rng = rng_lock();
+    let cfg = AdamConfig { lr: 5e-3, weight_decay: 0.05, ..AdamConfig::default() };
+    let d = compare(cfg, nn::Adam { wd: 0.05, ..Default::default() }, 1.0);
+    assert!(d < 1e-6, "max difference {d}");
+}
+
+#[test]
+fn adamw_matches_libtorch_step_by_step() {
+    let _rng = rng_lock();
+    let cfg = AdamConfig::adamw(1e-2, 0.1);
+    let d = compare(cfg, nn::AdamW { wd: 0.1, ..Default::default() }, 0.1);
+    assert!(d < 1e-6, "max difference {d}");
+}
+
+/// Trains `steps` steps from `start`, with a step schedule, dropout and batch norm in train mode,
+/// each step's randomness drawn after reseeding with its step seed.
+fn train(model: &Toy, opt: &mut Adam, start: u64, steps: u64) {
+    let schedule = LrSchedule::Step { step_size: 3, gamma: 0.5 };
+    for step in start..start + steps {
+        opt.set_lr(schedule.lr(1e-2, step));
+        let (x, y) = batch(step);
+        tch::manual_seed(step_seed(99, step) as i64);
+        let l = (model.forward(&x, true) - y).square().mean(Kind::Float);
+        opt.zero_grad();
+        l.backward();
+        opt.step();
+    }
+}
+
+#[test]
+fn stopped_and_resumed_training_is_bit_identical() {
+    let _rng = rng_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = AdamConfig::adamw(1e-2, 0.01);
+    let groups = |vs: &nn::VarStore| vec![ParamGroup::from_var_store("all", vs, 1.0, |_| true)];
+
+    seed_all(5);
+    let vs_full = nn::VarStore::new(Device::Cpu);
+    let m_full = toy(&vs_full.root());
+    let mut opt_full = Adam::new(cfg, groups(&vs_full));
+    train(&m_full, &mut opt_full, 0, 10);
+
+    seed_all(5);
+    let vs_a = nn::VarStore::new(Device::Cpu);
+    let m_a = toy(&vs_a.root());
+    let mut opt_a = Adam::new(cfg, groups(&vs_a));
+    train(&m_a, &mut opt_a, 0, 4);
+    let mut tensors = named_variables(&vs_a);
+    tensors.extend(opt_a.state_tensors("optimizer"));
+    let path = dir.path().join("step-00000004.safetensors");
+    Checkpoint::save(&path, "toy", 4, "", &BTreeMap::new(), &tensors).unwrap();
+    drop((m_a, opt_a, vs_a));
+
+    // A fresh process would build the model with other random weights: the checkpoint must
+    // restore everything (weights, batch-norm statistics, moments, step counts).
+    seed_all(1234);
+    let vs_b = nn::VarStore::new(Device::Cpu);
+    let m_b = toy(&vs_b.root());
+    let mut opt_b = Adam::new(cfg, groups(&vs_b));
+    let ck = Checkpoint::load(&path, Some("toy")).unwrap();
+    ck.load_into(&vs_b).unwrap();
+    opt_b.load_state(&ck, "optimizer").unwrap();
+    train(&m_b, &mut opt_b, ck.step, 6);
+
+    let full = vs_full.variables();
+    for (name, t) in vs_b.variables() {
+        assert!(t.equal(&full[&name]), "{name} differs after resume by {}", (&t - &full[&name]).abs().max());
+    }
+    let full_state = opt_full.state_tensors("optimizer");
+    for ((n1, a), (n2, b)) in full_state.iter().zip(opt_b.state_tensors("optimizer").iter()) {
+        assert_eq!(n1, n2);
+        assert!(a.equal(b), "{n1} differs after resume");
+    }
+
+    // Without the optimizer state the run diverges: the test can tell.
+    seed_all(1234);
+    let vs_c = nn::VarStore::new(Device::Cpu);
+    let m_c = toy(&vs_c.root());
+    let mut opt_c = Adam::new(cfg, groups(&vs_c));
+    ck.load_into(&vs_c).unwrap();
+    train(&m_c, &mut opt_c, ck.step, 6);
+    assert!(max_param_diff(&vs_full, &vs_c) > 1e-4);
+}
+
+#[test]
+fn optimizer_state_of_another_model_is_refused() {
+    let _rng = rng_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let vs = nn::VarStore::new(Device::Cpu);
+    let _m = toy(&vs.root());
+    let opt = Adam::for_var_store(AdamConfig::default(), &vs);
+    let path = dir.path().join("c.safetensors");
+    Checkpoint::save(&path, "toy", 0, "", &BTreeMap::new(), &opt.state_tensors("optimizer")).unwrap();
+    let ck = Checkpoint::load(&path, None).unwrap();
+    let other = nn::VarStore::new(Device::Cpu);
+    let _l = nn::linear(other.root() / "features" / "conv", 5, 4, Default::default());
+    let mut opt2 = Adam::for_var_store(AdamConfig::default(), &other);
+    let e = opt2.load_state(&ck, "optimizer").unwrap_err().to_string();
+    assert!(
+        e.contains("optimizer.features.conv.bias.exp_avg")
+            || e.contains("optimizer.features.conv.weight.exp_avg"),
+        "{e}"
+    );
+}
