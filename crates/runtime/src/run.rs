@@ -59,7 +59,7 @@ impl RunDir {
             std::fs::create_dir_all(&d).map_err(io_err(&d))?;
         }
         write_atomic(&config, config_toml.as_bytes()).map_err(io_err(&config))?;
-        Self::open(root, 0)
+        Self::open(root)
     }
 
     /// Continues the run in `root` from a checkpoint taken after `step` steps.
@@ -82,12 +82,13 @@ impl RunDir {
                 .collect();
             write_atomic(&metrics, kept.as_bytes()).map_err(io_err(&metrics))?;
         }
-        let mut run = Self::open(root, step)?;
-        run.events.session_start(step as i64).map_err(io_err(root))?;
+        let mut run = Self::open(root)?;
+        // TensorBoard keeps only events of steps below a START's step: those up to `step` stay.
+        run.events.session_start(step as i64 + 1).map_err(io_err(root))?;
         Ok(run)
     }
 
-    fn open(root: &Path, _step: u64) -> Result<Self, RunError> {
+    fn open(root: &Path) -> Result<Self, RunError> {
         let metrics_path = root.join("metrics.jsonl");
         let metrics = OpenOptions::new()
             .create(true)
@@ -206,7 +207,7 @@ mod tests {
             .collect();
         assert_eq!(losses, [(10, 1.0), (20, 2.0), (30, 3.5)]);
         let resumed = read_events(run.events_path()).unwrap();
-        assert!(resumed.iter().any(|e| e.session_start && e.step == 20));
+        assert!(resumed.iter().any(|e| e.session_start && e.step == 21));
 
         let e = RunDir::resume(&dir.path().join("nothing"), 0).err().unwrap().to_string();
         assert!(e.contains("holds no config.toml"), "{e}");

@@ -4,7 +4,7 @@
 //! `u32 masked_crc32c(data)`, little endian, where `data` is a serialized `tensorflow.Event`
 //! protobuf. We encode the few messages we need by hand:
 //! - `Event { double wall_time = 1; int64 step = 2; string file_version = 3; Summary summary = 5;
-//!   SessionLog session_log = 6; }`
+//!   SessionLog session_log = 7; }`
 //! - `Summary { repeated Value value = 1; }`, `Value { string tag = 1; float simple_value = 2;
 //!   Image image = 4; }`, `Image { int32 height = 1; int32 width = 2; int32 colorspace = 3;
 //!   bytes encoded_image_string = 4; }`
@@ -176,12 +176,13 @@ impl EventWriter {
         self.record(&e)
     }
 
-    /// Marks a (re)start at `step`: TensorBoard discards earlier-written events of later steps.
+    /// Marks a restart: TensorBoard discards the events written before it whose step is
+    /// `step` or higher.
     pub fn session_start(&mut self, step: i64) -> io::Result<()> {
         let e = event(now(), step, |e| {
             let mut log = Vec::new();
             field_varint(&mut log, 1, 1);
-            field_bytes(e, 6, &log);
+            field_bytes(e, 7, &log);
         });
         self.record(&e)
     }
@@ -295,7 +296,7 @@ fn decode_event(data: &[u8]) -> Option<Event> {
                     }
                 }
             }
-            6 => e.session_start = Proto::fields(bytes)?.iter().any(|f| f.0 == 1 && f.1 == 1),
+            7 => e.session_start = Proto::fields(bytes)?.iter().any(|f| f.0 == 1 && f.1 == 1),
             _ => {}
         }
     }
