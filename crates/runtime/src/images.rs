@@ -78,3 +78,79 @@ mod tests {
         assert_eq!(g.get_pixel(4, 3).0, [24, 24, 24]);
     }
 }
+
+/// Magma-like colour map control points (dark purple → orange → pale yellow).
+const MAGMA: [[f32; 3]; 9] = [
+    [0.001, 0.000, 0.014],
+    [0.113, 0.065, 0.277],
+    [0.316, 0.071, 0.485],
+    [0.512, 0.128, 0.504],
+    [0.710, 0.212, 0.478],
+    [0.894, 0.310, 0.386],
+    [0.985, 0.522, 0.382],
+    [0.996, 0.752, 0.524],
+    [0.987, 0.991, 0.750],
+];
+
+/// The colour of `t` in [0, 1] on the magma-like map.
+pub fn magma(t: f32) -> [u8; 3] {
+    let x = t.clamp(0.0, 1.0) * (MAGMA.len() - 1) as f32;
+    let i = (x.floor() as usize).min(MAGMA.len() - 2);
+    let f = x - i as f32;
+    let (a, b) = (MAGMA[i], MAGMA[i + 1]);
+    [0, 1, 2].map(|k| ((a[k] + (b[k] - a[k]) * f) * 255.0).round() as u8)
+}
+
+/// A depth map (metres, 0 = invalid) coloured by inverse depth, near = bright, scaled so the
+/// 95th percentile of inverse depth is the top of the map (as Monodepth2 shows disparity);
+/// invalid pixels are black. `dilate` > 0 grows sparse points to squares.
+pub fn colorize_depth(depth: &[f32], width: u32, height: u32, dilate: u32) -> RgbImage {
+    let mut img = RgbImage::new(width, height);
+    let mut inv: Vec<f32> = depth.iter().filter(|d| **d > 0.0 && d.is_finite()).map(|d| 1.0 / d).collect();
+    if inv.is_empty() {
+        return img;
+    }
+    let k = ((inv.len() - 1) as f32 * 0.95) as usize;
+    let (_, p95, _) = inv.select_nth_unstable_by(k, f32::total_cmp);
+    let vmax = p95.max(1e-6);
+    let r = dilate as i64;
+    for v in 0..height as i64 {
+        for u in 0..width as i64 {
+            let d = depth[(v * width as i64 + u) as usize];
+            if !(d > 0.0 && d.is_finite()) {
+                continue;
+            }
+            let c = Rgb(magma(1.0 / d / vmax));
+            for dv in -r..=r {
+                for du in -r..=r {
+                    let (x, y) = (u + du, v + dv);
+                    if x >= 0 && y >= 0 && x < width as i64 && y < height as i64 {
+                        img.put_pixel(x as u32, y as u32, c);
+                    }
+                }
+            }
+        }
+    }
+    img
+}
+
+#[cfg(test)]
+mod colormap_tests {
+    use super::*;
+
+    #[test]
+    fn colormap_ends_and_depth_scaling() {
+        assert_eq!(magma(0.0), [0, 0, 4]);
+        assert_eq!(magma(1.0), [252, 253, 191]);
+        assert_eq!(magma(2.0), magma(1.0));
+        // 20 pixels at 1..20 m: the 95th percentile of inverse depth is 1/2 m (index 18 of 19
+        // ascending), so 2 m and nearer saturate, 4 m sits at 0.5, invalid stays black.
+        let mut depth: Vec<f32> = (1..=20).map(|d| d as f32).collect();
+        depth.push(0.0);
+        let img = colorize_depth(&depth, 21, 1, 0);
+        assert_eq!(img.get_pixel(0, 0).0, magma(1.0));
+        assert_eq!(img.get_pixel(1, 0).0, magma(1.0));
+        assert_eq!(img.get_pixel(3, 0).0, magma(0.5));
+        assert_eq!(img.get_pixel(20, 0).0, [0, 0, 0]);
+    }
+}

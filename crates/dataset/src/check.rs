@@ -1,0 +1,147 @@
+//! `md4all-data check`: validates a manifest line by line — every file exists and decodes,
+//! sizes match, neighbours resolve, depth maps are 16-bit and hold valid depths, the numbers
+//! are sane — and reports each bad line with its number.
+use crate::manifest::{Manifest, ManifestError, Sample};
+use rayon::prelude::*;
+use serde::Serialize;
+use std::path::Path;
+
+/// One problem found, on line `line` of the manifest.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Problem {
+    pub line: usize,
+    pub id: Option<String>,
+    pub what: String,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub manifest: String,
+    pub lines: usize,
+    pub samples_ok: usize,
+    pub problems: Vec<Problem>,
+}
+
+impl Report {
+    pub fn is_ok(&self) -> bool {
+        self.problems.is_empty()
+    }
+}
+
+fn image_size(path: &Path) -> Result<(u32, u32), String> {
+    let img = image::ImageReader::open(path)
+        .map_err(|e| e.to_string())?
+        .with_guessed_format()
+        .map_err(|e| e.to_string())?;
+    // Decode the whole image: a truncated file often has a valid header.
+    let img = img.decode().map_err(|e| format!("does not decode: {e}"))?;
+    Ok((img.width(), img.height()))
+}
+
+fn check_sample(root: &Path, s: &Sample) -> Vec<String> {
+    let mut problems = Vec::new();
+    let [fx, fy, cx, cy] = s.intrinsics;
+    if !(fx > 0.0 && fy > 0.0 && fx.is_finite() && fy.is_finite()) {
+        problems.push(format!("intrinsics: focal lengths must be positive, got fx {fx}, fy {fy}"));
+    }
+    if !(0.0..=s.width as f64).contains(&cx) || !(0.0..=s.height as f64).contains(&cy) {
+        problems.push(format!(
+            "intrinsics: principal point ({cx}, {cy}) lies outside the {}×{} image",
+            s.width, s.height
+        ));
+    }
+    for (field, t) in [
+        ("translation_prev", s.translation_prev),
+        ("translation_next", s.translation_next),
+        ("speed", s.speed),
+    ] {
+        if let Some(t) = t {
+            if !(t.is_finite() && t >= 0.0) {
+                problems.push(format!("{field}: must be a finite non-negative number, got {t}"));
+            }
+        }
+    }
+    let expect = (s.width, s.height);
+    for (field, rel) in [("image", Some(&s.image)), ("prev", s.prev.as_ref()), ("next", s.next.as_ref())] {
+        let Some(rel) = rel else { continue };
+        let path = root.join(rel);
+        let what = if field == "image" { "image" } else { "neighbour" };
+        if !path.exists() {
+            problems.push(format!("{field}: {what} {} does not exist", path.display()));
+            continue;
+        }
+        match image_size(&path) {
+            Err(e) => problems.push(format!("{field}: {} {e}", path.display())),
+            Ok(size) if size != expect => problems.push(format!(
+                "{field}: {} is {}×{}, the manifest says {}×{}",
+                path.display(),
+                size.0,
+                size.1,
+                expect.0,
+                expect.1
+            )),
+            Ok(_) => {}
+        }
+    }
+    for (c, rel) in &s.translations {
+        let path = root.join(rel);
+        match image_size(&path) {
+            Err(e) if !path.exists() => {
+                problems.push(format!("translations.{c}: {} does not exist ({e})", path.display()))
+            }
+            Err(e) => problems.push(format!("translations.{c}: {} {e}", path.display())),
+            Ok(_) => {}
+        }
+    }
+    for (field, rel) in [("depth", s.depth.as_ref()), ("dense_depth", s.dense_depth.as_ref())] {
+        let Some(rel) = rel else { continue };
+        let path = root.join(rel);
+        if !path.exists() {
+            problems.push(format!("{field}: depth map {} does not exist", path.display()));
+            continue;
+        }
+        match crate::depth_png::read(&path) {
+            Err(e) => problems.push(format!("{field}: {} {e}", path.display())),
+            Ok((w, h, _)) if (w, h) != expect => problems.push(format!(
+                "{field}: {} is {w}×{h}, the image is {}×{}",
+                path.display(),
+                expect.0,
+                expect.1
+            )),
+            Ok((_, _, d)) if !d.iter().any(|&v| v > 0.0) => {
+                problems.push(format!("{field}: {} holds no valid depth", path.display()))
+            }
+            Ok(_) => {}
+        }
+    }
+    problems
+}
+
+/// Checks the manifest at `path`.
+pub fn check(path: &Path) -> Result<Report, ManifestError> {
+    let (samples, bad) = Manifest::read_numbered(path)?;
+    let root = path.parent().unwrap_or(Path::new("."));
+    let mut problems: Vec<Problem> = bad
+        .into_iter()
+        .map(|b| Problem { line: b.line, id: None, what: format!("does not parse: {}", b.cause) })
+        .collect();
+    let per_sample: Vec<Vec<Problem>> = samples
+        .par_iter()
+        .map(|(line, s)| {
+            check_sample(root, s)
+                .into_iter()
+                .map(|what| Problem { line: *line, id: Some(s.id.clone()), what })
+                .collect()
+        })
+        .collect();
+    let bad_samples = per_sample.iter().filter(|p| !p.is_empty()).count();
+    problems.extend(per_sample.into_iter().flatten());
+    problems.sort_by_key(|p| p.line);
+    let lines = samples.len() + problems.iter().filter(|p| p.id.is_none()).count();
+    Ok(Report {
+        manifest: path.display().to_string(),
+        lines,
+        samples_ok: samples.len() - bad_samples,
+        problems,
+    })
+}

@@ -1,0 +1,554 @@
+//! The synthetic world (datasets.md §1): a procedural street, ray-cast per pixel, in six
+//! conditions from the same geometry, with exact dense depth, a simulated LiDAR, poses, speeds
+//! and intrinsics; and the splits and manifests `md4all-data synth` writes.
+//!
+//! Everything is a pure function of (seed, sequence, frame, pixel): the same seed gives the same
+//! bytes whatever the thread count, and an interrupted run resumes by skipping finished files.
+pub mod camera;
+pub mod lidar;
+pub mod math;
+pub mod noise;
+pub mod render;
+pub mod scene;
+
+use crate::manifest::{write_jsonl, Manifest, Sample, Translation};
+use crate::Condition;
+use camera::Camera;
+use math::v3;
+use render::{FrameContext, Look};
+use scene::World;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// A synthetic world's sizes and splits (`data_manifests/synth-*.toml` are the presets).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SynthConfig {
+    /// Image height (px). tiny: 64.
+    pub height: u32,
+    /// Image width (px). tiny: 192.
+    pub width: u32,
+    /// Horizontal field of view (degrees); 64.6 is nuScenes' CAM_FRONT.
+    pub hfov_deg: f32,
+    /// Camera height above the road (m). 1.5.
+    pub camera_height: f32,
+    /// Frames per second. 10 (nuScenes' keyframes are 2 Hz, its sweeps 12 Hz).
+    pub frame_rate: f32,
+    /// Easy (day-clear) training sequences and frames per sequence.
+    pub train_sequences: u32,
+    pub train_frames: u32,
+    /// Unpaired adverse sequences per condition (other seeds), and their frames.
+    pub gan_sequences: u32,
+    pub gan_frames: u32,
+    /// Validation and test sequences, rendered in every condition.
+    pub val_sequences: u32,
+    pub val_frames: u32,
+    pub test_sequences: u32,
+    pub test_frames: u32,
+    /// Render the oracle translations (the train frames in every adverse condition).
+    pub oracle: bool,
+}
+
+pub const PRESETS: [(&str, &str); 3] = [
+    ("tiny", include_str!("../../../../data_manifests/synth-tiny.toml")),
+    ("small", include_str!("../../../../data_manifests/synth-small.toml")),
+    ("bench", include_str!("../../../../data_manifests/synth-bench.toml")),
+];
+
+#[derive(Debug, thiserror::Error)]
+pub enum SynthError {
+    #[error("unknown synthetic preset '{0}': use tiny, small or bench")]
+    UnknownPreset(String),
+    #[error("{path}: {cause}")]
+    Config { path: PathBuf, cause: String },
+    #[error("{path} already holds a synthetic world of another config or seed; choose another --out (nothing was overwritten)")]
+    Mismatch { path: PathBuf },
+    #[error(
+        "{path} is not empty and holds no synthetic world (no world.toml); choose an empty or new --out"
+    )]
+    NotEmpty { path: PathBuf },
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error(transparent)]
+    Manifest(#[from] crate::manifest::ManifestError),
+    #[error("encoding {path}: {source}")]
+    Image { path: PathBuf, source: image::ImageError },
+}
+
+impl SynthConfig {
+    pub fn preset(name: &str) -> Result<Self, SynthError> {
+        let (_, text) =
+            PRESETS.iter().find(|(n, _)| *n == name).ok_or_else(|| SynthError::UnknownPreset(name.into()))?;
+        toml::from_str(text).map_err(|e| SynthError::Config {
+            path: format!("data_manifests/synth-{name}.toml").into(),
+            cause: e.to_string(),
+        })
+    }
+
+    /// `[fx, fy, cx, cy]`: square pixels, principal point at the centre.
+    pub fn intrinsics(&self) -> [f32; 4] {
+        let fx = self.width as f32 / 2.0 / (self.hfov_deg.to_radians() / 2.0).tan();
+        [fx, fx, self.width as f32 / 2.0, self.height as f32 / 2.0]
+    }
+}
+
+/// The right lane's centre, where the ego car drives (m right of the centre line).
+pub const LANE_OFFSET: f32 = 1.625;
+
+/// One sequence: its world and the camera of every frame.
+pub struct Sequence {
+    pub name: String,
+    pub seed: u64,
+    pub world: World,
+    pub look: Look,
+    pub cameras: Vec<Camera>,
+    /// Commanded speed at each frame (m/s).
+    pub speeds: Vec<f32>,
+    pub frame_rate: f32,
+}
+
+impl Sequence {
+    /// Drives `frames` frames along the right lane at 4–12 m/s, `frame_rate` Hz.
+    pub fn new(name: &str, seed: u64, frames: u32, cfg: &SynthConfig) -> Self {
+        let dt = 1.0 / cfg.frame_rate;
+        let v0 = noise::uniform(seed, 60, 0, 0, 4.5, 11.5);
+        let phase = noise::uniform(seed, 61, 0, 0, 0.0, std::f32::consts::TAU);
+        let speeds: Vec<f32> = (0..frames)
+            .map(|i| {
+                (v0 * (1.0 + 0.1 * (std::f32::consts::TAU * i as f32 / 60.0 + phase).sin())).clamp(4.0, 12.0)
+            })
+            .collect();
+        let travel: f32 = speeds.iter().map(|v| v * dt).sum();
+        let world = World::generate(seed, -30.0, travel + scene::MAX_DIST + 30.0);
+        let road = world.road;
+        // Arc length of the lane line X = c(Z) + offset, tabulated in 2 cm steps, inverted by
+        // interpolation: frame i sits at arc length Σ v·dt.
+        let step = 0.02f64;
+        let n = ((travel as f64 + 10.0) / step).ceil() as usize + 2;
+        let mut arc = Vec::with_capacity(n);
+        let mut s = 0.0f64;
+        arc.push(0.0);
+        for k in 1..n {
+            let (za, zb) = ((k - 1) as f64 * step, k as f64 * step);
+            let ga = (1.0 + (road.slope(za as f32) as f64).powi(2)).sqrt();
+            let gb = (1.0 + (road.slope(zb as f32) as f64).powi(2)).sqrt();
+            s += 0.5 * (ga + gb) * step;
+            arc.push(s);
+        }
+        let z_at = |target: f64| -> f32 {
+            let k = arc.partition_point(|&a| a < target).clamp(1, arc.len() - 1);
+            let f = (target - arc[k - 1]) / (arc[k] - arc[k - 1]);
+            ((k - 1) as f64 * step + f * step) as f32
+        };
+        let k = cfg.intrinsics();
+        let mut cameras = Vec::with_capacity(frames as usize);
+        let mut s = 0.0f64;
+        for (i, v) in speeds.iter().enumerate() {
+            if i > 0 {
+                s += (speeds[i - 1] * dt) as f64;
+            }
+            let _ = v;
+            let z = z_at(s);
+            let pos = v3(road.center_x(z) + LANE_OFFSET, cfg.camera_height, z);
+            cameras.push(Camera::level(pos, road.heading(z), k, cfg.width, cfg.height));
+        }
+        Self {
+            name: name.into(),
+            seed,
+            world,
+            look: Look::of_sequence(seed),
+            cameras,
+            speeds,
+            frame_rate: cfg.frame_rate,
+        }
+    }
+
+    pub fn frame_seed(&self, frame: usize) -> u64 {
+        noise::hash(self.seed, frame as u64, 0xF7, 0)
+    }
+}
+
+/// A rendered frame.
+pub struct Frame {
+    pub images: BTreeMap<Condition, image::RgbImage>,
+    /// Dense z-depth (m), 0 for sky.
+    pub dense_depth: Vec<f32>,
+    /// Sparse LiDAR depth per condition.
+    pub lidar: BTreeMap<Condition, Vec<f32>>,
+}
+
+/// Renders frame `i` of `seq` in `conditions`, with the LiDAR of `lidar_conditions`.
+pub fn render_frame(
+    seq: &Sequence,
+    i: usize,
+    conditions: &[Condition],
+    lidar_conditions: &[Condition],
+) -> Frame {
+    let cam = &seq.cameras[i];
+    let primary = render::gbuffer(&seq.world, cam);
+    let reflected =
+        conditions.iter().any(|c| c.is_rain()).then(|| render::reflections(&seq.world, cam, &primary));
+    let ctx = FrameContext {
+        world: &seq.world,
+        cam,
+        look: seq.look,
+        frame_seed: seq.frame_seed(i),
+        primary: &primary,
+        reflected: reflected.as_deref(),
+    };
+    let day = render::day_clear(&ctx);
+    let images = conditions
+        .iter()
+        .map(|&c| (c, render::quantize(&render::shade(&ctx, c, &day), cam.width, cam.height)))
+        .collect();
+    let lidar = lidar_conditions
+        .iter()
+        .map(|&c| {
+            let returns = lidar::scan(&seq.world, cam, &seq.look, c, ctx.frame_seed);
+            (c, lidar::depth_map(&returns, cam.width, cam.height))
+        })
+        .collect();
+    Frame { images, dense_depth: primary.iter().map(|s| s.z).collect(), lidar }
+}
+
+/// Which split a sequence belongs to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Split {
+    Train,
+    Gan(Condition),
+    Val,
+    Test,
+}
+
+impl Split {
+    pub fn name(self) -> String {
+        match self {
+            Split::Train => "train".into(),
+            Split::Gan(c) => format!("gan-{c}"),
+            Split::Val => "val".into(),
+            Split::Test => "test".into(),
+        }
+    }
+    /// The conditions rendered for this split's manifest.
+    pub fn conditions(self) -> Vec<Condition> {
+        match self {
+            Split::Train => vec![Condition::DayClear],
+            Split::Gan(c) => vec![c],
+            Split::Val | Split::Test => Condition::ALL.to_vec(),
+        }
+    }
+    fn seed(self, base: u64, sequence: u32) -> u64 {
+        let tag = match self {
+            Split::Train => 1,
+            Split::Gan(c) => 10 + c as u64,
+            Split::Val => 2,
+            Split::Test => 3,
+        };
+        noise::hash(base, tag, sequence as u64, 0x5E0)
+    }
+}
+
+fn frame_file(frame: usize) -> String {
+    format!("{frame:06}.png")
+}
+
+/// Relative paths of one frame's files.
+fn image_path(split: Split, condition: Condition, seq: &str, frame: usize) -> String {
+    match split {
+        Split::Train | Split::Gan(_) => format!("images/{}/{seq}/{}", split.name(), frame_file(frame)),
+        _ => format!("images/{}/{condition}/{seq}/{}", split.name(), frame_file(frame)),
+    }
+}
+fn lidar_path(split: Split, condition: Condition, seq: &str, frame: usize) -> String {
+    match split {
+        Split::Train | Split::Gan(_) => format!("lidar/{}/{seq}/{}", split.name(), frame_file(frame)),
+        _ => format!("lidar/{}/{condition}/{seq}/{}", split.name(), frame_file(frame)),
+    }
+}
+fn dense_path(split: Split, seq: &str, frame: usize) -> String {
+    format!("depth/{}/{seq}/{}", split.name(), frame_file(frame))
+}
+/// An oracle translation keeps its original's relative path under `oracle/<condition>/`.
+pub fn oracle_path(condition: Condition, original: &str) -> String {
+    format!("{condition}/{original}")
+}
+
+/// The manifest lines of one sequence (frames with both neighbours for train, all otherwise).
+fn samples(split: Split, seq: &Sequence, oracle: bool) -> Vec<Sample> {
+    let n = seq.cameras.len();
+    let dt = 1.0 / seq.frame_rate as f64;
+    let mut out = Vec::new();
+    let frames: Vec<usize> =
+        if split == Split::Train { (1..n.saturating_sub(1)).collect() } else { (0..n).collect() };
+    for condition in split.conditions() {
+        for &i in &frames {
+            let cam = &seq.cameras[i];
+            let dist = |j: usize| (seq.cameras[j].pos - cam.pos).len() as f64;
+            let image = image_path(split, condition, &seq.name, i);
+            let mut translations = BTreeMap::new();
+            if split == Split::Train && oracle {
+                for c in Condition::ADVERSE {
+                    translations.insert(c, format!("oracle/{}", oracle_path(c, &image)));
+                }
+            }
+            let id = match split {
+                Split::Train | Split::Gan(_) => format!("{}/{}/{i:06}", split.name(), seq.name),
+                _ => format!("{}/{condition}/{}/{i:06}", split.name(), seq.name),
+            };
+            out.push(Sample {
+                id,
+                sequence: format!("{}/{}", split.name(), seq.name),
+                frame: i as u32,
+                timestamp: i as f64 * dt,
+                condition,
+                prev: (i > 0).then(|| image_path(split, condition, &seq.name, i - 1)),
+                next: (i + 1 < n).then(|| image_path(split, condition, &seq.name, i + 1)),
+                image,
+                width: cam.width,
+                height: cam.height,
+                intrinsics: [cam.fx, cam.fy, cam.cx, cam.cy].map(|v| v as f64),
+                translation_prev: (i > 0).then(|| dist(i - 1)),
+                translation_next: (i + 1 < n).then(|| dist(i + 1)),
+                speed: Some(seq.speeds[i] as f64),
+                pose: Some(cam.pose()),
+                depth: Some(lidar_path(split, condition, &seq.name, i)),
+                dense_depth: Some(dense_path(split, &seq.name, i)),
+                translations,
+            });
+        }
+    }
+    out
+}
+
+/// What one split took.
+#[derive(Debug, Clone, Serialize)]
+pub struct SplitReport {
+    pub split: String,
+    pub frames: usize,
+    /// Frames rendered now (the rest existed already).
+    pub rendered: usize,
+    pub images: usize,
+    pub seconds: f64,
+    pub frames_per_second: f64,
+}
+
+/// A resolved synthetic world: its config and seed, as `world.toml` records them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WorldFile {
+    pub seed: u64,
+    pub config: SynthConfig,
+}
+
+fn write_png(root: &Path, rel: &str, img: &image::RgbImage) -> Result<(), SynthError> {
+    let path = root.join(rel);
+    let mut bytes = Vec::new();
+    let enc = image::codecs::png::PngEncoder::new_with_quality(
+        &mut bytes,
+        image::codecs::png::CompressionType::Fast,
+        image::codecs::png::FilterType::Sub,
+    );
+    image::ImageEncoder::write_image(
+        enc,
+        img.as_raw(),
+        img.width(),
+        img.height(),
+        image::ExtendedColorType::Rgb8,
+    )
+    .map_err(|source| SynthError::Image { path: path.clone(), source })?;
+    write_file(&path, &bytes)
+}
+
+fn write_depth(root: &Path, rel: &str, w: u32, h: u32, depth: &[f32]) -> Result<(), SynthError> {
+    let path = root.join(rel);
+    let mut bytes = Vec::new();
+    let enc = image::codecs::png::PngEncoder::new_with_quality(
+        &mut bytes,
+        image::codecs::png::CompressionType::Fast,
+        image::codecs::png::FilterType::Sub,
+    );
+    let raw: Vec<u8> = crate::depth_png::encode(depth).iter().flat_map(|v| v.to_be_bytes()).collect();
+    image::ImageEncoder::write_image(enc, &raw, w, h, image::ExtendedColorType::L16)
+        .map_err(|source| SynthError::Image { path: path.clone(), source })?;
+    write_file(&path, &bytes)
+}
+
+fn write_file(path: &Path, bytes: &[u8]) -> Result<(), SynthError> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|source| SynthError::Io { path: dir.into(), source })?;
+    }
+    md4all_runtime::fsutil::write_atomic(path, bytes)
+        .map_err(|source| SynthError::Io { path: path.into(), source })
+}
+
+/// Checks `out` is empty, new, or a world of the same config and seed (then resumes it).
+fn claim(out: &Path, world: &WorldFile) -> Result<(), SynthError> {
+    let wf = out.join("world.toml");
+    if wf.exists() {
+        let text =
+            std::fs::read_to_string(&wf).map_err(|source| SynthError::Io { path: wf.clone(), source })?;
+        let found: WorldFile = toml::from_str(&text)
+            .map_err(|e| SynthError::Config { path: wf.clone(), cause: e.to_string() })?;
+        return if &found == world { Ok(()) } else { Err(SynthError::Mismatch { path: out.into() }) };
+    }
+    if out.exists()
+        && std::fs::read_dir(out)
+            .map_err(|source| SynthError::Io { path: out.into(), source })?
+            .next()
+            .is_some()
+    {
+        return Err(SynthError::NotEmpty { path: out.into() });
+    }
+    std::fs::create_dir_all(out).map_err(|source| SynthError::Io { path: out.into(), source })?;
+    let text = toml::to_string(world).expect("a world file serializes");
+    write_file(&wf, text.as_bytes())
+}
+
+/// Renders the whole world into `out`, split by split; `on_frame` is called after every frame
+/// (for a progress bar). Finished files are kept and skipped, so a killed run resumes.
+pub fn generate(
+    out: &Path,
+    cfg: &SynthConfig,
+    seed: u64,
+    on_frame: &(dyn Fn() + Sync),
+) -> Result<Vec<SplitReport>, SynthError> {
+    use rayon::prelude::*;
+    claim(out, &WorldFile { seed, config: cfg.clone() })?;
+    let mut splits: Vec<(Split, u32, u32)> = vec![(Split::Train, cfg.train_sequences, cfg.train_frames)];
+    for c in Condition::ADVERSE {
+        splits.push((Split::Gan(c), cfg.gan_sequences, cfg.gan_frames));
+    }
+    splits.push((Split::Val, cfg.val_sequences, cfg.val_frames));
+    splits.push((Split::Test, cfg.test_sequences, cfg.test_frames));
+    let mut reports = Vec::new();
+    let mut oracle_records = Vec::new();
+    for (split, n_seq, n_frames) in splits {
+        if n_seq == 0 || n_frames == 0 {
+            continue;
+        }
+        let start = std::time::Instant::now();
+        let sequences: Vec<Sequence> = (0..n_seq)
+            .into_par_iter()
+            .map(|j| Sequence::new(&format!("s{j:03}"), split.seed(seed, j), n_frames, cfg))
+            .collect();
+        let conditions = split.conditions();
+        let mut render_conditions = conditions.clone();
+        if split == Split::Train && cfg.oracle {
+            render_conditions.extend(Condition::ADVERSE);
+        }
+        let jobs: Vec<(usize, usize)> =
+            (0..sequences.len()).flat_map(|s| (0..n_frames as usize).map(move |f| (s, f))).collect();
+        let rendered: Vec<Result<(bool, usize), SynthError>> = jobs
+            .par_iter()
+            .map(|&(s, f)| {
+                let seq = &sequences[s];
+                let mut files: Vec<String> = Vec::new();
+                for &c in &conditions {
+                    files.push(image_path(split, c, &seq.name, f));
+                    files.push(lidar_path(split, c, &seq.name, f));
+                }
+                files.push(dense_path(split, &seq.name, f));
+                if split == Split::Train && cfg.oracle {
+                    for c in Condition::ADVERSE {
+                        files.push(format!(
+                            "oracle/{}",
+                            oracle_path(c, &image_path(split, Condition::DayClear, &seq.name, f))
+                        ));
+                    }
+                }
+                let n_images = render_conditions.len();
+                if files.iter().all(|p| out.join(p).exists()) {
+                    on_frame();
+                    return Ok((false, n_images));
+                }
+                let frame = render_frame(seq, f, &render_conditions, &conditions);
+                for (c, img) in &frame.images {
+                    let rel = if conditions.contains(c) {
+                        image_path(split, *c, &seq.name, f)
+                    } else {
+                        format!(
+                            "oracle/{}",
+                            oracle_path(*c, &image_path(split, Condition::DayClear, &seq.name, f))
+                        )
+                    };
+                    write_png(out, &rel, img)?;
+                }
+                for (c, d) in &frame.lidar {
+                    write_depth(out, &lidar_path(split, *c, &seq.name, f), cfg.width, cfg.height, d)?;
+                }
+                write_depth(
+                    out,
+                    &dense_path(split, &seq.name, f),
+                    cfg.width,
+                    cfg.height,
+                    &frame.dense_depth,
+                )?;
+                on_frame();
+                Ok((true, n_images))
+            })
+            .collect();
+        let mut n_rendered = 0;
+        let mut n_images = 0;
+        for r in rendered {
+            let (fresh, images) = r?;
+            n_rendered += fresh as usize;
+            n_images += images;
+        }
+        let manifest_samples: Vec<Sample> =
+            sequences.iter().flat_map(|s| samples(split, s, cfg.oracle)).collect();
+        if split == Split::Train && cfg.oracle {
+            for s in &manifest_samples {
+                for c in Condition::ADVERSE {
+                    oracle_records.push(Translation {
+                        id: s.id.clone(),
+                        condition: c,
+                        image: oracle_path(c, &s.image),
+                    });
+                }
+            }
+        }
+        Manifest { root: out.into(), samples: manifest_samples }
+            .write(&out.join(format!("{}.jsonl", split.name())))?;
+        let seconds = start.elapsed().as_secs_f64();
+        reports.push(SplitReport {
+            split: split.name(),
+            frames: jobs.len(),
+            rendered: n_rendered,
+            images: n_images,
+            seconds,
+            frames_per_second: n_rendered as f64 / seconds.max(1e-9),
+        });
+    }
+    if !oracle_records.is_empty() {
+        write_jsonl(&out.join("oracle/translations.jsonl"), &oracle_records)?;
+    }
+    Ok(reports)
+}
+
+/// Total frames `generate` renders for `cfg` (for a progress bar).
+pub fn frame_count(cfg: &SynthConfig) -> u64 {
+    let adverse = Condition::ADVERSE.len() as u64;
+    (cfg.train_sequences * cfg.train_frames) as u64
+        + adverse * (cfg.gan_sequences * cfg.gan_frames) as u64
+        + (cfg.val_sequences * cfg.val_frames) as u64
+        + (cfg.test_sequences * cfg.test_frames) as u64
+}
+
+/// A contact sheet of frame `frame` of a sequence of seed `seed`: the six conditions, then the
+/// dense depth and the LiDAR of day-clear, day-rain and fog.
+pub fn contact_sheet(cfg: &SynthConfig, seed: u64, frame: usize) -> image::RgbImage {
+    use md4all_runtime::images::{colorize_depth, grid};
+    let seq = Sequence::new("preview", noise::hash(seed, 0x9E, 0, 0), frame as u32 + 1, cfg);
+    let lidar_c = [Condition::DayClear, Condition::DayRain, Condition::Fog];
+    let f = render_frame(&seq, frame, &Condition::ALL, &lidar_c);
+    let (w, h) = (cfg.width, cfg.height);
+    let dilate = (h / 96).max(1);
+    let mut cells: Vec<image::RgbImage> = Condition::ALL.iter().map(|c| f.images[c].clone()).collect();
+    cells.push(colorize_depth(&f.dense_depth, w, h, 0));
+    for c in lidar_c {
+        cells.push(colorize_depth(&f.lidar[&c], w, h, dilate));
+    }
+    let rows: Vec<Vec<image::RgbImage>> = cells.chunks(2).map(|c| c.to_vec()).collect();
+    grid(&rows, 4)
+}
