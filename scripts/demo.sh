@@ -9,3 +9,11 @@ mkdir -p "$out"
 
 echo "== runtime"
 "$bin/md4all-depth" info
+
+echo "== synthetic world (tiny preset) -> $out/world"
+"$bin/md4all-data" synth --preset tiny --seed 0 --out "$out/world" --preview > "$out/synth.json"
+for m in train val test gan-night gan-day-rain; do
+  "$bin/md4all-data" check "$out/world/$m.jsonl"
+done
+echo "contact sheet: $out/world/contact-sheet.png"
+echo "next stages (ForkGAN, depth training, evaluation) are not built yet"

@@ -77,6 +77,9 @@ impl Sample {
     }
 }
 
+/// A sample and its 1-based line number.
+pub type NumberedSample = (usize, Sample);
+
 /// A manifest in memory: its samples and the folder their paths are relative to.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Manifest {
@@ -120,7 +123,7 @@ impl Manifest {
 
     /// Every sample that parses with its 1-based line number, and the lines that do not
     /// (unparsable JSON, unknown or missing fields, duplicate ids).
-    pub fn read_numbered(path: &Path) -> Result<(Vec<(usize, Sample)>, Vec<BadLine>), ManifestError> {
+    pub fn read_numbered(path: &Path) -> Result<(Vec<NumberedSample>, Vec<BadLine>), ManifestError> {
         let file =
             std::fs::File::open(path).map_err(|source| ManifestError::Io { path: path.into(), source })?;
         let mut samples = Vec::new();

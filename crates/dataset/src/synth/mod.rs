@@ -552,3 +552,6 @@ pub fn contact_sheet(cfg: &SynthConfig, seed: u64, frame: usize) -> image::RgbIm
     let rows: Vec<Vec<image::RgbImage>> = cells.chunks(2).map(|c| c.to_vec()).collect();
     grid(&rows, 4)
 }
+
+#[cfg(test)]
+mod tests;

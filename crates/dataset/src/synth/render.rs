@@ -215,13 +215,13 @@ fn shade_night(s: &Surf, lights: &NightLights) -> V3 {
         let l = to * (1.0 / d2.sqrt());
         let cone = smoothstep(0.87, 0.975, l.dot(*dir));
         let lambert = (-l).dot(s.normal).max(0.0);
-        light = light + v3(1.0, 0.97, 0.9) * (42.0 * cone * lambert / d2);
+        light = light + v3(1.0, 0.97, 0.9) * (36.0 * cone * lambert / d2);
     }
     for lamp in &lights.lamps {
         let to = *lamp - s.pos;
         let d2 = to.dot(to).max(0.5);
         let lambert = (to * (1.0 / d2.sqrt())).dot(s.normal).max(0.0);
-        light = light + v3(1.0, 0.78, 0.48) * (26.0 * lambert / d2);
+        light = light + v3(1.0, 0.78, 0.48) * (20.0 * lambert / d2);
     }
     let mut c = s.albedo.mul_elem(light);
     if s.glow > 0.0 {

@@ -82,7 +82,7 @@ pub struct Object {
 }
 
 impl Object {
-    fn to_local(&self, p: V3) -> V3 {
+    fn local_point(&self, p: V3) -> V3 {
         let q = p - self.pos;
         v3(self.cos * q.x - self.sin * q.z, q.y, self.sin * q.x + self.cos * q.z)
     }
@@ -108,7 +108,7 @@ impl Object {
     pub fn intersect(&self, ray: &Ray, t_min: f32, t_max: f32) -> Option<(f32, V3, V3)> {
         match self.shape {
             Shape::Box { half } => {
-                let o = self.to_local(ray.origin);
+                let o = self.local_point(ray.origin);
                 let d = self.dir_to_local(ray.dir);
                 let (mut t0, mut t1) = (t_min, t_max);
                 let mut axis = 0usize;
@@ -465,7 +465,7 @@ impl World {
                 let ground_floor = cy < 1.0;
                 let window = (0.22..0.78).contains(&fx)
                     && (0.28..0.80).contains(&fy)
-                    && !(ground_floor && (obj.style >> 6) % 2 == 0);
+                    && !(ground_floor && (obj.style >> 6).is_multiple_of(2));
                 if window {
                     let cell = hash(obj.style, cx as i64 as u64, cy as i64 as u64, 7);
                     let lit = if unit(cell) < 0.35 { 0.6 + 0.4 * unit(cell >> 7) } else { 0.0 };
@@ -473,7 +473,7 @@ impl World {
                     return (Mat::Window, v3(glass, glass * 1.05, glass * 1.15), lit);
                 }
                 // Brick courses or plaster grain.
-                let texture = if obj.style % 2 == 0 {
+                let texture = if obj.style.is_multiple_of(2) {
                     let row = (y / 0.25).floor();
                     let offset = if row as i64 % 2 == 0 { 0.0 } else { 0.2 };
                     let mortar = (y.rem_euclid(0.25)) < 0.03 || ((along + offset).rem_euclid(0.4)) < 0.03;

@@ -1,0 +1,94 @@
+//! `md4all-data synth` and `md4all-data check` end to end, through the binary.
+use md4all::{run, run_ok};
+use std::path::Path;
+
+const MINI: &str = "height = 32\nwidth = 96\nhfov_deg = 64.6\ncamera_height = 1.5\nframe_rate = 10.0\n\
+train_sequences = 1\ntrain_frames = 10\ngan_sequences = 1\ngan_frames = 2\nval_sequences = 1\nval_frames = 2\n\
+test_sequences = 0\ntest_frames = 0\noracle = true\n";
+
+fn synth(dir: &Path) -> serde_json::Value {
+    let cfg = dir.join("mini.toml");
+    std::fs::write(&cfg, MINI).unwrap();
+    let out = dir.join("world");
+    let stdout = run_ok(
+        "md4all-data",
+        &[
+            "synth",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--seed",
+            "3",
+            "--preview",
+        ],
+    );
+    serde_json::from_str(&stdout).unwrap()
+}
+
+#[test]
+fn synth_writes_a_world_that_check_accepts_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let summary = synth(dir.path());
+    let splits = summary["splits"].as_array().unwrap();
+    assert_eq!(splits[0]["split"], "train");
+    assert_eq!(splits[0]["rendered"], 10);
+    assert!(splits[0]["frames_per_second"].as_f64().unwrap() > 0.0);
+    let world = dir.path().join("world");
+    for m in ["train.jsonl", "val.jsonl", "gan-night.jsonl", "gan-fog.jsonl"] {
+        let out = run_ok("md4all-data", &["check", world.join(m).to_str().unwrap()]);
+        assert!(out.contains("0 problems"), "{m}: {out}");
+    }
+    let sheet = image::open(world.join("contact-sheet.png")).unwrap();
+    assert_eq!((sheet.width(), sheet.height()), (2 * 96 + 3 * 4, 5 * 32 + 6 * 4));
+    // A second run finds everything done.
+    let again = synth(dir.path());
+    assert!(again["splits"].as_array().unwrap().iter().all(|s| s["rendered"] == 0));
+    // The preset names are checked.
+    let bad =
+        run("md4all-data", &["synth", "--preset", "huge", "--out", dir.path().join("x").to_str().unwrap()]);
+    assert_eq!(bad.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("unknown synthetic preset 'huge'"));
+}
+
+#[test]
+fn check_reports_each_bad_line_with_its_number() {
+    let dir = tempfile::tempdir().unwrap();
+    synth(dir.path());
+    let world = dir.path().join("world");
+    let manifest = world.join("train.jsonl");
+    let text = std::fs::read_to_string(&manifest).unwrap();
+    let mut lines: Vec<serde_json::Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len(), 8, "frames 1..=8 have both neighbours");
+    // Line 1: a missing file (its LiDAR depth map).
+    std::fs::remove_file(world.join(lines[0]["depth"].as_str().unwrap())).unwrap();
+    // Line 3: an image that does not decode.
+    std::fs::write(world.join(lines[2]["image"].as_str().unwrap()), b"\x89PNG\r\n\x1a\n garbage").unwrap();
+    // Line 6: a dangling neighbour.
+    lines[5]["prev"] = "images/train/s000/999999.png".into();
+    let mut out: Vec<String> = lines.iter().map(|l| l.to_string()).collect();
+    // Line 8: a line that is not JSON.
+    out[7] = "{\"id\": \"broken".into();
+    std::fs::write(&manifest, out.join("\n") + "\n").unwrap();
+
+    let res = run("md4all-data", &["check", manifest.to_str().unwrap()]);
+    assert_eq!(res.status.code(), Some(1));
+    let stdout = String::from_utf8_lossy(&res.stdout);
+    let m = manifest.display().to_string();
+    let has = |line: usize, parts: &[&str]| {
+        stdout.lines().any(|l| l.starts_with(&format!("{m}:{line}: ")) && parts.iter().all(|p| l.contains(p)))
+    };
+    assert!(has(1, &["depth:", "does not exist"]), "{stdout}");
+    assert!(has(3, &["image:", "does not decode"]), "{stdout}");
+    assert!(has(6, &["prev:", "999999.png", "does not exist"]), "{stdout}");
+    assert!(has(8, &["does not parse"]), "{stdout}");
+    // The neighbours of the broken image report it too; lines 5 and 7 are clean.
+    assert!(has(2, &["next:", "does not decode"]) && has(4, &["prev:", "does not decode"]), "{stdout}");
+    assert!(!stdout.contains(&format!("{m}:5:")) && !stdout.contains(&format!("{m}:7:")), "{stdout}");
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    assert!(stderr.starts_with("error: ") && stderr.contains("the first on line 1"), "{stderr}");
+
+    let json = run("md4all-data", &["check", "--json", manifest.to_str().unwrap()]);
+    let report: serde_json::Value = serde_json::from_slice(&json.stdout).unwrap();
+    assert_eq!(report["samples_ok"], 2);
+}
