@@ -4,27 +4,30 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::SystemTime;
 
-/// The newest modification time of the sources under `dir` (recursively).
-fn newest_source(dir: &Path) -> Option<SystemTime> {
-    let mut newest = None;
-    for entry in std::fs::read_dir(dir).ok()?.flatten() {
-        let path = entry.path();
-        let t = if path.is_dir() {
-            newest_source(&path)
-        } else if path.extension().is_some_and(|e| e == "rs" || e == "toml") {
-            entry.metadata().and_then(|m| m.modified()).ok()
-        } else {
-            None
-        };
-        newest = newest.max(t);
+/// The sources a binary was built from, as cargo's dep-info file beside it lists them
+/// (`target/<profile>/<name>.d`: `binary: src1 src2 …`, spaces in paths escaped by `\`).
+fn dep_info_sources(dep_info: &Path) -> Vec<PathBuf> {
+    let Ok(text) = std::fs::read_to_string(dep_info) else { return Vec::new() };
+    let Some((_, deps)) = text.lines().next().and_then(|l| l.split_once(": ")) else { return Vec::new() };
+    let mut out = Vec::new();
+    let mut cur = String::new();
+    let mut chars = deps.chars().peekable();
+    while let Some(c) = chars.next() {
+        match c {
+            '\\' if chars.peek() == Some(&' ') => cur.push(chars.next().unwrap()),
+            ' ' => out.extend((!cur.is_empty()).then(|| PathBuf::from(std::mem::take(&mut cur)))),
+            c => cur.push(c),
+        }
     }
-    newest
+    out.extend((!cur.is_empty()).then(|| PathBuf::from(cur)));
+    out
 }
 
 /// The path of a workspace binary. Cargo builds another package's binaries only for that
 /// package's own tests, so `make test` builds them first (`cargo build --workspace --bins`);
-/// this refuses a missing binary, or one older than the crates' sources, rather than testing
-/// stale code. Integration tests live in `target/<profile>/deps/`, the binaries one folder up.
+/// this refuses a missing binary, or one older than any source it was built from (per cargo's
+/// dep-info), rather than testing stale code. Integration tests live in
+/// `target/<profile>/deps/`, the binaries one folder up.
 pub fn bin_path(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("test executable path");
     let dir = exe.parent().and_then(|d| d.parent()).expect("target/<profile>");
@@ -32,13 +35,13 @@ pub fn bin_path(name: &str) -> PathBuf {
     let built = std::fs::metadata(&path).and_then(|m| m.modified()).unwrap_or_else(|_| {
         panic!("{} is not built: run `make test` (or `cargo build --workspace --bins` first)", path.display())
     });
-    let crates = Path::new(env!("CARGO_MANIFEST_DIR")).join("crates");
-    if let Some(source) = newest_source(&crates) {
+    for source in dep_info_sources(&dir.join(format!("{name}.d"))) {
+        let changed = std::fs::metadata(&source).and_then(|m| m.modified()).unwrap_or(SystemTime::UNIX_EPOCH);
         assert!(
-            built >= source,
-            "{} is older than the sources in {}: run `make test` (or `cargo build --workspace --bins` first)",
+            changed <= built,
+            "{} is older than its source {}: run `make test` (or `cargo build --workspace --bins` first)",
             path.display(),
-            crates.display()
+            source.display()
         );
     }
     path
