@@ -197,7 +197,7 @@ pub fn write_jsonl<T: Serialize>(path: &Path, items: &[T]) -> Result<(), Manifes
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     pub(crate) fn sample(id: &str) -> Sample {

@@ -48,6 +48,9 @@ pub struct SynthConfig {
     pub test_frames: u32,
     /// Render the oracle translations (the train frames in every adverse condition).
     pub oracle: bool,
+    /// Write the camera images as JPEG (quality 92) instead of PNG. Default false.
+    #[serde(default)]
+    pub jpeg: bool,
 }
 
 pub const PRESETS: [(&str, &str); 3] = [
@@ -253,11 +256,23 @@ fn frame_file(frame: usize) -> String {
     format!("{frame:06}.png")
 }
 
+impl SynthConfig {
+    /// The camera images' file extension.
+    pub fn image_ext(&self) -> &'static str {
+        if self.jpeg {
+            "jpg"
+        } else {
+            "png"
+        }
+    }
+}
+
 /// Relative paths of one frame's files.
-fn image_path(split: Split, condition: Condition, seq: &str, frame: usize) -> String {
+fn image_path(split: Split, condition: Condition, seq: &str, frame: usize, ext: &str) -> String {
+    let file = format!("{frame:06}.{ext}");
     match split {
-        Split::Train | Split::Gan(_) => format!("images/{}/{seq}/{}", split.name(), frame_file(frame)),
-        _ => format!("images/{}/{condition}/{seq}/{}", split.name(), frame_file(frame)),
+        Split::Train | Split::Gan(_) => format!("images/{}/{seq}/{file}", split.name()),
+        _ => format!("images/{}/{condition}/{seq}/{file}", split.name()),
     }
 }
 fn lidar_path(split: Split, condition: Condition, seq: &str, frame: usize) -> String {
@@ -275,7 +290,7 @@ pub fn oracle_path(condition: Condition, original: &str) -> String {
 }
 
 /// The manifest lines of one sequence (frames with both neighbours for train, all otherwise).
-fn samples(split: Split, seq: &Sequence, oracle: bool) -> Vec<Sample> {
+fn samples(split: Split, seq: &Sequence, oracle: bool, ext: &str) -> Vec<Sample> {
     let n = seq.cameras.len();
     let dt = 1.0 / seq.frame_rate as f64;
     let mut out = Vec::new();
@@ -285,7 +300,7 @@ fn samples(split: Split, seq: &Sequence, oracle: bool) -> Vec<Sample> {
         for &i in &frames {
             let cam = &seq.cameras[i];
             let dist = |j: usize| (seq.cameras[j].pos - cam.pos).len() as f64;
-            let image = image_path(split, condition, &seq.name, i);
+            let image = image_path(split, condition, &seq.name, i, ext);
             let mut translations = BTreeMap::new();
             if split == Split::Train && oracle {
                 for c in Condition::ADVERSE {
@@ -302,8 +317,8 @@ fn samples(split: Split, seq: &Sequence, oracle: bool) -> Vec<Sample> {
                 frame: i as u32,
                 timestamp: i as f64 * dt,
                 condition,
-                prev: (i > 0).then(|| image_path(split, condition, &seq.name, i - 1)),
-                next: (i + 1 < n).then(|| image_path(split, condition, &seq.name, i + 1)),
+                prev: (i > 0).then(|| image_path(split, condition, &seq.name, i - 1, ext)),
+                next: (i + 1 < n).then(|| image_path(split, condition, &seq.name, i + 1, ext)),
                 image,
                 width: cam.width,
                 height: cam.height,
@@ -341,9 +356,21 @@ pub struct WorldFile {
     pub config: SynthConfig,
 }
 
-fn write_png(root: &Path, rel: &str, img: &image::RgbImage) -> Result<(), SynthError> {
+fn write_image(root: &Path, rel: &str, img: &image::RgbImage, jpeg: bool) -> Result<(), SynthError> {
     let path = root.join(rel);
     let mut bytes = Vec::new();
+    if jpeg {
+        let enc = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 92);
+        image::ImageEncoder::write_image(
+            enc,
+            img.as_raw(),
+            img.width(),
+            img.height(),
+            image::ExtendedColorType::Rgb8,
+        )
+        .map_err(|source| SynthError::Image { path: path.clone(), source })?;
+        return write_file(&path, &bytes);
+    }
     let enc = image::codecs::png::PngEncoder::new_with_quality(
         &mut bytes,
         image::codecs::png::CompressionType::Fast,
@@ -415,6 +442,7 @@ pub fn generate(
 ) -> Result<Vec<SplitReport>, SynthError> {
     use rayon::prelude::*;
     claim(out, &WorldFile { seed, config: cfg.clone() })?;
+    let ext = cfg.image_ext();
     let mut splits: Vec<(Split, u32, u32)> = vec![(Split::Train, cfg.train_sequences, cfg.train_frames)];
     for c in Condition::ADVERSE {
         splits.push((Split::Gan(c), cfg.gan_sequences, cfg.gan_frames));
@@ -445,7 +473,7 @@ pub fn generate(
                 let seq = &sequences[s];
                 let mut files: Vec<String> = Vec::new();
                 for &c in &conditions {
-                    files.push(image_path(split, c, &seq.name, f));
+                    files.push(image_path(split, c, &seq.name, f, ext));
                     files.push(lidar_path(split, c, &seq.name, f));
                 }
                 files.push(dense_path(split, &seq.name, f));
@@ -453,7 +481,7 @@ pub fn generate(
                     for c in Condition::ADVERSE {
                         files.push(format!(
                             "oracle/{}",
-                            oracle_path(c, &image_path(split, Condition::DayClear, &seq.name, f))
+                            oracle_path(c, &image_path(split, Condition::DayClear, &seq.name, f, ext))
                         ));
                     }
                 }
@@ -465,14 +493,14 @@ pub fn generate(
                 let frame = render_frame(seq, f, &render_conditions, &conditions);
                 for (c, img) in &frame.images {
                     let rel = if conditions.contains(c) {
-                        image_path(split, *c, &seq.name, f)
+                        image_path(split, *c, &seq.name, f, ext)
                     } else {
                         format!(
                             "oracle/{}",
-                            oracle_path(*c, &image_path(split, Condition::DayClear, &seq.name, f))
+                            oracle_path(*c, &image_path(split, Condition::DayClear, &seq.name, f, ext))
                         )
                     };
-                    write_png(out, &rel, img)?;
+                    write_image(out, &rel, img, cfg.jpeg)?;
                 }
                 for (c, d) in &frame.lidar {
                     write_depth(out, &lidar_path(split, *c, &seq.name, f), cfg.width, cfg.height, d)?;
@@ -496,7 +524,7 @@ pub fn generate(
             n_images += images;
         }
         let manifest_samples: Vec<Sample> =
-            sequences.iter().flat_map(|s| samples(split, s, cfg.oracle)).collect();
+            sequences.iter().flat_map(|s| samples(split, s, cfg.oracle, ext)).collect();
         if split == Split::Train && cfg.oracle {
             for s in &manifest_samples {
                 for c in Condition::ADVERSE {

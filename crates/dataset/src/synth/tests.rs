@@ -20,6 +20,7 @@ fn cfg() -> SynthConfig {
         test_sequences: 0,
         test_frames: 0,
         oracle: true,
+        jpeg: false,
     }
 }
 
@@ -62,7 +63,7 @@ fn poses_follow_the_commanded_speed_and_frame_rate() {
         let heading = seq.world.road.heading(seq.cameras[i].pos.z);
         assert!((seq.cameras[i].forward.x - heading.sin()).abs() < 1e-5);
     }
-    let samples = samples(Split::Train, &seq, false);
+    let samples = samples(Split::Train, &seq, false, "png");
     assert_eq!(samples.len(), 28, "train keeps frames with both neighbours");
     let s = &samples[4];
     assert_eq!(s.frame, 5);

@@ -1,0 +1,340 @@
+//! Image decoding, cropping, resizing and md4all's augmentations.
+//!
+//! Images are planar f32 RGB in [0, 1] (`[3, H, W]`, the layout tensors take). Colour jitter
+//! follows torchvision's tensor definitions (`transforms/_functional_tensor.py`): one parameter
+//! set and one order of the four operations per sample, shared by all its frames.
+use crate::rng::SampleRng;
+use fast_image_resize as fr;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// A planar RGB image, `data[c·H·W + y·W + x]`, values in [0, 1].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Planar {
+    pub width: u32,
+    pub height: u32,
+    pub data: Vec<f32>,
+}
+
+impl Planar {
+    pub fn plane(&self) -> usize {
+        (self.width * self.height) as usize
+    }
+
+    pub fn from_rgb8(width: u32, height: u32, rgb: &[u8]) -> Self {
+        let n = (width * height) as usize;
+        let mut data = vec![0.0f32; 3 * n];
+        for (i, px) in rgb.chunks_exact(3).enumerate() {
+            data[i] = px[0] as f32 / 255.0;
+            data[n + i] = px[1] as f32 / 255.0;
+            data[2 * n + i] = px[2] as f32 / 255.0;
+        }
+        Self { width, height, data }
+    }
+
+    /// Mirrors the image left to right.
+    pub fn flip_horizontal(&mut self) {
+        let w = self.width as usize;
+        for row in self.data.chunks_exact_mut(w) {
+            row.reverse();
+        }
+    }
+}
+
+/// Pinhole intrinsics `[fx, fy, cx, cy]` in pixels, pixel centres at integer coordinates.
+pub type Intrinsics = [f64; 4];
+
+/// The intrinsics of the mirrored image: u′ = W − 1 − u, so cx′ = W − 1 − cx.
+pub fn flip_intrinsics(k: Intrinsics, width: u32) -> Intrinsics {
+    [k[0], k[1], width as f64 - 1.0 - k[2], k[3]]
+}
+
+/// Fractions of the source image cut away on each side before resizing (RobotCar: bottom 0.2).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Crop {
+    pub top: f64,
+    pub bottom: f64,
+    pub left: f64,
+    pub right: f64,
+}
+
+impl Crop {
+    /// The kept rectangle `(left, top, width, height)` of a `w`×`h` source, whole pixels.
+    pub fn rect(&self, w: u32, h: u32) -> (u32, u32, u32, u32) {
+        let l = (self.left * w as f64).round() as u32;
+        let t = (self.top * h as f64).round() as u32;
+        let r = (self.right * w as f64).round() as u32;
+        let b = (self.bottom * h as f64).round() as u32;
+        (l, t, w.saturating_sub(l + r).max(1), h.saturating_sub(t + b).max(1))
+    }
+}
+
+/// Intrinsics after cropping `rect` out of the source and resizing it to `width`×`height`:
+/// f′ = f·s, c′ = (c − offset + ½)·s − ½.
+pub fn crop_resize_intrinsics(
+    k: Intrinsics,
+    rect: (u32, u32, u32, u32),
+    width: u32,
+    height: u32,
+) -> Intrinsics {
+    let (l, t, w, h) = rect;
+    let (sx, sy) = (width as f64 / w as f64, height as f64 / h as f64);
+    [k[0] * sx, k[1] * sy, (k[2] - l as f64 + 0.5) * sx - 0.5, (k[3] - t as f64 + 0.5) * sy - 0.5]
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum LoadError {
+    #[error("{path}: cannot read image: {cause}")]
+    Decode { path: String, cause: String },
+    #[error("{path}: resize failed: {cause}")]
+    Resize { path: String, cause: String },
+}
+
+/// Decodes an image, crops it and resizes it to `width`×`height` with a Lanczos-3 filter;
+/// returns it with its source size.
+pub fn load(path: &Path, crop: &Crop, width: u32, height: u32) -> Result<(Planar, (u32, u32)), LoadError> {
+    let decode = |cause: String| LoadError::Decode { path: path.display().to_string(), cause };
+    let img = image::ImageReader::open(path)
+        .map_err(|e| decode(e.to_string()))?
+        .with_guessed_format()
+        .map_err(|e| decode(e.to_string()))?
+        .decode()
+        .map_err(|e| decode(e.to_string()))?
+        .into_rgb8();
+    let (sw, sh) = img.dimensions();
+    let rect = crop.rect(sw, sh);
+    if rect == (0, 0, width, height) {
+        return Ok((Planar::from_rgb8(width, height, img.as_raw()), (sw, sh)));
+    }
+    let resize = |cause: String| LoadError::Resize { path: path.display().to_string(), cause };
+    let src = fr::images::Image::from_vec_u8(sw, sh, img.into_raw(), fr::PixelType::U8x3)
+        .map_err(|e| resize(e.to_string()))?;
+    let mut dst = fr::images::Image::new(width, height, fr::PixelType::U8x3);
+    let options = fr::ResizeOptions::new()
+        .resize_alg(fr::ResizeAlg::Convolution(fr::FilterType::Lanczos3))
+        .crop(rect.0 as f64, rect.1 as f64, rect.2 as f64, rect.3 as f64);
+    fr::Resizer::new().resize(&src, &mut dst, &options).map_err(|e| resize(e.to_string()))?;
+    Ok((Planar::from_rgb8(width, height, dst.buffer()), (sw, sh)))
+}
+
+/// Colour-jitter ranges (md4all: brightness, contrast, saturation ∈ [0.8, 1.2], hue ∈ ±0.05).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JitterConfig {
+    pub brightness: f64,
+    pub contrast: f64,
+    pub saturation: f64,
+    pub hue: f64,
+}
+
+impl Default for JitterConfig {
+    fn default() -> Self {
+        Self { brightness: 0.2, contrast: 0.2, saturation: 0.2, hue: 0.05 }
+    }
+}
+
+/// One sample's jitter: the order of the four operations and their factors.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Jitter {
+    /// 0 brightness, 1 contrast, 2 saturation, 3 hue (torchvision's `fn_idx`).
+    pub order: [usize; 4],
+    pub brightness: f32,
+    pub contrast: f32,
+    pub saturation: f32,
+    pub hue: f32,
+}
+
+impl Jitter {
+    /// Draws like torchvision's `ColorJitter.get_params`: a random order, factors uniform in
+    /// [1 − b, 1 + b] and hue in [−h, h].
+    pub fn draw(cfg: &JitterConfig, rng: &mut SampleRng) -> Self {
+        let p = rng.permutation(4);
+        let order = [p[0], p[1], p[2], p[3]];
+        let brightness = rng.range(1.0 - cfg.brightness, 1.0 + cfg.brightness) as f32;
+        let contrast = rng.range(1.0 - cfg.contrast, 1.0 + cfg.contrast) as f32;
+        let saturation = rng.range(1.0 - cfg.saturation, 1.0 + cfg.saturation) as f32;
+        let hue = rng.range(-cfg.hue, cfg.hue) as f32;
+        Self { order, brightness, contrast, saturation, hue }
+    }
+
+    pub fn apply(&self, img: &mut Planar) {
+        for op in self.order {
+            match op {
+                0 => adjust_brightness(img, self.brightness),
+                1 => adjust_contrast(img, self.contrast),
+                2 => adjust_saturation(img, self.saturation),
+                _ => adjust_hue(img, self.hue),
+            }
+        }
+    }
+}
+
+fn grayscale(r: f32, g: f32, b: f32) -> f32 {
+    0.2989 * r + 0.587 * g + 0.114 * b
+}
+
+/// torchvision `_blend`: (ratio·a + (1 − ratio)·b) clamped to [0, 1].
+fn blend(a: f32, b: f32, ratio: f32) -> f32 {
+    (ratio * a + (1.0 - ratio) * b).clamp(0.0, 1.0)
+}
+
+pub fn adjust_brightness(img: &mut Planar, f: f32) {
+    for x in &mut img.data {
+        *x = blend(*x, 0.0, f);
+    }
+}
+
+/// Blends towards the mean of the image's greyscale.
+pub fn adjust_contrast(img: &mut Planar, f: f32) {
+    let n = img.plane();
+    let (r, rest) = img.data.split_at(n);
+    let (g, b) = rest.split_at(n);
+    let sum: f64 = (0..n).map(|i| grayscale(r[i], g[i], b[i]) as f64).sum();
+    let mean = (sum / n as f64) as f32;
+    for x in &mut img.data {
+        *x = blend(*x, mean, f);
+    }
+}
+
+/// Blends each pixel towards its own greyscale.
+pub fn adjust_saturation(img: &mut Planar, f: f32) {
+    let n = img.plane();
+    for i in 0..n {
+        let gray = grayscale(img.data[i], img.data[n + i], img.data[2 * n + i]);
+        for c in 0..3 {
+            let x = &mut img.data[c * n + i];
+            *x = blend(*x, gray, f);
+        }
+    }
+}
+
+/// Rotates the hue by `f` turns through torchvision's RGB→HSV→RGB.
+pub fn adjust_hue(img: &mut Planar, f: f32) {
+    let n = img.plane();
+    for i in 0..n {
+        let (r, g, b) = (img.data[i], img.data[n + i], img.data[2 * n + i]);
+        let maxc = r.max(g).max(b);
+        let minc = r.min(g).min(b);
+        let eqc = maxc == minc;
+        let cr = maxc - minc;
+        let s = cr / if eqc { 1.0 } else { maxc };
+        let div = if eqc { 1.0 } else { cr };
+        let (rc, gc, bc) = ((maxc - r) / div, (maxc - g) / div, (maxc - b) / div);
+        let h = if maxc == r {
+            bc - gc
+        } else if maxc == g {
+            2.0 + rc - bc
+        } else {
+            4.0 + gc - rc
+        };
+        let h = (h / 6.0 + 1.0) % 1.0;
+        let h = (h + f).rem_euclid(1.0);
+        let v = maxc;
+        let i6 = (h * 6.0).floor();
+        let fr = h * 6.0 - i6;
+        let p = (v * (1.0 - s)).clamp(0.0, 1.0);
+        let q = (v * (1.0 - s * fr)).clamp(0.0, 1.0);
+        let t = (v * (1.0 - s * (1.0 - fr))).clamp(0.0, 1.0);
+        let (nr, ng, nb) = match (i6 as i32).rem_euclid(6) {
+            0 => (v, t, p),
+            1 => (q, v, p),
+            2 => (p, v, t),
+            3 => (p, q, v),
+            4 => (t, p, v),
+            _ => (v, p, q),
+        };
+        img.data[i] = nr;
+        img.data[n + i] = ng;
+        img.data[2 * n + i] = nb;
+    }
+}
+
+/// md4all's noise augmentation.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NoiseConfig {
+    /// Share of samples whose inputs get noise. 0.5 (nuScenes, synthetic); 0 for RobotCar.
+    pub probability: f64,
+    pub kind: NoiseKind,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NoiseKind {
+    /// The paper: per pixel and channel, u ~ U(0.005, 0.05).
+    Uniform,
+    /// The reference code: 0.005 + 0.045·n, n ~ N(0, 1).
+    Gaussian,
+}
+
+impl Default for NoiseConfig {
+    fn default() -> Self {
+        Self { probability: 0.5, kind: NoiseKind::Uniform }
+    }
+}
+
+/// A noise field for one frame (`len` values), added to every input copy of that frame.
+pub fn noise_field(kind: NoiseKind, len: usize, rng: &mut SampleRng) -> Vec<f32> {
+    (0..len)
+        .map(|_| match kind {
+            NoiseKind::Uniform => rng.range(0.005, 0.05) as f32,
+            NoiseKind::Gaussian => (0.005 + 0.045 * rng.normal()) as f32,
+        })
+        .collect()
+}
+
+/// Adds a noise field and clamps to [0, 1].
+pub fn add_noise(img: &mut Planar, field: &[f32]) {
+    for (x, n) in img.data.iter_mut().zip(field) {
+        *x = (*x + n).clamp(0.0, 1.0);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::Purpose;
+
+    #[test]
+    fn flip_mirrors_pixels_and_the_principal_point() {
+        let mut img = Planar { width: 4, height: 1, data: (0..12).map(|v| v as f32).collect() };
+        img.flip_horizontal();
+        assert_eq!(img.data[..4], [3.0, 2.0, 1.0, 0.0]);
+        // A point at u = 1 (cx = 1 means it sits on the optical axis) lands at u′ = 2 = W − 1 − 1.
+        assert_eq!(flip_intrinsics([2.0, 2.0, 1.0, 0.5], 4), [2.0, 2.0, 2.0, 0.5]);
+        // The centre of a symmetric camera, (W − 1)/2, stays put.
+        assert_eq!(flip_intrinsics([2.0, 2.0, 1.5, 0.5], 4)[2], 1.5);
+    }
+
+    #[test]
+    fn crop_and_resize_move_the_intrinsics() {
+        // RobotCar: 1280×960, drop the bottom 20 % (192 rows), resize 1280×768 → 544×320.
+        let crop = Crop { bottom: 0.2, ..Default::default() };
+        let rect = crop.rect(1280, 960);
+        assert_eq!(rect, (0, 0, 1280, 768));
+        let k = crop_resize_intrinsics([983.0, 983.0, 643.6, 484.4], rect, 544, 320);
+        assert!((k[0] - 983.0 * 544.0 / 1280.0).abs() < 1e-9);
+        assert!((k[1] - 983.0 * 320.0 / 768.0).abs() < 1e-9, "fy scales by 320/768, not 320/960");
+        assert!((k[3] - ((484.4 + 0.5) * 320.0 / 768.0 - 0.5)).abs() < 1e-9);
+        // Cropping the left 10 px shifts cx by 10 at scale 1.
+        let k = crop_resize_intrinsics([1.0, 1.0, 50.0, 20.0], (10, 0, 90, 40), 90, 40);
+        assert_eq!(k, [1.0, 1.0, 40.0, 20.0]);
+    }
+
+    #[test]
+    fn noise_range_and_kinds() {
+        let mut rng = SampleRng::new(1, 0, 0, Purpose::Noise);
+        let u = noise_field(NoiseKind::Uniform, 30_000, &mut rng);
+        assert!(u.iter().all(|&x| (0.005..0.05).contains(&x)));
+        let mean = u.iter().map(|&x| x as f64).sum::<f64>() / u.len() as f64;
+        assert!((mean - 0.0275).abs() < 5e-4, "{mean}");
+        let g = noise_field(NoiseKind::Gaussian, 30_000, &mut rng);
+        let gm = g.iter().map(|&x| x as f64).sum::<f64>() / g.len() as f64;
+        let gs = (g.iter().map(|&x| (x as f64 - gm).powi(2)).sum::<f64>() / g.len() as f64).sqrt();
+        assert!((gm - 0.005).abs() < 1e-3 && (gs - 0.045).abs() < 1e-3, "{gm} {gs}");
+        let mut img = Planar { width: 2, height: 1, data: vec![0.99, 0.0, 0.5, 0.5, 0.2, 0.2] };
+        add_noise(&mut img, &[0.04, -0.01, 0.01, 0.0, 0.0, 0.0]);
+        assert_eq!(img.data[..3], [1.0, 0.0, 0.51]);
+    }
+}

@@ -1,0 +1,454 @@
+//! The batch loader: decodes, crops, resizes, mixes, jitters, noises, flips and normalizes
+//! samples on the rayon pool, and hands `tch` tensors to the training thread with a bounded
+//! prefetch, so the trainer never waits for the disk while the queue is full.
+//!
+//! What a batch holds (B samples, `[B, 3, H, W]` f32 unless said):
+//! - `color[f]`: the clean original frames (f = 0 keyframe, 1 previous, 2 next), flipped with the
+//!   sample — the images every loss uses;
+//! - `depth_input`: the depth net's keyframe input — the original or (with probability x) a
+//!   translation, then jittered, noised, flipped, normalized by its (target) condition;
+//! - `pose_inputs[f]`: the pose net's frames — originals with the same jitter and the same noise
+//!   pattern per frame as the depth input, normalized by the sample's own condition;
+//! - `teacher_input`: the original keyframe, flipped with the sample but never jittered, noised or
+//!   translated, normalized by its own condition (md4all-DD's teacher);
+//! - `intrinsics` `[B, 4]` (fx, fy, cx, cy at the network size, after crop, resize and flip),
+//!   `translation` `[B, 2]` (ego translation to prev and next, NaN when unknown),
+//!   `depth` `[B, 1, H, W]` (sparse ground truth at the network size, 0 = invalid) when asked.
+use crate::augment::{self, Crop, Jitter, JitterConfig, LoadError, NoiseConfig, Planar};
+use crate::manifest::{Manifest, Sample};
+use crate::mix::Mixer;
+use crate::normalize::Normalization;
+use crate::rng::{Purpose, SampleRng};
+use crate::Condition;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver};
+use std::sync::Arc;
+use tch::Tensor;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LoaderConfig {
+    /// Network input height and width (px). md4all nuScenes: 320×576.
+    pub height: u32,
+    pub width: u32,
+    /// Samples per batch. md4all: 16.
+    pub batch_size: usize,
+    /// Load the previous and next frames (self-supervised training).
+    pub neighbours: bool,
+    /// Load the sparse ground truth at the network size.
+    pub depth: bool,
+    /// Cut away before resizing (RobotCar: bottom 0.2).
+    pub crop: Crop,
+    /// Colour jitter (None: off). md4all: p = 1, ±0.2, hue ±0.05.
+    pub jitter: Option<JitterConfig>,
+    /// Horizontal flip of the whole sample. 0.5.
+    pub flip_probability: f64,
+    /// Noise on the network inputs (probability 0: off).
+    pub noise: NoiseConfig,
+    /// The easy/translated mixer (None: originals only).
+    pub mix: Option<Mixer>,
+    pub normalization: Normalization,
+    /// Shuffle every epoch (deterministically per seed and epoch).
+    pub shuffle: bool,
+    /// Drop a last, smaller batch.
+    pub drop_last: bool,
+    /// An epoch lists the samples this many times (md4all's TRAINING.REPEAT = 2).
+    pub repeat: usize,
+    /// Batches decoded ahead of the trainer.
+    pub prefetch: usize,
+    /// Skip samples whose files fail to load (counted and logged) instead of stopping.
+    pub skip_bad: bool,
+}
+
+impl Default for LoaderConfig {
+    fn default() -> Self {
+        Self {
+            height: 320,
+            width: 576,
+            batch_size: 16,
+            neighbours: true,
+            depth: false,
+            crop: Crop::default(),
+            jitter: Some(JitterConfig::default()),
+            flip_probability: 0.5,
+            noise: NoiseConfig::default(),
+            mix: None,
+            normalization: Normalization::Dataset,
+            shuffle: true,
+            drop_last: true,
+            repeat: 1,
+            prefetch: 4,
+            skip_bad: false,
+        }
+    }
+}
+
+/// One decoded sample, before collation.
+#[derive(Debug, Clone)]
+pub struct Item {
+    pub index: usize,
+    pub id: String,
+    pub color: Vec<Planar>,
+    pub depth_input: Planar,
+    pub pose_inputs: Vec<Planar>,
+    pub teacher_input: Planar,
+    pub intrinsics: [f64; 4],
+    pub translation: [f64; 2],
+    pub depth: Option<Vec<f32>>,
+    pub condition: Condition,
+    pub depth_condition: Condition,
+    pub translated: Option<Condition>,
+    pub flipped: bool,
+    pub noised: bool,
+}
+
+/// A collated batch (see the module docs).
+#[derive(Debug)]
+pub struct Batch {
+    pub epoch: u64,
+    /// Position of the batch in its epoch.
+    pub batch: usize,
+    pub ids: Vec<String>,
+    pub color: Vec<Tensor>,
+    pub depth_input: Tensor,
+    pub pose_inputs: Vec<Tensor>,
+    pub teacher_input: Tensor,
+    pub intrinsics: Tensor,
+    pub translation: Tensor,
+    pub depth: Option<Tensor>,
+    pub condition: Vec<Condition>,
+    pub depth_condition: Vec<Condition>,
+    pub translated: Vec<Option<Condition>>,
+    pub flipped: Vec<bool>,
+}
+
+impl Batch {
+    pub fn len(&self) -> usize {
+        self.ids.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.ids.is_empty()
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum LoaderError {
+    #[error("sample '{id}': {source}")]
+    Load { id: String, source: LoadError },
+    #[error("sample '{id}': {what}")]
+    Sample { id: String, what: String },
+}
+
+/// Maps a sparse depth map of a `sw`×`sh` source through `rect` crop and resize to the network
+/// size: each valid point moves to its new pixel (the nearest wins), so no point is smeared.
+fn transform_sparse_depth(
+    depth: &[f32],
+    sw: u32,
+    rect: (u32, u32, u32, u32),
+    width: u32,
+    height: u32,
+) -> Vec<f32> {
+    let (l, t, w, h) = rect;
+    let (sx, sy) = (width as f64 / w as f64, height as f64 / h as f64);
+    let mut out = vec![0.0f32; (width * height) as usize];
+    for (i, &d) in depth.iter().enumerate() {
+        if d <= 0.0 {
+            continue;
+        }
+        let (u, v) = ((i as u32 % sw) as f64, (i as u32 / sw) as f64);
+        let nu = ((u - l as f64 + 0.5) * sx - 0.5).round();
+        let nv = ((v - t as f64 + 0.5) * sy - 0.5).round();
+        if nu < 0.0 || nv < 0.0 || nu >= width as f64 || nv >= height as f64 {
+            continue;
+        }
+        let j = (nv as u32 * width + nu as u32) as usize;
+        if out[j] == 0.0 || d < out[j] {
+            out[j] = d;
+        }
+    }
+    out
+}
+
+/// The loader of one manifest.
+pub struct Loader {
+    pub manifest: Arc<Manifest>,
+    pub config: LoaderConfig,
+    pub seed: u64,
+    skipped: Arc<AtomicUsize>,
+}
+
+impl Loader {
+    pub fn new(manifest: Manifest, config: LoaderConfig, seed: u64) -> Self {
+        Self { manifest: Arc::new(manifest), config, seed, skipped: Arc::new(AtomicUsize::new(0)) }
+    }
+
+    /// Samples skipped so far for failing to load (with `skip_bad`).
+    pub fn skipped(&self) -> usize {
+        self.skipped.load(Ordering::Relaxed)
+    }
+
+    /// Entries of one epoch (samples × repeat).
+    pub fn epoch_len(&self) -> usize {
+        self.manifest.samples.len() * self.config.repeat.max(1)
+    }
+
+    pub fn batches_per_epoch(&self) -> usize {
+        let n = self.epoch_len();
+        let b = self.config.batch_size.max(1);
+        if self.config.drop_last {
+            n / b
+        } else {
+            n.div_ceil(b)
+        }
+    }
+
+    /// The order of an epoch's entries (indices into the repeated list).
+    pub fn order(&self, epoch: u64) -> Vec<usize> {
+        let n = self.epoch_len();
+        if self.config.shuffle {
+            SampleRng::new(self.seed, epoch, 0, Purpose::Shuffle).permutation(n)
+        } else {
+            (0..n).collect()
+        }
+    }
+
+    /// Loads entry `entry` (an index into the repeated list) of `epoch`.
+    pub fn item(&self, epoch: u64, entry: usize) -> Result<Item, LoaderError> {
+        load_item(&self.manifest, &self.config, self.seed, epoch, entry)
+    }
+
+    /// The batches of `epoch` from batch `start` on, produced in the background.
+    pub fn epoch(&self, epoch: u64, start: usize) -> BatchIter {
+        let order = self.order(epoch);
+        let b = self.config.batch_size.max(1);
+        let n_batches = self.batches_per_epoch();
+        let (tx, rx) = sync_channel(self.config.prefetch.max(1));
+        let manifest = Arc::clone(&self.manifest);
+        let cfg = self.config.clone();
+        let seed = self.seed;
+        let skipped = Arc::clone(&self.skipped);
+        let handle = std::thread::spawn(move || {
+            for batch in start..n_batches {
+                let entries = &order[batch * b..((batch + 1) * b).min(order.len())];
+                let items: Vec<Result<Item, LoaderError>> =
+                    entries.par_iter().map(|&e| load_item(&manifest, &cfg, seed, epoch, e)).collect();
+                let mut ok = Vec::with_capacity(items.len());
+                let mut failure = None;
+                for it in items {
+                    match it {
+                        Ok(i) => ok.push(i),
+                        Err(e) if cfg.skip_bad => {
+                            skipped.fetch_add(1, Ordering::Relaxed);
+                            tracing::warn!("skipping {e}");
+                        }
+                        Err(e) => {
+                            failure = Some(e);
+                            break;
+                        }
+                    }
+                }
+                let msg = match failure {
+                    Some(e) => Err(e),
+                    None if ok.is_empty() => continue,
+                    None => Ok(collate(epoch, batch, ok, &cfg)),
+                };
+                let stop = msg.is_err();
+                if tx.send(msg).is_err() || stop {
+                    return;
+                }
+            }
+        });
+        BatchIter { rx, _handle: handle }
+    }
+}
+
+/// The batches of one epoch, as the background producer delivers them.
+pub struct BatchIter {
+    rx: Receiver<Result<Batch, LoaderError>>,
+    _handle: std::thread::JoinHandle<()>,
+}
+
+impl Iterator for BatchIter {
+    type Item = Result<Batch, LoaderError>;
+    fn next(&mut self) -> Option<Self::Item> {
+        self.rx.recv().ok()
+    }
+}
+
+fn load_item(
+    manifest: &Manifest,
+    cfg: &LoaderConfig,
+    seed: u64,
+    epoch: u64,
+    entry: usize,
+) -> Result<Item, LoaderError> {
+    let index = entry % manifest.samples.len();
+    let s: &Sample = &manifest.samples[index];
+    let (w, h) = (cfg.width, cfg.height);
+    let load = |rel: &str| {
+        augment::load(&manifest.resolve(rel), &cfg.crop, w, h)
+            .map_err(|source| LoaderError::Load { id: s.id.clone(), source })
+    };
+    let (key, (sw, sh)) = load(&s.image)?;
+    if (sw, sh) != (s.width, s.height) {
+        return Err(LoaderError::Sample {
+            id: s.id.clone(),
+            what: format!("{} is {sw}×{sh}, the manifest says {}×{}", s.image, s.width, s.height),
+        });
+    }
+    let mut frames = vec![key];
+    if cfg.neighbours {
+        for (name, rel) in [("prev", &s.prev), ("next", &s.next)] {
+            let rel = rel.as_ref().ok_or_else(|| LoaderError::Sample {
+                id: s.id.clone(),
+                what: format!("has no {name} frame"),
+            })?;
+            frames.push(load(rel)?.0);
+        }
+    }
+    let rect = cfg.crop.rect(sw, sh);
+    let mut intrinsics = augment::crop_resize_intrinsics(s.intrinsics, rect, w, h);
+    // The mixer: a translation as the depth input, label = its target condition.
+    let available: Vec<Condition> = s.translations.keys().copied().collect();
+    let translated = cfg.mix.and_then(|m| m.draw(seed, epoch, entry as u64, &available));
+    let mut depth_input = match translated {
+        Some(c) => {
+            let rel = &s.translations[&c];
+            let path = manifest.resolve(rel);
+            let (tw, th) = image::image_dimensions(&path).map_err(|e| LoaderError::Load {
+                id: s.id.clone(),
+                source: LoadError::Decode { path: path.display().to_string(), cause: e.to_string() },
+            })?;
+            // A translation at the source size gets the same crop; one at another size (e.g. the
+            // network size) is taken whole.
+            let crop = if (tw, th) == (sw, sh) { cfg.crop } else { Crop::default() };
+            augment::load(&path, &crop, w, h)
+                .map_err(|source| LoaderError::Load { id: s.id.clone(), source })?
+                .0
+        }
+        None => frames[0].clone(),
+    };
+    let depth_condition = translated.unwrap_or(s.condition);
+    let mut teacher_input = frames[0].clone();
+    let mut pose_inputs = frames.clone();
+    if let Some(jc) = &cfg.jitter {
+        let jitter = Jitter::draw(jc, &mut SampleRng::new(seed, epoch, entry as u64, Purpose::Jitter));
+        jitter.apply(&mut depth_input);
+        for p in &mut pose_inputs {
+            jitter.apply(p);
+        }
+    }
+    let mut noise_rng = SampleRng::new(seed, epoch, entry as u64, Purpose::Noise);
+    let noised = cfg.noise.probability > 0.0 && noise_rng.uniform() < cfg.noise.probability;
+    if noised {
+        for (f, p) in pose_inputs.iter_mut().enumerate() {
+            let field = augment::noise_field(cfg.noise.kind, p.data.len(), &mut noise_rng);
+            if f == 0 {
+                augment::add_noise(&mut depth_input, &field);
+            }
+            augment::add_noise(p, &field);
+        }
+    }
+    let flipped = cfg.flip_probability > 0.0
+        && SampleRng::new(seed, epoch, entry as u64, Purpose::Flip).uniform() < cfg.flip_probability;
+    let mut depth = None;
+    if cfg.depth {
+        let rel = s.depth.as_ref().ok_or_else(|| LoaderError::Sample {
+            id: s.id.clone(),
+            what: "has no depth ground truth".into(),
+        })?;
+        let path = manifest.resolve(rel);
+        let (dw, dh, d) = crate::depth_png::read(&path).map_err(|e| LoaderError::Load {
+            id: s.id.clone(),
+            source: LoadError::Decode { path: path.display().to_string(), cause: e.to_string() },
+        })?;
+        if (dw, dh) != (sw, sh) {
+            return Err(LoaderError::Sample {
+                id: s.id.clone(),
+                what: format!("depth {rel} is {dw}×{dh}, the image {sw}×{sh}"),
+            });
+        }
+        depth = Some(transform_sparse_depth(&d, sw, rect, w, h));
+    }
+    if flipped {
+        for img in
+            frames.iter_mut().chain(pose_inputs.iter_mut()).chain([&mut depth_input, &mut teacher_input])
+        {
+            img.flip_horizontal();
+        }
+        if let Some(d) = &mut depth {
+            for row in d.chunks_exact_mut(w as usize) {
+                row.reverse();
+            }
+        }
+        intrinsics = augment::flip_intrinsics(intrinsics, w);
+    }
+    cfg.normalization.apply(&mut depth_input.data, depth_condition);
+    cfg.normalization.apply(&mut teacher_input.data, s.condition);
+    for p in &mut pose_inputs {
+        cfg.normalization.apply(&mut p.data, s.condition);
+    }
+    Ok(Item {
+        index,
+        id: s.id.clone(),
+        color: frames,
+        depth_input,
+        pose_inputs,
+        teacher_input,
+        intrinsics,
+        translation: [s.translation_prev.unwrap_or(f64::NAN), s.translation_next.unwrap_or(f64::NAN)],
+        depth,
+        condition: s.condition,
+        depth_condition,
+        translated,
+        flipped,
+        noised,
+    })
+}
+
+fn stack(images: &[&Planar], channels: i64, h: i64, w: i64) -> Tensor {
+    let mut buf = Vec::with_capacity(images.len() * images[0].data.len());
+    for i in images {
+        buf.extend_from_slice(&i.data);
+    }
+    Tensor::from_slice(&buf).view([images.len() as i64, channels, h, w])
+}
+
+/// Collates items into tensors.
+pub fn collate(epoch: u64, batch: usize, items: Vec<Item>, cfg: &LoaderConfig) -> Batch {
+    let (h, w) = (cfg.height as i64, cfg.width as i64);
+    let n_frames = items[0].color.len();
+    let color = (0..n_frames)
+        .map(|f| stack(&items.iter().map(|i| &i.color[f]).collect::<Vec<_>>(), 3, h, w))
+        .collect();
+    let pose_inputs = (0..n_frames)
+        .map(|f| stack(&items.iter().map(|i| &i.pose_inputs[f]).collect::<Vec<_>>(), 3, h, w))
+        .collect();
+    let depth_input = stack(&items.iter().map(|i| &i.depth_input).collect::<Vec<_>>(), 3, h, w);
+    let teacher_input = stack(&items.iter().map(|i| &i.teacher_input).collect::<Vec<_>>(), 3, h, w);
+    let k: Vec<f32> = items.iter().flat_map(|i| i.intrinsics.map(|v| v as f32)).collect();
+    let t: Vec<f32> = items.iter().flat_map(|i| i.translation.map(|v| v as f32)).collect();
+    let b = items.len() as i64;
+    let depth = cfg.depth.then(|| {
+        let d: Vec<f32> = items.iter().flat_map(|i| i.depth.clone().unwrap_or_default()).collect();
+        Tensor::from_slice(&d).view([b, 1, h, w])
+    });
+    Batch {
+        epoch,
+        batch,
+        ids: items.iter().map(|i| i.id.clone()).collect(),
+        color,
+        depth_input,
+        pose_inputs,
+        teacher_input,
+        intrinsics: Tensor::from_slice(&k).view([b, 4]),
+        translation: Tensor::from_slice(&t).view([b, 2]),
+        depth,
+        condition: items.iter().map(|i| i.condition).collect(),
+        depth_condition: items.iter().map(|i| i.depth_condition).collect(),
+        translated: items.iter().map(|i| i.translated).collect(),
+        flipped: items.iter().map(|i| i.flipped).collect(),
+    }
+}

@@ -1,0 +1,166 @@
+//! Input normalization (depth.md §6): one scalar mean and std for all three channels of RGB in
+//! [0, 1].
+//! - `dataset`: 0.45 / 0.225 for every image (the baseline);
+//! - `daytime`: md4all's time-dependent statistics, day or night by the input's condition label
+//!   (a translated night input gets night statistics, translated rain day statistics);
+//! - `image`: per-image standardization over all pixels and channels, for unknown conditions;
+//! - `none`: the raw [0, 1] image (inference can switch normalization off).
+//!
+//! `md4all-data stats` computes the daytime statistics of a training set.
+use crate::Condition;
+use serde::{Deserialize, Serialize};
+
+/// A group's scalar mean and standard deviation.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MeanStd {
+    pub mean: f64,
+    pub std: f64,
+    /// Images the statistics were computed over (0 for fixed values).
+    #[serde(default)]
+    pub images: u64,
+}
+
+/// Day and night statistics, as `md4all-data stats` writes them and a run's config embeds them.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DaytimeStats {
+    pub day: MeanStd,
+    pub night: MeanStd,
+}
+
+impl DaytimeStats {
+    /// md4all's published nuScenes values (`config/config.py`).
+    pub fn nuscenes() -> Self {
+        Self {
+            day: MeanStd { mean: 0.4130, std: 0.2093, images: 0 },
+            night: MeanStd { mean: 0.1652, std: 0.1728, images: 0 },
+        }
+    }
+    /// md4all's published RobotCar values.
+    pub fn robotcar() -> Self {
+        Self {
+            day: MeanStd { mean: 0.5758, std: 0.319, images: 0 },
+            night: MeanStd { mean: 0.2471, std: 0.2627, images: 0 },
+        }
+    }
+    pub fn of(&self, condition: Condition) -> MeanStd {
+        if condition.is_night() {
+            self.night
+        } else {
+            self.day
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "mode", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Normalization {
+    /// 0.45 / 0.225 for every image.
+    Dataset,
+    /// Day or night statistics by the condition label.
+    Daytime { stats: DaytimeStats },
+    /// Per-image (x − mean)/std over all pixels and channels.
+    Image,
+    /// No normalization.
+    None,
+}
+
+impl Normalization {
+    /// Normalizes an image (any layout, all channels) in place, for an input labelled `condition`.
+    pub fn apply(&self, pixels: &mut [f32], condition: Condition) {
+        let (mean, std) = match self {
+            Self::None => return,
+            Self::Dataset => (0.45, 0.225),
+            Self::Daytime { stats } => {
+                let s = stats.of(condition);
+                (s.mean, s.std)
+            }
+            Self::Image => {
+                let s = Accumulator::of(pixels);
+                (s.mean(), s.std().max(1e-6))
+            }
+        };
+        let (mean, inv) = (mean as f32, 1.0 / std as f32);
+        for p in pixels {
+            *p = (*p - mean) * inv;
+        }
+    }
+}
+
+/// Exact running sums for a mean and a population std (√(E[x²] − E[x]²)), in f64.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Accumulator {
+    pub n: u64,
+    pub sum: f64,
+    pub sum_sq: f64,
+    pub images: u64,
+}
+
+impl Accumulator {
+    pub fn of(pixels: &[f32]) -> Self {
+        let mut a = Self::default();
+        a.add_image(pixels);
+        a
+    }
+    pub fn add_image(&mut self, pixels: &[f32]) {
+        for &p in pixels {
+            let p = p as f64;
+            self.sum += p;
+            self.sum_sq += p * p;
+        }
+        self.n += pixels.len() as u64;
+        self.images += 1;
+    }
+    pub fn merge(mut self, o: Self) -> Self {
+        self.n += o.n;
+        self.sum += o.sum;
+        self.sum_sq += o.sum_sq;
+        self.images += o.images;
+        self
+    }
+    pub fn mean(&self) -> f64 {
+        self.sum / self.n.max(1) as f64
+    }
+    pub fn std(&self) -> f64 {
+        let m = self.mean();
+        (self.sum_sq / self.n.max(1) as f64 - m * m).max(0.0).sqrt()
+    }
+    pub fn mean_std(&self) -> MeanStd {
+        MeanStd { mean: self.mean(), std: self.std(), images: self.images }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stats_of_a_constant_image_are_exact_and_modes_apply() {
+        let img = vec![0.25f32; 3 * 4 * 5];
+        let a = Accumulator::of(&img);
+        assert_eq!(a.mean(), 0.25);
+        assert_eq!(a.std(), 0.0);
+        // Two-valued image: mean 0.5, std 0.5 exactly.
+        let two: Vec<f32> = (0..8).map(|i| if i % 2 == 0 { 0.0 } else { 1.0 }).collect();
+        let a = Accumulator::of(&two);
+        assert_eq!((a.mean(), a.std()), (0.5, 0.5));
+
+        let mut x = vec![0.45f32 + 0.225];
+        Normalization::Dataset.apply(&mut x, Condition::DayClear);
+        assert!((x[0] - 1.0).abs() < 1e-6);
+        let stats = DaytimeStats::nuscenes();
+        let mut day = vec![0.4130f32];
+        let mut night = vec![0.1652f32 + 0.1728];
+        let n = Normalization::Daytime { stats };
+        n.apply(&mut day, Condition::DayRain);
+        n.apply(&mut night, Condition::NightRain);
+        assert!(day[0].abs() < 1e-6 && (night[0] - 1.0).abs() < 1e-5);
+        let mut img = two.clone();
+        Normalization::Image.apply(&mut img, Condition::Fog);
+        assert_eq!(img[..2], [-1.0, 1.0]);
+        let mut raw = two.clone();
+        Normalization::None.apply(&mut raw, Condition::Night);
+        assert_eq!(raw, two);
+    }
+}

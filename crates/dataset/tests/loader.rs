@@ -1,0 +1,211 @@
+//! The loader on a small synthetic world: what the mixer replaces and what it never touches,
+//! flips, noise, batching, resume, and bad inputs.
+use md4all_dataset::augment::{self, Crop, JitterConfig, NoiseConfig, NoiseKind, Planar};
+use md4all_dataset::loader::{Loader, LoaderConfig};
+use md4all_dataset::manifest::Manifest;
+use md4all_dataset::mix::Mixer;
+use md4all_dataset::normalize::Normalization;
+use md4all_dataset::synth::{self, SynthConfig};
+use md4all_dataset::translations::{attach, TranslationSource};
+use md4all_dataset::Condition;
+use std::path::Path;
+
+fn world(dir: &Path) -> Manifest {
+    let cfg = SynthConfig {
+        height: 32,
+        width: 96,
+        hfov_deg: 64.6,
+        camera_height: 1.5,
+        frame_rate: 10.0,
+        train_sequences: 1,
+        train_frames: 10,
+        gan_sequences: 0,
+        gan_frames: 0,
+        val_sequences: 0,
+        val_frames: 0,
+        test_sequences: 0,
+        test_frames: 0,
+        oracle: true,
+        jpeg: false,
+    };
+    synth::generate(dir, &cfg, 1, &|| {}).unwrap();
+    let mut m = Manifest::read(&dir.join("train.jsonl")).unwrap();
+    // Attach two of the oracle's conditions.
+    let report =
+        attach(&mut m, &[TranslationSource::Manifest(dir.join("oracle/translations.jsonl"))]).unwrap();
+    assert_eq!(report.attached[&Condition::Night], 8);
+    for s in &mut m.samples {
+        s.translations.retain(|c, _| matches!(c, Condition::Night | Condition::DayRain));
+    }
+    m
+}
+
+/// Originals at the network size (the world is rendered at it: no resize).
+fn original(m: &Manifest, rel: &str) -> Planar {
+    augment::load(&m.resolve(rel), &Crop::default(), 96, 32).unwrap().0
+}
+
+fn plain() -> LoaderConfig {
+    LoaderConfig {
+        height: 32,
+        width: 96,
+        batch_size: 3,
+        jitter: None,
+        flip_probability: 0.0,
+        noise: NoiseConfig { probability: 0.0, kind: NoiseKind::Uniform },
+        normalization: Normalization::None,
+        depth: true,
+        ..LoaderConfig::default()
+    }
+}
+
+#[test]
+fn translated_inputs_replace_only_the_depth_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = world(dir.path());
+    let loader = Loader::new(m.clone(), LoaderConfig { mix: Some(Mixer { probability: 1.0 }), ..plain() }, 5);
+    let mut seen = std::collections::BTreeSet::new();
+    for entry in 0..8 {
+        let it = loader.item(0, entry).unwrap();
+        let s = &m.samples[it.index];
+        let c = it.translated.expect("x = 1 always translates");
+        seen.insert(c);
+        assert_eq!(it.depth_condition, c, "a translated input carries its target condition");
+        assert_eq!(it.condition, Condition::DayClear);
+        assert_eq!(it.depth_input, original(&m, &s.translations[&c]));
+        // Everything else is the original easy sample.
+        let frames = [&s.image, s.prev.as_ref().unwrap(), s.next.as_ref().unwrap()];
+        for (f, rel) in frames.iter().enumerate() {
+            assert_eq!(it.color[f], original(&m, rel), "loss image {f}");
+            assert_eq!(it.pose_inputs[f], original(&m, rel), "pose input {f}");
+        }
+        assert_eq!(it.teacher_input, original(&m, &s.image));
+        assert!(it.depth.as_ref().unwrap().iter().any(|d| *d > 0.0));
+        assert_eq!(it.intrinsics, s.intrinsics, "no crop, no resize: intrinsics unchanged");
+    }
+    assert_eq!(seen.len(), 2, "both conditions drawn");
+    let originals =
+        Loader::new(m.clone(), LoaderConfig { mix: Some(Mixer { probability: 0.0 }), ..plain() }, 5);
+    let it = originals.item(0, 2).unwrap();
+    assert_eq!((it.translated, it.depth_condition), (None, Condition::DayClear));
+    assert_eq!(it.depth_input, it.color[0]);
+}
+
+#[test]
+fn jitter_noise_and_flip_follow_their_settings() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = world(dir.path());
+    let cfg = LoaderConfig {
+        jitter: Some(JitterConfig::default()),
+        noise: NoiseConfig { probability: 0.5, kind: NoiseKind::Uniform },
+        flip_probability: 0.5,
+        repeat: 25,
+        ..plain()
+    };
+    let loader = Loader::new(m.clone(), cfg, 9);
+    let (mut noised, mut flipped, n) = (0, 0, 200);
+    for entry in 0..n {
+        let it = loader.item(0, entry).unwrap();
+        let s = &m.samples[it.index];
+        let mut clean = original(&m, &s.image);
+        if it.flipped {
+            flipped += 1;
+            clean.flip_horizontal();
+            assert_eq!(it.intrinsics[2], 96.0 - 1.0 - s.intrinsics[2], "flip mirrors cx");
+        } else {
+            assert_eq!(it.intrinsics, s.intrinsics);
+        }
+        assert_eq!(it.color[0], clean, "the loss image is the clean original (flipped with the sample)");
+        assert_eq!(it.teacher_input, clean, "the teacher sees the clean original");
+        // The depth and pose copies of the keyframe share jitter and noise: identical here.
+        assert_eq!(it.depth_input, it.pose_inputs[0]);
+        if it.noised {
+            noised += 1;
+            // Re-jitter the clean image the same way (noise off) and compare: the difference is
+            // the noise pattern, within [0.005, 0.05] wherever no clamping happened.
+            let quiet = LoaderConfig {
+                noise: NoiseConfig { probability: 0.0, kind: NoiseKind::Uniform },
+                ..loader.config.clone()
+            };
+            let q = Loader::new(m.clone(), quiet, 9).item(0, entry).unwrap();
+            for (a, b) in it.depth_input.data.iter().zip(&q.depth_input.data) {
+                let d = a - b;
+                if *a < 1.0 && *a > 0.0 {
+                    assert!((0.005 - 1e-6..=0.05 + 1e-6).contains(&d), "noise {d}");
+                }
+            }
+        }
+    }
+    let share = |k: usize| k as f64 / n as f64;
+    assert!((share(noised) - 0.5).abs() < 0.1, "noised share {}", share(noised));
+    assert!((share(flipped) - 0.5).abs() < 0.1, "flipped share {}", share(flipped));
+}
+
+#[test]
+fn epochs_batch_deterministically_and_resume_mid_epoch() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = world(dir.path());
+    let loader = Loader::new(
+        m,
+        LoaderConfig { mix: Some(Mixer { probability: 0.5 }), noise: NoiseConfig::default(), ..plain() },
+        3,
+    );
+    assert_eq!(loader.batches_per_epoch(), 2, "8 samples, batch 3, drop last");
+    let a: Vec<_> = loader.epoch(4, 0).map(|b| b.unwrap()).collect();
+    let b: Vec<_> = loader.epoch(4, 1).map(|b| b.unwrap()).collect();
+    assert_eq!(a.len(), 2);
+    assert_eq!(b.len(), 1);
+    assert_eq!(a[1].ids, b[0].ids);
+    assert!(a[1].depth_input.equal(&b[0].depth_input), "a resumed epoch sees the same batch");
+    assert_eq!(a[0].depth_input.size(), [3, 3, 32, 96]);
+    assert_eq!(a[0].color.len(), 3);
+    assert_eq!(a[0].intrinsics.size(), [3, 4]);
+    assert_eq!(a[0].translation.size(), [3, 2]);
+    assert_eq!(a[0].depth.as_ref().unwrap().size(), [3, 1, 32, 96]);
+    let other: Vec<_> = loader.epoch(5, 0).map(|b| b.unwrap().ids).collect();
+    assert_ne!(other, a.iter().map(|b| b.ids.clone()).collect::<Vec<_>>(), "epochs shuffle differently");
+}
+
+#[test]
+fn a_corrupt_jpeg_stops_the_run_unless_skipped() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut m = world(dir.path());
+    // Replace sample 3's keyframe by a JPEG cut short.
+    let png = m.resolve(&m.samples[3].image);
+    let mut jpeg = Vec::new();
+    image::open(&png)
+        .unwrap()
+        .write_to(&mut std::io::Cursor::new(&mut jpeg), image::ImageFormat::Jpeg)
+        .unwrap();
+    let bad = dir.path().join("broken.jpg");
+    std::fs::write(&bad, &jpeg[..jpeg.len() / 3]).unwrap();
+    m.samples[3].image = "broken.jpg".into();
+    let cfg = LoaderConfig { batch_size: 4, shuffle: false, ..plain() };
+    let loader = Loader::new(m.clone(), cfg.clone(), 0);
+    let results: Vec<_> = loader.epoch(0, 0).collect();
+    assert_eq!(results.len(), 1, "the run stops at the bad batch");
+    let e = results[0].as_ref().unwrap_err().to_string();
+    assert!(e.contains("broken.jpg") && e.contains(&m.samples[3].id), "{e}");
+
+    let skipping = Loader::new(m, LoaderConfig { skip_bad: true, ..cfg }, 0);
+    let batches: Vec<_> = skipping.epoch(0, 0).map(|b| b.unwrap()).collect();
+    assert_eq!(batches.iter().map(|b| b.len()).sum::<usize>(), 7);
+    assert_eq!(skipping.skipped(), 1);
+}
+
+#[test]
+fn resize_and_crop_reach_the_network_size() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = world(dir.path());
+    let cfg =
+        LoaderConfig { height: 16, width: 40, crop: Crop { bottom: 0.25, ..Default::default() }, ..plain() };
+    let it = Loader::new(m.clone(), cfg, 0).item(0, 0).unwrap();
+    assert_eq!((it.color[0].width, it.color[0].height), (40, 16));
+    let k = m.samples[it.index].intrinsics;
+    // 96×32 → crop to 96×24 → 40×16.
+    assert!((it.intrinsics[0] - k[0] * 40.0 / 96.0).abs() < 1e-9);
+    assert!((it.intrinsics[1] - k[1] * 16.0 / 24.0).abs() < 1e-9);
+    let d = it.depth.unwrap();
+    assert_eq!(d.len(), 40 * 16);
+    assert!(d.iter().filter(|v| **v > 0.0).count() > 20, "sparse points survive the resize");
+}
