@@ -92,3 +92,70 @@ fn check_reports_each_bad_line_with_its_number() {
     let report: serde_json::Value = serde_json::from_slice(&json.stdout).unwrap();
     assert_eq!(report["samples_ok"], 2);
 }
+
+#[test]
+fn stats_and_bench_run_and_a_corrupt_image_is_named_or_skipped() {
+    let dir = tempfile::tempdir().unwrap();
+    synth(dir.path());
+    let world = dir.path().join("world");
+    let train = world.join("train.jsonl");
+    let oracle = world.join("oracle/translations.jsonl");
+    let out = dir.path().join("stats.toml");
+    let text = run_ok(
+        "md4all-data",
+        &[
+            "stats",
+            train.to_str().unwrap(),
+            "--translations",
+            oracle.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+    );
+    let stats: toml::Value = toml::from_str(&text).unwrap();
+    let (day, night) = (stats["day"]["mean"].as_float().unwrap(), stats["night"]["mean"].as_float().unwrap());
+    assert!(night < 0.5 * day, "night {night} vs day {day}");
+    assert_eq!(stats["night"]["images"].as_integer(), Some(16), "8 samples × (night + night-rain)");
+    assert_eq!(std::fs::read_to_string(&out).unwrap(), text);
+    // The fog set has no night image to measure: a clear error.
+    let res = run("md4all-data", &["stats", world.join("gan-fog.jsonl").to_str().unwrap()]);
+    assert_eq!(res.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&res.stderr).contains("no night images"));
+
+    let bench = |extra: &[&str]| {
+        let mut args = vec![
+            "bench",
+            "--manifest",
+            train.to_str().unwrap(),
+            "--size",
+            "16x48",
+            "--batch",
+            "2",
+            "--batches",
+            "3",
+        ];
+        args.extend_from_slice(extra);
+        run("md4all-data", &args)
+    };
+    let ok = bench(&[]);
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&ok.stdout).unwrap();
+    assert!(report["samples_per_second"].as_f64().unwrap() > 0.0);
+    assert_eq!(report["frames_per_sample"], 3);
+
+    // A corrupt JPEG as one keyframe.
+    let text = std::fs::read_to_string(&train).unwrap();
+    let mut first: serde_json::Value = serde_json::from_str(text.lines().next().unwrap()).unwrap();
+    std::fs::write(world.join("broken.jpg"), b"\xff\xd8\xff\xe0 not really a jpeg").unwrap();
+    first["image"] = "broken.jpg".into();
+    let rest: Vec<&str> = text.lines().skip(1).collect();
+    std::fs::write(&train, format!("{first}\n{}\n", rest.join("\n"))).unwrap();
+    let failed = bench(&[]);
+    assert_eq!(failed.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&failed.stderr);
+    assert!(err.contains("broken.jpg") && err.contains("cannot read image"), "{err}");
+    let skipped = bench(&["--skip-bad"]);
+    assert!(skipped.status.success(), "{}", String::from_utf8_lossy(&skipped.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&skipped.stdout).unwrap();
+    assert!(report["skipped"].as_u64().unwrap() >= 1, "{report}");
+}

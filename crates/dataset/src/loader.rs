@@ -79,7 +79,7 @@ impl Default for LoaderConfig {
             shuffle: true,
             drop_last: true,
             repeat: 1,
-            prefetch: 4,
+            prefetch: 2,
             skip_bad: false,
         }
     }

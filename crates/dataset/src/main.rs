@@ -23,6 +23,46 @@ enum Command {
     Synth(SynthArgs),
     /// Validate a manifest: files exist and decode, sizes match, neighbours resolve.
     Check(CheckArgs),
+    /// Day and night normalization statistics of a training set (md4all's time-dependent norm).
+    Stats(StatsArgs),
+    /// Loader throughput (samples/s) and peak memory, as JSON.
+    Bench(BenchArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct StatsArgs {
+    manifest: PathBuf,
+    /// Translations to include (CONDITION=FOLDER or a translations .jsonl); repeatable.
+    #[arg(long)]
+    translations: Vec<String>,
+    /// Where to write the statistics (TOML); printed to stdout as well.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+#[derive(Debug, clap::Args)]
+struct BenchArgs {
+    /// A manifest to load; without one, a synthetic set of --source-size JPEGs is rendered once
+    /// into data/bench-loader-HxW and reused.
+    #[arg(long)]
+    manifest: Option<PathBuf>,
+    /// Source image size HxW for the generated set.
+    #[arg(long, default_value = "900x1600")]
+    source_size: String,
+    /// Network input size HxW.
+    #[arg(long, default_value = "320x576")]
+    size: String,
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    /// Batches to time (after one warm-up batch).
+    #[arg(long, default_value_t = 12)]
+    batches: usize,
+    /// Decoding threads (the rayon pool); compare with a DataLoader's num_workers.
+    #[arg(long)]
+    workers: Option<usize>,
+    /// Skip samples whose files fail to load, and report how many.
+    #[arg(long)]
+    skip_bad: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -111,6 +151,104 @@ fn check_cmd(a: &CheckArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn parse_hw(s: &str) -> anyhow::Result<(u32, u32)> {
+    let (h, w) =
+        s.split_once(['x', 'X']).with_context(|| format!("size '{s}': expected HxW, e.g. 320x576"))?;
+    Ok((
+        h.trim().parse().with_context(|| format!("size '{s}': bad height"))?,
+        w.trim().parse().with_context(|| format!("size '{s}': bad width"))?,
+    ))
+}
+
+fn stats_cmd(a: &StatsArgs) -> anyhow::Result<()> {
+    use md4all_dataset::translations::{attach, TranslationSource};
+    let mut m = md4all_dataset::Manifest::read(&a.manifest)?;
+    let sources =
+        a.translations.iter().map(|t| TranslationSource::parse(t)).collect::<Result<Vec<_>, _>>()?;
+    if !sources.is_empty() {
+        let report = attach(&mut m, &sources)?;
+        tracing::info!("translations: {}", report.summary());
+    }
+    let stats = md4all_dataset::stats::compute(&m, None)?;
+    let text = toml::to_string(&stats)?;
+    if let Some(out) = &a.out {
+        md4all_runtime::fsutil::write_atomic(out, text.as_bytes())
+            .with_context(|| format!("writing {}", out.display()))?;
+    }
+    print!("{text}");
+    Ok(())
+}
+
+fn bench_cmd(a: &BenchArgs) -> anyhow::Result<()> {
+    use md4all_dataset::loader::{Loader, LoaderConfig};
+    use md4all_dataset::normalize::{DaytimeStats, Normalization};
+    if let Some(n) = a.workers {
+        rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("setting the worker count")?;
+    }
+    let (h, w) = parse_hw(&a.size)?;
+    let manifest = match &a.manifest {
+        Some(m) => m.clone(),
+        None => {
+            let (sh, sw) = parse_hw(&a.source_size)?;
+            let dir = PathBuf::from(format!("data/bench-loader-{sh}x{sw}"));
+            let cfg = SynthConfig {
+                height: sh,
+                width: sw,
+                train_sequences: 1,
+                train_frames: 50,
+                gan_sequences: 0,
+                gan_frames: 0,
+                val_sequences: 0,
+                val_frames: 0,
+                test_sequences: 0,
+                test_frames: 0,
+                oracle: false,
+                jpeg: true,
+                ..SynthConfig::preset("tiny")?
+            };
+            let bar = md4all_runtime::logging::progress(synth::frame_count(&cfg), "bench set");
+            synth::generate(&dir, &cfg, 0, &|| bar.inc(1))?;
+            bar.finish_and_clear();
+            dir.join("train.jsonl")
+        }
+    };
+    let m = md4all_dataset::Manifest::read(&manifest)?;
+    let cfg = LoaderConfig {
+        height: h,
+        width: w,
+        batch_size: a.batch,
+        normalization: Normalization::Daytime { stats: DaytimeStats::nuscenes() },
+        repeat: (a.batch * (a.batches + 1)).div_ceil(m.samples.len().max(1)),
+        skip_bad: a.skip_bad,
+        ..LoaderConfig::default()
+    };
+    let n_samples = m.samples.len();
+    let loader = Loader::new(m, cfg, 0);
+    let mut batches = loader.epoch(0, 0);
+    let first = batches.next().context("the manifest yields no batch")??;
+    let start = std::time::Instant::now();
+    let mut timed = 0usize;
+    for b in batches.by_ref().take(a.batches) {
+        timed += b?.len();
+    }
+    let secs = start.elapsed().as_secs_f64();
+    let report = serde_json::json!({
+        "manifest": manifest.display().to_string(),
+        "samples_in_manifest": n_samples,
+        "frames_per_sample": first.color.len(),
+        "size": [h, w],
+        "batch": a.batch,
+        "batches_timed": a.batches,
+        "workers": rayon::current_num_threads(),
+        "samples_per_second": timed as f64 / secs.max(1e-9),
+        "seconds": secs,
+        "skipped": loader.skipped(),
+        "peak_rss_mb": md4all_runtime::fsutil::peak_rss_bytes().map(|b| b as f64 / 1048576.0),
+    });
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}
+
 fn main() {
     let args = Cli::parse();
     cli::exit_on_error(|| {
@@ -119,6 +257,8 @@ fn main() {
             Command::Info(a) => cli::info(&args.runtime, "md4all-data", a),
             Command::Synth(a) => synth_cmd(a),
             Command::Check(a) => check_cmd(a),
+            Command::Stats(a) => stats_cmd(a),
+            Command::Bench(a) => bench_cmd(a),
         }
     });
 }

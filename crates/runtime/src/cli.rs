@@ -52,12 +52,43 @@ pub fn info(runtime: &RuntimeArgs, binary: &str, args: &InfoArgs) -> anyhow::Res
     Ok(())
 }
 
+/// One line for an error and its causes, `: `-joined; a cause already spelled out by the message
+/// before it (library errors often include their source) is not repeated.
+pub fn one_line(e: &anyhow::Error) -> String {
+    let mut msg = e.to_string();
+    for cause in e.chain().skip(1) {
+        let c = cause.to_string();
+        if !msg.contains(&c) {
+            msg.push_str(": ");
+            msg.push_str(&c);
+        }
+    }
+    msg.replace('\n', " ")
+}
+
 /// The `main` of every binary: runs `body`, and on error prints `error: <cause chain>` on one
 /// line and exits with status 1.
 pub fn exit_on_error(body: impl FnOnce() -> anyhow::Result<()>) {
     if let Err(e) = body() {
         crate::logging::bars().clear().ok();
-        eprintln!("error: {e:#}");
+        eprintln!("error: {}", one_line(&e));
         std::process::exit(1);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[derive(Debug, thiserror::Error)]
+    #[error("reading {path}: {source}")]
+    struct Read {
+        path: String,
+        source: std::io::Error,
+    }
+
+    #[test]
+    fn one_line_drops_repeated_causes() {
+        let inner = Read { path: "a.png".into(), source: std::io::Error::other("gone") };
+        let e = anyhow::Error::new(inner).context("loading sample 3");
+        assert_eq!(super::one_line(&e), "loading sample 3: reading a.png: gone");
     }
 }
