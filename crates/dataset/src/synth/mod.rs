@@ -356,49 +356,43 @@ pub struct WorldFile {
     pub config: SynthConfig,
 }
 
-fn write_image(root: &Path, rel: &str, img: &image::RgbImage, jpeg: bool) -> Result<(), SynthError> {
-    let path = root.join(rel);
+/// Encodes raw pixels as PNG (fast compression) or JPEG (quality 92) and writes them atomically.
+fn write_encoded(
+    path: &Path,
+    raw: &[u8],
+    w: u32,
+    h: u32,
+    color: image::ExtendedColorType,
+    jpeg: bool,
+) -> Result<(), SynthError> {
+    use image::codecs::{jpeg::JpegEncoder, png};
+    use image::ImageEncoder;
     let mut bytes = Vec::new();
-    if jpeg {
-        let enc = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 92);
-        image::ImageEncoder::write_image(
-            enc,
-            img.as_raw(),
-            img.width(),
-            img.height(),
-            image::ExtendedColorType::Rgb8,
-        )
-        .map_err(|source| SynthError::Image { path: path.clone(), source })?;
-        return write_file(&path, &bytes);
-    }
-    let enc = image::codecs::png::PngEncoder::new_with_quality(
-        &mut bytes,
-        image::codecs::png::CompressionType::Fast,
-        image::codecs::png::FilterType::Sub,
-    );
-    image::ImageEncoder::write_image(
-        enc,
+    let encoded = if jpeg {
+        JpegEncoder::new_with_quality(&mut bytes, 92).write_image(raw, w, h, color)
+    } else {
+        png::PngEncoder::new_with_quality(&mut bytes, png::CompressionType::Fast, png::FilterType::Sub)
+            .write_image(raw, w, h, color)
+    };
+    encoded.map_err(|source| SynthError::Image { path: path.into(), source })?;
+    write_file(path, &bytes)
+}
+
+fn write_image(root: &Path, rel: &str, img: &image::RgbImage, jpeg: bool) -> Result<(), SynthError> {
+    write_encoded(
+        &root.join(rel),
         img.as_raw(),
         img.width(),
         img.height(),
         image::ExtendedColorType::Rgb8,
+        jpeg,
     )
-    .map_err(|source| SynthError::Image { path: path.clone(), source })?;
-    write_file(&path, &bytes)
 }
 
+/// A 16-bit depth PNG (big-endian samples, as PNG stores them).
 fn write_depth(root: &Path, rel: &str, w: u32, h: u32, depth: &[f32]) -> Result<(), SynthError> {
-    let path = root.join(rel);
-    let mut bytes = Vec::new();
-    let enc = image::codecs::png::PngEncoder::new_with_quality(
-        &mut bytes,
-        image::codecs::png::CompressionType::Fast,
-        image::codecs::png::FilterType::Sub,
-    );
     let raw: Vec<u8> = crate::depth_png::encode(depth).iter().flat_map(|v| v.to_be_bytes()).collect();
-    image::ImageEncoder::write_image(enc, &raw, w, h, image::ExtendedColorType::L16)
-        .map_err(|source| SynthError::Image { path: path.clone(), source })?;
-    write_file(&path, &bytes)
+    write_encoded(&root.join(rel), &raw, w, h, image::ExtendedColorType::L16, false)
 }
 
 fn write_file(path: &Path, bytes: &[u8]) -> Result<(), SynthError> {

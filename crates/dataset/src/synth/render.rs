@@ -270,25 +270,45 @@ pub fn fog(ctx: &FrameContext, day: &Linear) -> Linear {
         .collect()
 }
 
+/// A surface after rain: darker where water soaks in.
+fn soaked(s: &Surf) -> Surf {
+    let mut surf = *s;
+    if s.mat.is_road() {
+        surf.albedo = surf.albedo * 0.55;
+    } else if matches!(s.mat, Mat::Sidewalk | Mat::Curb) {
+        surf.albedo = surf.albedo * 0.72;
+    }
+    surf
+}
+
+/// The colour of pixel `i` on a wet street: the soaked surface under `shade`, plus, on the road,
+/// the mirrored scene weighted by Fresnel and a rippled film (`ripple` ∈ [1 − depth, 1]).
+fn wet_pixel(
+    ctx: &FrameContext,
+    i: usize,
+    s: &Surf,
+    shade: &dyn Fn(&Surf) -> V3,
+    ripple_depth: f32,
+    gain: f32,
+) -> V3 {
+    let mut c = shade(&soaked(s));
+    if let Some(Some(r)) = ctx.reflected.map(|r| &r[i]) {
+        let f = wet_fresnel(s.view);
+        let ripple =
+            1.0 - ripple_depth + ripple_depth * fbm2(ctx.frame_seed ^ 0xC1, s.pos.x * 2.0, s.pos.z * 0.7, 2);
+        c = c * (1.0 - f) + shade(r) * (f * ripple * gain);
+    }
+    c
+}
+
 fn night_base(ctx: &FrameContext, wet: bool) -> Linear {
     let lights = NightLights::new(ctx.world, ctx.cam);
+    let shade = |s: &Surf| shade_night(s, &lights);
     let mut img: Linear = ctx
         .primary
         .par_iter()
         .enumerate()
-        .map(|(i, s)| {
-            let mut surf = *s;
-            if wet && s.mat.is_road() {
-                surf.albedo = surf.albedo * 0.55;
-            }
-            let mut c = shade_night(&surf, &lights);
-            if let (true, Some(Some(r))) = (wet, ctx.reflected.map(|r| &r[i])) {
-                let f = wet_fresnel(s.view);
-                let ripple = 0.7 + 0.3 * fbm2(ctx.frame_seed ^ 0xC1, s.pos.x * 2.0, s.pos.z * 0.7, 2);
-                c = c * (1.0 - f) + shade_night(r, &lights) * (f * ripple * 1.6);
-            }
-            c
-        })
+        .map(|(i, s)| if wet { wet_pixel(ctx, i, s, &shade, 0.3, 1.6) } else { shade(s) })
         .collect();
     bloom(ctx, &lights, &mut img);
     img
@@ -407,21 +427,7 @@ pub fn day_rain(ctx: &FrameContext) -> Linear {
         .primary
         .par_iter()
         .enumerate()
-        .map(|(i, s)| {
-            let mut surf = *s;
-            if s.mat.is_road() {
-                surf.albedo = surf.albedo * 0.55;
-            } else if matches!(s.mat, Mat::Sidewalk | Mat::Curb) {
-                surf.albedo = surf.albedo * 0.72;
-            }
-            let mut c = shade_overcast(&surf);
-            if let Some(Some(r)) = ctx.reflected.map(|r| &r[i]) {
-                let f = wet_fresnel(s.view);
-                let ripple = 0.75 + 0.25 * fbm2(ctx.frame_seed ^ 0xC1, s.pos.x * 2.0, s.pos.z * 0.7, 2);
-                c = c * (1.0 - f) + shade_overcast(r) * (f * ripple);
-            }
-            c * 0.82
-        })
+        .map(|(i, s)| wet_pixel(ctx, i, s, &shade_overcast, 0.25, 1.0) * 0.82)
         .collect();
     desaturate(&mut img, 0.35);
     rain_streaks(ctx, &mut img, 1.0);
