@@ -32,6 +32,18 @@ impl Planar {
         Self { width, height, data }
     }
 
+    /// The `width`×`height` window at (`left`, `top`).
+    pub fn crop(&self, left: u32, top: u32, width: u32, height: u32) -> Self {
+        let mut data = Vec::with_capacity((3 * width * height) as usize);
+        for c in 0..3 {
+            for y in top..top + height {
+                let row = (c * self.height + y) * self.width;
+                data.extend_from_slice(&self.data[(row + left) as usize..(row + left + width) as usize]);
+            }
+        }
+        Self { width, height, data }
+    }
+
     /// Mirrors the image left to right.
     pub fn flip_horizontal(&mut self) {
         let w = self.width as usize;

@@ -60,6 +60,19 @@ pub struct LoaderConfig {
     pub prefetch: usize,
     /// Skip samples whose files fail to load (counted and logged) instead of stopping.
     pub skip_bad: bool,
+    /// A random `[height, width]` crop of every frame after the resize (ForkGAN's load → crop).
+    #[serde(default)]
+    pub random_crop: Option<[u32; 2]>,
+}
+
+impl LoaderConfig {
+    /// The size of the images a batch holds: the crop size, else the network size.
+    pub fn output_size(&self) -> (u32, u32) {
+        match self.random_crop {
+            Some([h, w]) => (h.min(self.height), w.min(self.width)),
+            None => (self.height, self.width),
+        }
+    }
 }
 
 impl Default for LoaderConfig {
@@ -81,6 +94,7 @@ impl Default for LoaderConfig {
             repeat: 1,
             prefetch: 2,
             skip_bad: false,
+            random_crop: None,
         }
     }
 }
@@ -310,6 +324,19 @@ fn load_item(
     }
     let rect = cfg.crop.rect(sw, sh);
     let mut intrinsics = augment::crop_resize_intrinsics(s.intrinsics, rect, w, h);
+    // The random crop's offsets, one per sample, shared by its frames.
+    let (oh, ow) = cfg.output_size();
+    let crop_at = (cfg.random_crop.is_some() && (oh, ow) != (h, w)).then(|| {
+        let mut rng = SampleRng::new(seed, epoch, entry as u64, Purpose::Crop);
+        (rng.below((w - ow + 1) as usize) as u32, rng.below((h - oh + 1) as usize) as u32)
+    });
+    if let Some((left, top)) = crop_at {
+        for f in &mut frames {
+            *f = f.crop(left, top, ow, oh);
+        }
+        intrinsics[2] -= left as f64;
+        intrinsics[3] -= top as f64;
+    }
     // The mixer: a translation as the depth input, label = its target condition.
     let available: Vec<Condition> = s.translations.keys().copied().collect();
     let translated = cfg.mix.and_then(|m| m.draw(seed, epoch, entry as u64, &available));
@@ -330,6 +357,9 @@ fn load_item(
         }
         None => frames[0].clone(),
     };
+    if let (Some((left, top)), Some(_)) = (crop_at, translated) {
+        depth_input = depth_input.crop(left, top, ow, oh);
+    }
     let depth_condition = translated.unwrap_or(s.condition);
     let mut teacher_input = frames[0].clone();
     let mut pose_inputs = frames.clone();
@@ -370,7 +400,11 @@ fn load_item(
                 what: format!("depth {rel} is {dw}×{dh}, the image {sw}×{sh}"),
             });
         }
-        depth = Some(transform_sparse_depth(&d, sw, rect, w, h));
+        let mut full = transform_sparse_depth(&d, sw, rect, w, h);
+        if let Some((left, top)) = crop_at {
+            full = (top..top + oh).flat_map(|y| full[(y * w + left) as usize..(y * w + left + ow) as usize].to_vec()).collect();
+        }
+        depth = Some(full);
     }
     if flipped {
         for img in
@@ -379,11 +413,11 @@ fn load_item(
             img.flip_horizontal();
         }
         if let Some(d) = &mut depth {
-            for row in d.chunks_exact_mut(w as usize) {
+            for row in d.chunks_exact_mut(ow as usize) {
                 row.reverse();
             }
         }
-        intrinsics = augment::flip_intrinsics(intrinsics, w);
+        intrinsics = augment::flip_intrinsics(intrinsics, ow);
     }
     cfg.normalization.apply(&mut depth_input.data, depth_condition);
     cfg.normalization.apply(&mut teacher_input.data, s.condition);
@@ -418,7 +452,8 @@ fn stack(images: &[&Planar], channels: i64, h: i64, w: i64) -> Tensor {
 
 /// Collates items into tensors.
 pub fn collate(epoch: u64, batch: usize, items: Vec<Item>, cfg: &LoaderConfig) -> Batch {
-    let (h, w) = (cfg.height as i64, cfg.width as i64);
+    let (h, w) = cfg.output_size();
+    let (h, w) = (h as i64, w as i64);
     let n_frames = items[0].color.len();
     let color = (0..n_frames)
         .map(|f| stack(&items.iter().map(|i| &i.color[f]).collect::<Vec<_>>(), 3, h, w))

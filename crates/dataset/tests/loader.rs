@@ -194,6 +194,29 @@ fn a_corrupt_jpeg_stops_the_run_unless_skipped() {
 }
 
 #[test]
+fn random_crops_share_one_offset_per_sample() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = world(dir.path());
+    let cfg = LoaderConfig { random_crop: Some([16, 40]), ..plain() };
+    let loader = Loader::new(m.clone(), cfg, 2);
+    let mut offsets = std::collections::BTreeSet::new();
+    for entry in 0..8 {
+        let it = loader.item(0, entry).unwrap();
+        let s = &m.samples[it.index];
+        let (left, top) = (s.intrinsics[2] - it.intrinsics[2], s.intrinsics[3] - it.intrinsics[3]);
+        offsets.insert((left as u32, top as u32));
+        let full = original(&m, &s.image);
+        assert_eq!(it.color[0], full.crop(left as u32, top as u32, 40, 16));
+        let prev = original(&m, s.prev.as_ref().unwrap());
+        assert_eq!(it.color[1], prev.crop(left as u32, top as u32, 40, 16), "neighbours share the crop");
+        assert_eq!(it.depth.as_ref().unwrap().len(), 40 * 16);
+    }
+    assert!(offsets.len() > 3, "offsets vary: {offsets:?}");
+    let b = loader.epoch(0, 0).next().unwrap().unwrap();
+    assert_eq!(b.color[0].size(), [3, 3, 16, 40]);
+}
+
+#[test]
 fn resize_and_crop_reach_the_network_size() {
     let dir = tempfile::tempdir().unwrap();
     let m = world(dir.path());

@@ -1,1 +1,12 @@
-//! ForkGAN day→adverse-condition translators (md4all).
+//! ForkGAN (Zheng et al., "ForkGAN: Seeing into the Rainy Night", ECCV 2020) for md4all: the
+//! day→adverse translators whose outputs md4all-AD and md4all-DD train on. See
+//! `../shared/spec/forkgan.md`; this crate implements its md4all preset (the PyTorch port's
+//! architecture and losses, with our decisions).
+pub mod config;
+pub mod discriminator;
+pub mod generator;
+pub mod losses;
+pub mod model;
+pub mod pool;
+
+pub use config::ForkGanConfig;

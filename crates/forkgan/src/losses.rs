@@ -1,0 +1,102 @@
+//! ForkGAN's losses (forkgan.md §2.3, §2.4, §3), each a named function.
+use tch::{Kind, Reduction, Tensor};
+
+/// LSGAN ℓ₁(p) = mean((p − 1)²), summed over the scales (the port's reduction).
+pub fn lsgan_real(preds: &[Tensor]) -> Tensor {
+    preds.iter().map(|p| (p - 1.0).square().mean(Kind::Float)).sum()
+}
+
+/// LSGAN ℓ₀(p) = mean(p²), summed over the scales.
+pub fn lsgan_fake(preds: &[Tensor]) -> Tensor {
+    preds.iter().map(|p| p.square().mean(Kind::Float)).sum()
+}
+
+/// A discriminator's loss L_D = ½[ℓ₁(D(real)) + ℓ₀(D(fake))] (fakes already detached).
+pub fn discriminator_loss(real: &[Tensor], fake: &[Tensor]) -> Tensor {
+    (lsgan_real(real) + lsgan_fake(fake)) * 0.5
+}
+
+/// ‖a − b‖₁: the mean absolute difference over all elements.
+pub fn l1(a: &Tensor, b: &Tensor) -> Tensor {
+    (a - b).abs().mean(Kind::Float)
+}
+
+/// The channel mean m(z) of a latent: [B, C, h, w] -> [B, 1, h, w].
+pub fn channel_mean(z: &Tensor) -> Tensor {
+    z.mean_dim([1i64].as_slice(), true, Kind::Float)
+}
+
+/// The "perceptual" latent loss ‖m(z) − m(z̃)‖₁ of one direction.
+pub fn perceptual_loss(z: &Tensor, z_tilde: &Tensor) -> Tensor {
+    l1(&channel_mean(z), &channel_mean(z_tilde))
+}
+
+/// Sigmoid cross-entropy of classifier logits against a constant label (0 = X, 1 = Y).
+pub fn domain_bce(logits: &Tensor, label: f64) -> Tensor {
+    let target = logits.full_like(label);
+    logits.binary_cross_entropy_with_logits(&target, None::<Tensor>, None::<Tensor>, Reduction::Mean)
+}
+
+/// ¼ Σ over the four latents of BCE(C(z), label): with the classifier's targets this is L_C,
+/// with the generator's (flipped) targets L_cls-adv.
+pub fn domain_loss(logits: [&Tensor; 4], labels: [f64; 4]) -> Tensor {
+    logits.iter().zip(labels).map(|(l, y)| domain_bce(l, y)).sum::<Tensor>() * 0.25
+}
+
+/// The port's label sets (appearance: which encoder made the latent), for z_x, z_y, z̃_x, z̃_y.
+pub const CLASSIFIER_LABELS: [f64; 4] = [0.0, 1.0, 1.0, 0.0];
+pub const GENERATOR_LABELS: [f64; 4] = [1.0, 0.0, 0.0, 1.0];
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn t(v: &[f32], shape: &[i64]) -> Tensor {
+        Tensor::from_slice(v).view(shape)
+    }
+
+    fn value(x: &Tensor) -> f64 {
+        x.double_value(&[])
+    }
+
+    #[test]
+    fn lsgan_terms_match_hand_values() {
+        // Two scales: [0.5, 1.5] and [0, 2, 1, 1].
+        let preds = [t(&[0.5, 1.5], &[1, 1, 1, 2]), t(&[0.0, 2.0, 1.0, 1.0], &[1, 1, 2, 2])];
+        // ℓ₁: mean((p−1)²) = (0.25 + 0.25)/2 = 0.25 and (1 + 1 + 0 + 0)/4 = 0.5 → 0.75.
+        assert!((value(&lsgan_real(&preds)) - 0.75).abs() < 1e-7);
+        // ℓ₀: (0.25 + 2.25)/2 = 1.25 and (0 + 4 + 1 + 1)/4 = 1.5 → 2.75.
+        assert!((value(&lsgan_fake(&preds)) - 2.75).abs() < 1e-7);
+        // L_D with real = preds, fake = zeros: ½(0.75 + 0).
+        let zeros = [t(&[0.0], &[1, 1, 1, 1])];
+        assert!((value(&discriminator_loss(&preds, &zeros)) - 0.375).abs() < 1e-7);
+    }
+
+    #[test]
+    fn l1_and_perceptual_match_hand_values() {
+        let a = t(&[1.0, 2.0, 3.0, 4.0], &[1, 1, 2, 2]);
+        let b = t(&[1.5, 2.0, 2.0, 6.0], &[1, 1, 2, 2]);
+        assert!((value(&l1(&a, &b)) - (0.5 + 0.0 + 1.0 + 2.0) / 4.0).abs() < 1e-7);
+        // Latents of 2 channels at 1×2: channel means [2, 3] vs [1, 5] → L1 (1 + 2)/2 = 1.5.
+        let z = t(&[1.0, 2.0, 3.0, 4.0], &[1, 2, 1, 2]);
+        let zt = t(&[0.0, 6.0, 2.0, 4.0], &[1, 2, 1, 2]);
+        assert!((value(&perceptual_loss(&z, &zt)) - 1.5).abs() < 1e-7);
+    }
+
+    #[test]
+    fn domain_losses_match_hand_values() {
+        // BCE(logit 0, y) = ln 2 for any y; BCE(ln 3, 1) = ln(4/3); BCE(ln 3, 0) = ln 4.
+        let zero = t(&[0.0, 0.0], &[1, 2]);
+        assert!((value(&domain_bce(&zero, 1.0)) - 2f64.ln()).abs() < 1e-7);
+        let l3 = t(&[3f32.ln()], &[1, 1]);
+        assert!((value(&domain_bce(&l3, 1.0)) - (4.0f64 / 3.0).ln()).abs() < 1e-6);
+        assert!((value(&domain_bce(&l3, 0.0)) - 4f64.ln()).abs() < 1e-6);
+        let four = domain_loss([&l3, &l3, &zero, &zero], CLASSIFIER_LABELS);
+        let want = 0.25 * ((4.0f64).ln() + (4.0f64 / 3.0).ln() + 2.0 * 2f64.ln());
+        assert!((value(&four) - want).abs() < 1e-6);
+        // The generator's labels are the classifier's flipped.
+        for (c, g) in CLASSIFIER_LABELS.iter().zip(GENERATOR_LABELS) {
+            assert_eq!(c + g, 1.0);
+        }
+    }
+}
