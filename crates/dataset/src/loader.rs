@@ -402,7 +402,9 @@ fn load_item(
         }
         let mut full = transform_sparse_depth(&d, sw, rect, w, h);
         if let Some((left, top)) = crop_at {
-            full = (top..top + oh).flat_map(|y| full[(y * w + left) as usize..(y * w + left + ow) as usize].to_vec()).collect();
+            full = (top..top + oh)
+                .flat_map(|y| full[(y * w + left) as usize..(y * w + left + ow) as usize].to_vec())
+                .collect();
         }
         depth = Some(full);
     }

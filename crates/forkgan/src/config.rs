@@ -112,7 +112,9 @@ impl ForkGanConfig {
         }
     }
 
-    /// The smallest working network, for tests: ngf/ndf 4, 3 residual blocks, 32×64.
+    /// The smallest working network, for tests: ngf/ndf 4, 3 residual blocks, 64×128 (the
+    /// classifier's three unpadded stride-2 convs need a latent of 15, i.e. 60 px; a PatchGAN
+    /// needs 32 px on its coarsest scale), two discriminator scales.
     pub fn tiny() -> Self {
         Self {
             preset: "tiny".into(),
@@ -120,10 +122,10 @@ impl ForkGanConfig {
             ndf: 4,
             n_blocks: 3,
             disc_scales: 2,
-            load_height: 32,
-            load_width: 64,
-            height: 32,
-            width: 64,
+            load_height: 64,
+            load_width: 128,
+            height: 64,
+            width: 128,
             pool_size: 4,
             n_epochs: 1,
             n_epochs_decay: 1,

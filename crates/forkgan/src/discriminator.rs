@@ -12,7 +12,20 @@ pub fn lrelu(x: &Tensor) -> Tensor {
 }
 
 fn conv(p: nn::Path, c_in: i64, c_out: i64, k: i64, stride: i64, padding: i64, bias: bool) -> nn::Conv2D {
-    nn::conv2d(p, c_in, c_out, k, nn::ConvConfig { stride, padding, bias, ws_init: INIT, bs_init: Init::Const(0.0), ..Default::default() })
+    nn::conv2d(
+        p,
+        c_in,
+        c_out,
+        k,
+        nn::ConvConfig {
+            stride,
+            padding,
+            bias,
+            ws_init: INIT,
+            bs_init: Init::Const(0.0),
+            ..Default::default()
+        },
+    )
 }
 
 /// CycleGAN's `NLayerDiscriminator` (n_layers 3, norm none): Sequential indices 0, 2, 5, 8, 11
@@ -105,7 +118,16 @@ impl Module for DomainClassifier {
         let mut h = z.shallow_clone();
         for c in &self.convs[..3] {
             let y = c.forward(&h);
-            h = lrelu(&y.instance_norm(None::<Tensor>, None::<Tensor>, None::<Tensor>, None::<Tensor>, true, 0.1, 1e-5, false));
+            h = lrelu(&y.instance_norm(
+                None::<Tensor>,
+                None::<Tensor>,
+                None::<Tensor>,
+                None::<Tensor>,
+                true,
+                0.1,
+                1e-5,
+                false,
+            ));
         }
         self.convs[3].forward(&h).mean_dim([1i64, 2].as_slice(), false, tch::Kind::Float)
     }

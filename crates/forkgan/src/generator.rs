@@ -24,7 +24,15 @@ pub struct DemodConv {
 }
 
 impl DemodConv {
-    pub fn new(p: &nn::Path, c_in: i64, c_out: i64, k: i64, stride: i64, padding: i64, dilation: i64) -> Self {
+    pub fn new(
+        p: &nn::Path,
+        c_in: i64,
+        c_out: i64,
+        k: i64,
+        stride: i64,
+        padding: i64,
+        dilation: i64,
+    ) -> Self {
         let weight = p.var("weight", &[1, c_out, c_in, k, k], INIT);
         Self { weight, stride, padding, dilation }
     }
@@ -54,7 +62,10 @@ pub struct ResBlock {
 impl ResBlock {
     pub fn new(p: &nn::Path, dim: i64) -> Self {
         let b = p / "conv_block";
-        Self { conv1: DemodConv::new(&(&b / 1), dim, dim, 3, 1, 0, 2), conv2: DemodConv::new(&(&b / 5), dim, dim, 3, 1, 0, 2) }
+        Self {
+            conv1: DemodConv::new(&(&b / 1), dim, dim, 3, 1, 0, 2),
+            conv2: DemodConv::new(&(&b / 5), dim, dim, 3, 1, 0, 2),
+        }
     }
 }
 
@@ -208,13 +219,15 @@ pub fn pad_to_multiple_of_4(x: &Tensor) -> (Tensor, (i64, i64)) {
     if ph == 0 && pw == 0 {
         return (x.shallow_clone(), (h, w));
     }
-    // Reflection needs the pad to be smaller than the side; tiny inputs fall back to replication.
-    let padded = if h > ph && w > pw { x.reflection_pad2d([0, pw, 0, ph]) } else { x.replication_pad2d([0, pw, 0, ph]) };
-    (padded, (h, w))
+    (x.reflection_pad2d([0, pw, 0, ph]), (h, w))
 }
 
-/// Translates an image of any size: pad to multiples of 4, translate, crop back.
-/// Shapes: [B, 3, H, W] -> [B, 3, H, W].
+/// The smallest side the generator takes: its latent (¼ size) must outgrow the residual
+/// blocks' reflect padding of 3.
+pub const MIN_SIDE: i64 = 16;
+
+/// Translates an image of any size of at least [`MIN_SIDE`]: pad to multiples of 4, translate,
+/// crop back. Shapes: [B, 3, H, W] -> [B, 3, H, W].
 pub fn translate_any_size(g: &Generator, x: &Tensor) -> Tensor {
     let (padded, (h, w)) = pad_to_multiple_of_4(x);
     g.translate(&padded).narrow(2, 0, h).narrow(3, 0, w)

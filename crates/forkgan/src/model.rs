@@ -1,0 +1,324 @@
+//! The whole ForkGAN: two fork generators, six discriminators (translation, reconstruction and
+//! refinement, for each domain), the domain classifier, their optimizers and history pools, and
+//! one training step in the spec's order (forkgan.md §9 "step order"): one forward; the
+//! generator step with discriminators and classifier frozen; each discriminator kind on pooled,
+//! detached fakes; the classifier on detached latents.
+//!
+//! X is the easy (day-clear) domain, Y the adverse one. Names follow the port: `netG_A` =
+//! G_{X→Y} (day→adverse, the translator `translate` uses), `netG_B` = G_{Y→X}.
+use crate::config::ForkGanConfig;
+use crate::discriminator::{DomainClassifier, MultiScale};
+use crate::generator::Generator;
+use crate::losses::{self, CLASSIFIER_LABELS, GENERATOR_LABELS};
+use crate::pool::ImagePool;
+use md4all_runtime::checkpoint::{named_variables, Checkpoint, CheckpointError};
+use md4all_runtime::device::step_seed;
+use md4all_runtime::{Adam, AdamConfig, ParamGroup};
+use std::collections::BTreeMap;
+use std::path::Path;
+use tch::nn::{Module, VarStore};
+use tch::{Device, Tensor};
+
+/// The checkpoint kind of a ForkGAN run.
+pub const KIND: &str = "forkgan";
+
+/// The six discriminators: (name, what it judges). Index 2k and 2k + 1 share kind k's optimizer.
+pub const DISCRIMINATORS: [&str; 6] =
+    ["netD_A", "netD_B", "netD_rec_B", "netD_rec_A", "netD_rec_fake_B", "netD_rec_fake_A"];
+const D_KINDS: [&str; 3] = ["D", "D_rec", "D_rec_fake"];
+
+/// The losses of one step (weighted, as they enter the totals).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StepLosses {
+    pub g_total: f64,
+    pub g_adv: f64,
+    pub cycle: f64,
+    pub reconstruction: f64,
+    pub perceptual: f64,
+    pub classifier_adv: f64,
+    pub identity: f64,
+    pub d_translation: f64,
+    pub d_reconstruction: f64,
+    pub d_refinement: f64,
+    pub classifier: f64,
+}
+
+impl StepLosses {
+    pub fn named(&self) -> [(&'static str, f64); 11] {
+        [
+            ("loss/g_total", self.g_total),
+            ("loss/g_adv", self.g_adv),
+            ("loss/cycle", self.cycle),
+            ("loss/reconstruction", self.reconstruction),
+            ("loss/perceptual", self.perceptual),
+            ("loss/classifier_adv", self.classifier_adv),
+            ("loss/identity", self.identity),
+            ("loss/d_translation", self.d_translation),
+            ("loss/d_reconstruction", self.d_reconstruction),
+            ("loss/d_refinement", self.d_refinement),
+            ("loss/classifier", self.classifier),
+        ]
+    }
+}
+
+/// The images of one forward, kept for sample grids (first batch element).
+pub struct Visuals {
+    pub rows: [[Tensor; 4]; 2],
+}
+
+pub struct ForkGan {
+    pub cfg: ForkGanConfig,
+    pub device: Device,
+    pub vs_g: VarStore,
+    pub vs_d: VarStore,
+    pub vs_c: VarStore,
+    pub g_xy: Generator,
+    pub g_yx: Generator,
+    pub d: Vec<MultiScale>,
+    pub c: DomainClassifier,
+    opt_g: Adam,
+    opt_d: Vec<Adam>,
+    opt_c: Adam,
+    pools: Vec<ImagePool>,
+}
+
+impl ForkGan {
+    /// A fresh model (weights drawn from libtorch's generator: seed it first).
+    pub fn new(cfg: &ForkGanConfig, device: Device) -> Self {
+        let vs_g = VarStore::new(device);
+        let vs_d = VarStore::new(device);
+        let vs_c = VarStore::new(device);
+        let g_xy = Generator::new(&(vs_g.root() / "netG_A"), cfg);
+        let g_yx = Generator::new(&(vs_g.root() / "netG_B"), cfg);
+        let d = DISCRIMINATORS
+            .iter()
+            .map(|n| MultiScale::new(&(vs_d.root() / *n), cfg.ndf, cfg.disc_scales))
+            .collect();
+        let c = DomainClassifier::new(&(vs_c.root() / "netDC"), 4 * cfg.ngf, cfg.ngf);
+        let adam = AdamConfig {
+            lr: cfg.lr,
+            beta1: cfg.beta1,
+            beta2: cfg.beta2,
+            eps: cfg.adam_eps,
+            weight_decay: 0.0,
+            decoupled: false,
+        };
+        let opt_g = Adam::for_var_store(adam, &vs_g);
+        let opt_d = (0..3)
+            .map(|k| {
+                let (a, b) = (DISCRIMINATORS[2 * k], DISCRIMINATORS[2 * k + 1]);
+                let group = ParamGroup::from_var_store(D_KINDS[k], &vs_d, 1.0, |n| {
+                    n.starts_with(&format!("{a}.")) || n.starts_with(&format!("{b}."))
+                });
+                Adam::new(adam, vec![group])
+            })
+            .collect();
+        let opt_c = Adam::for_var_store(adam, &vs_c);
+        let pools = (0..6).map(|_| ImagePool::new(cfg.pool_size)).collect();
+        Self { cfg: cfg.clone(), device, vs_g, vs_d, vs_c, g_xy, g_yx, d, c, opt_g, opt_d, opt_c, pools }
+    }
+
+    /// Trainable parameters per network, for `forkgan info --model`.
+    pub fn parameter_counts(&self) -> BTreeMap<String, i64> {
+        let mut counts = BTreeMap::new();
+        for vs in [&self.vs_g, &self.vs_d, &self.vs_c] {
+            for (name, t) in vs.variables() {
+                let net = name.split('.').next().unwrap_or("").to_string();
+                let part = match name.split('.').nth(1) {
+                    Some(p @ ("model_enc" | "model_rec" | "model_dec")) if net.starts_with("netG") => {
+                        format!("{net}.{p}")
+                    }
+                    _ => net,
+                };
+                *counts.entry(part).or_insert(0) += t.numel() as i64;
+            }
+        }
+        counts
+    }
+
+    fn set_lr(&mut self, lr: f64) {
+        self.opt_g.set_lr(lr);
+        for o in &mut self.opt_d {
+            o.set_lr(lr);
+        }
+        self.opt_c.set_lr(lr);
+    }
+
+    /// One training step on day images `x` and adverse images `y` (both [B, 3, H, W] in
+    /// [−1, 1]) at learning rate `lr`. All randomness is drawn after reseeding with the step's seed.
+    pub fn train_step(&mut self, x: &Tensor, y: &Tensor, step: u64, lr: f64) -> (StepLosses, Visuals) {
+        let cfg = self.cfg.clone();
+        tch::manual_seed(step_seed(cfg.seed, step) as i64);
+        self.set_lr(lr);
+        // Forward, both directions.
+        let z_x = self.g_xy.encoder.forward(x);
+        let fake_y = self.g_xy.translation.forward_t(&z_x, true);
+        let rec_x = self.g_xy.reconstruction.forward_t(&z_x, true);
+        let z_y = self.g_yx.encoder.forward(y);
+        let fake_x = self.g_yx.translation.forward_t(&z_y, true);
+        let rec_y = self.g_yx.reconstruction.forward_t(&z_y, true);
+        let zt_x = self.g_yx.encoder.forward(&fake_y);
+        let cyc_x = self.g_yx.translation.forward_t(&zt_x, true);
+        let refine_y = self.g_yx.reconstruction.forward_t(&zt_x, true);
+        let zt_y = self.g_xy.encoder.forward(&fake_x);
+        let cyc_y = self.g_xy.translation.forward_t(&zt_y, true);
+        let refine_x = self.g_xy.reconstruction.forward_t(&zt_y, true);
+
+        // Generator step, discriminators and classifier frozen.
+        self.vs_d.freeze();
+        self.vs_c.freeze();
+        let fakes = [&fake_y, &fake_x, &rec_y, &rec_x, &refine_y, &refine_x];
+        let g_adv: Tensor = fakes.iter().zip(&self.d).map(|(f, d)| losses::lsgan_real(&d.forward(f))).sum();
+        let cycle = (losses::l1(&cyc_x, x) + losses::l1(&cyc_y, y)) * cfg.lambda_cycle;
+        let reconstruction = (losses::l1(&rec_x, x) + losses::l1(&rec_y, y)) * cfg.lambda_rec;
+        let perceptual =
+            (losses::perceptual_loss(&z_x, &zt_x) + losses::perceptual_loss(&z_y, &zt_y)) * cfg.lambda_perc;
+        let logits = [&z_x, &z_y, &zt_x, &zt_y].map(|z| self.c.forward(z));
+        let classifier_adv =
+            losses::domain_loss([&logits[0], &logits[1], &logits[2], &logits[3]], GENERATOR_LABELS)
+                * cfg.lambda_cls;
+        let identity = if cfg.lambda_identity > 0.0 {
+            (losses::l1(&self.g_xy.translation.forward_t(&self.g_xy.encoder.forward(y), true), y)
+                + losses::l1(&self.g_yx.translation.forward_t(&self.g_yx.encoder.forward(x), true), x))
+                * (cfg.lambda_identity * cfg.lambda_cycle)
+        } else {
+            Tensor::zeros([], (tch::Kind::Float, self.device))
+        };
+        let g_total = &g_adv + &cycle + &reconstruction + &perceptual + &classifier_adv + &identity;
+        self.opt_g.zero_grad();
+        g_total.backward();
+        self.opt_g.step();
+        self.vs_d.unfreeze();
+        self.vs_c.unfreeze();
+
+        // Discriminator steps on pooled, detached fakes; reals are (y, x, y, x, y, x).
+        let reals = [y, x, y, x, y, x];
+        let mut d_losses = [0.0f64; 3];
+        for k in 0..3 {
+            let mut loss = Tensor::zeros([], (tch::Kind::Float, self.device));
+            for i in [2 * k, 2 * k + 1] {
+                let pooled = self.pools[i].query(&fakes[i].detach(), cfg.seed, step, i as u64 + 1);
+                loss += losses::discriminator_loss(&self.d[i].forward(reals[i]), &self.d[i].forward(&pooled));
+            }
+            self.opt_d[k].zero_grad();
+            loss.backward();
+            self.opt_d[k].step();
+            d_losses[k] = loss.double_value(&[]);
+        }
+
+        // Classifier step on detached latents.
+        let logits = [&z_x, &z_y, &zt_x, &zt_y].map(|z| self.c.forward(&z.detach()));
+        let classifier =
+            losses::domain_loss([&logits[0], &logits[1], &logits[2], &logits[3]], CLASSIFIER_LABELS);
+        self.opt_c.zero_grad();
+        classifier.backward();
+        self.opt_c.step();
+
+        let v = |t: &Tensor| t.get(0).detach().shallow_clone();
+        let visuals = Visuals {
+            rows: [[v(x), v(&fake_y), v(&rec_x), v(&cyc_x)], [v(y), v(&fake_x), v(&rec_y), v(&cyc_y)]],
+        };
+        let s = |t: &Tensor| t.double_value(&[]);
+        let losses = StepLosses {
+            g_total: s(&g_total),
+            g_adv: s(&g_adv),
+            cycle: s(&cycle),
+            reconstruction: s(&reconstruction),
+            perceptual: s(&perceptual),
+            classifier_adv: s(&classifier_adv),
+            identity: s(&identity),
+            d_translation: d_losses[0],
+            d_reconstruction: d_losses[1],
+            d_refinement: d_losses[2],
+            classifier: s(&classifier),
+        };
+        (losses, visuals)
+    }
+
+    /// Every tensor a checkpoint holds: weights, optimizer moments, pools.
+    fn state(&self) -> Vec<(String, Tensor)> {
+        let mut t = named_variables(&self.vs_g);
+        t.extend(named_variables(&self.vs_d));
+        t.extend(named_variables(&self.vs_c));
+        t.extend(self.opt_g.state_tensors("optimizer.G"));
+        for (k, o) in self.opt_d.iter().enumerate() {
+            t.extend(o.state_tensors(&format!("optimizer.{}", D_KINDS[k])));
+        }
+        t.extend(self.opt_c.state_tensors("optimizer.DC"));
+        for (i, p) in self.pools.iter().enumerate() {
+            for (j, img) in p.images.iter().enumerate() {
+                t.push((format!("pool.{}.{j:03}", DISCRIMINATORS[i]), img.shallow_clone()));
+            }
+        }
+        t
+    }
+
+    /// Saves after `step` steps (atomic write), with the resolved config and `metadata`.
+    pub fn save(
+        &self,
+        path: &Path,
+        step: u64,
+        metadata: &BTreeMap<String, String>,
+    ) -> Result<(), CheckpointError> {
+        let config = toml::to_string(&self.cfg).expect("the config serializes");
+        Checkpoint::save(path, KIND, step, &config, metadata, &self.state())
+    }
+
+    /// Restores weights, optimizer state and pools from a checkpoint of the same architecture.
+    pub fn load(&mut self, ck: &Checkpoint) -> Result<(), CheckpointError> {
+        ck.load_into(&self.vs_g)?;
+        ck.load_into(&self.vs_d)?;
+        ck.load_into(&self.vs_c)?;
+        self.opt_g.load_state(ck, "optimizer.G")?;
+        for (k, o) in self.opt_d.iter_mut().enumerate() {
+            o.load_state(ck, &format!("optimizer.{}", D_KINDS[k]))?;
+        }
+        self.opt_c.load_state(ck, "optimizer.DC")?;
+        for (i, p) in self.pools.iter_mut().enumerate() {
+            let prefix = format!("pool.{}.", DISCRIMINATORS[i]);
+            p.images = ck
+                .tensors
+                .iter()
+                .filter(|(n, _)| n.starts_with(&prefix))
+                .map(|(_, t)| t.to_device(self.device))
+                .collect();
+        }
+        Ok(())
+    }
+
+    /// Loads only the weights (`--init-from`: fine-tune a pre-trained translator with fresh
+    /// optimizers and pools).
+    pub fn load_weights(&mut self, ck: &Checkpoint) -> Result<(), CheckpointError> {
+        ck.load_into(&self.vs_g)?;
+        ck.load_into(&self.vs_d)?;
+        ck.load_into(&self.vs_c)
+    }
+}
+
+/// The config a checkpoint was trained with.
+pub fn checkpoint_config(ck: &Checkpoint) -> Result<ForkGanConfig, CheckpointError> {
+    toml::from_str(&ck.config).map_err(|e| CheckpointError::Metadata {
+        path: ck.path.clone(),
+        key: "config".into(),
+        cause: e.to_string(),
+    })
+}
+
+/// The day→adverse translator of a checkpoint, ready for inference.
+pub struct Translator {
+    pub cfg: ForkGanConfig,
+    pub generator: Generator,
+    pub device: Device,
+    _vs: VarStore,
+}
+
+impl Translator {
+    pub fn load(path: &Path, device: Device) -> Result<Self, CheckpointError> {
+        let ck = Checkpoint::load(path, Some(KIND))?;
+        let cfg = checkpoint_config(&ck)?;
+        let vs = VarStore::new(device);
+        let generator = Generator::new(&(vs.root() / "netG_A"), &cfg);
+        ck.load_into(&vs)?;
+        Ok(Self { cfg, generator, device, _vs: vs })
+    }
+}
