@@ -4,6 +4,7 @@ pub mod augment;
 pub mod check;
 pub mod condition;
 pub mod depth_png;
+pub mod folder;
 pub mod loader;
 pub mod manifest;
 pub mod mix;

@@ -8,5 +8,7 @@ pub mod generator;
 pub mod losses;
 pub mod model;
 pub mod pool;
+pub mod train;
+pub mod translate;
 
 pub use config::ForkGanConfig;

@@ -1,6 +1,14 @@
 //! `forkgan`: argument parsing and wiring only; the work is in the library.
+use anyhow::{bail, Context};
 use clap::{Parser, Subcommand};
+use md4all_dataset::synth::{self, SynthConfig};
+use md4all_dataset::Condition;
+use md4all_forkgan::model::{ForkGan, Translator};
+use md4all_forkgan::train::{DataConfig, RunConfig, TrainOptions};
+use md4all_forkgan::translate::{Shard, TranslateOptions};
+use md4all_forkgan::ForkGanConfig;
 use md4all_runtime::cli::{self, InfoArgs, RuntimeArgs};
+use std::path::{Path, PathBuf};
 
 /// ForkGAN translators from day-clear to night, rain, fog and snow (md4all).
 #[derive(Debug, Parser)]
@@ -15,7 +23,242 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     /// The libtorch version, thread counts, whether CUDA loaded, and the devices.
-    Info(InfoArgs),
+    Info {
+        #[command(flatten)]
+        args: InfoArgs,
+        /// Also print each network's parameter count for a preset.
+        #[arg(long)]
+        model: bool,
+        #[arg(long, default_value = "md4all")]
+        preset: String,
+    },
+    /// Train a day→adverse translator (default: on the synthetic world).
+    Train(TrainArgs),
+    /// Translate a folder or a manifest with a trained translator.
+    Translate(TranslateArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct TrainArgs {
+    /// The adverse domain: night, rain (= day-rain), night-rain, fog or snow.
+    #[arg(long, default_value = "night")]
+    domain: String,
+    /// `day=DIR_OR_MANIFEST,<domain>=DIR_OR_MANIFEST`; without it the synthetic world is used
+    /// (rendered into data/synth-<synth-preset> on first use).
+    #[arg(long)]
+    data: Option<String>,
+    /// The synthetic world's preset when no --data is given.
+    #[arg(long, default_value = "tiny")]
+    synth_preset: String,
+    /// md4all (paper: ngf 64 at 320×576; the default with --data), demo (narrow, 64×192; the
+    /// default on the synthetic world) or tiny (tests).
+    #[arg(long)]
+    preset: Option<String>,
+    /// A TOML file of ForkGanConfig fields overriding the preset.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Training size HxW (also the load size: no random crop).
+    #[arg(long)]
+    size: Option<String>,
+    /// Total epochs, half at the constant rate and half decaying.
+    #[arg(long)]
+    epochs: Option<u64>,
+    /// Stop after this many steps in total.
+    #[arg(long)]
+    max_steps: Option<u64>,
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Run folder (default runs/forkgan-<domain>).
+    #[arg(long)]
+    run: Option<PathBuf>,
+    /// Continue the run in --run from its newest checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// Start from a pre-trained translator's weights (fine-tuning).
+    #[arg(long)]
+    init_from: Option<PathBuf>,
+}
+
+#[derive(Debug, clap::Args)]
+struct TranslateArgs {
+    /// A folder (recursively) or a manifest of images.
+    #[arg(long = "in")]
+    input: PathBuf,
+    /// Output folder: translations under the inputs' relative paths, plus translations.jsonl.
+    #[arg(long)]
+    out: PathBuf,
+    /// The checkpoint (default: the newest of --run).
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// The run whose newest checkpoint translates (default runs/forkgan-<domain>).
+    #[arg(long)]
+    run: Option<PathBuf>,
+    #[arg(long, default_value = "night")]
+    domain: String,
+    #[arg(long, default_value_t = 4)]
+    batch: usize,
+    /// I/N: translate every N-th input from the I-th (for job arrays).
+    #[arg(long, default_value = "0/1")]
+    shard: Shard,
+    /// Resize to the training size, translate, and resize back.
+    #[arg(long)]
+    resize_to_train: bool,
+    /// Skip (and count) inputs that fail to decode instead of stopping.
+    #[arg(long)]
+    skip_bad: bool,
+}
+
+fn parse_hw(s: &str) -> anyhow::Result<(u32, u32)> {
+    let (h, w) = s.split_once(['x', 'X']).with_context(|| format!("--size '{s}': expected HxW"))?;
+    Ok((h.trim().parse().context("--size: bad height")?, w.trim().parse().context("--size: bad width")?))
+}
+
+/// The synthetic world of `preset`, rendered on first use.
+fn synthetic_world(preset: &str) -> anyhow::Result<PathBuf> {
+    let dir = PathBuf::from(format!("data/synth-{preset}"));
+    let cfg = SynthConfig::preset(preset)?;
+    if !dir.join("test.jsonl").exists() {
+        tracing::info!("rendering the synthetic world ({preset}) into {}", dir.display());
+        let bar = md4all_runtime::logging::progress(synth::frame_count(&cfg), "synth");
+        synth::generate(&dir, &cfg, 0, &|| bar.inc(1))?;
+        bar.finish_and_clear();
+    }
+    Ok(dir)
+}
+
+fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
+    let domain: Condition = a.domain.parse()?;
+    let run = a.run.clone().unwrap_or_else(|| PathBuf::from(format!("runs/forkgan-{domain}")));
+    let device = rt.device()?;
+    let opts = TrainOptions {
+        run,
+        resume: a.resume,
+        init_from: a.init_from.clone(),
+        max_steps: a.max_steps,
+        device,
+        progress: true,
+    };
+    let config = if a.resume {
+        None
+    } else {
+        let (day, adverse, default_preset) = match &a.data {
+            None => {
+                let world = synthetic_world(&a.synth_preset)?;
+                (world.join("train.jsonl"), world.join(format!("gan-{domain}.jsonl")), "demo")
+            }
+            Some(spec) => {
+                let mut day = None;
+                let mut adverse = None;
+                for part in spec.split(',') {
+                    let (k, v) = part
+                        .split_once('=')
+                        .with_context(|| format!("--data '{part}': expected NAME=PATH"))?;
+                    let c: Condition = k.parse()?;
+                    if c == Condition::DayClear {
+                        day = Some(PathBuf::from(v));
+                    } else if c == domain {
+                        adverse = Some(PathBuf::from(v));
+                    } else {
+                        bail!("--data names {c}, but --domain is {domain}");
+                    }
+                }
+                (
+                    day.context("--data needs day=…")?,
+                    adverse.with_context(|| format!("--data needs {domain}=…"))?,
+                    "md4all",
+                )
+            }
+        };
+        let preset = a.preset.as_deref().unwrap_or(default_preset);
+        let mut model = ForkGanConfig::preset(preset)
+            .with_context(|| format!("unknown preset '{preset}': use md4all, demo or tiny"))?;
+        if let Some(p) = &a.config {
+            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            let mut table: toml::Table = toml::Table::try_from(&model)?;
+            let overrides: toml::Table =
+                toml::from_str(&text).with_context(|| format!("parsing {}", p.display()))?;
+            table.extend(overrides);
+            model = table.try_into().with_context(|| format!("{}: not a ForkGAN config", p.display()))?;
+        }
+        if let Some(s) = &a.size {
+            let (h, w) = parse_hw(s)?;
+            (model.height, model.width, model.load_height, model.load_width) = (h, w, h, w);
+        }
+        if let Some(e) = a.epochs {
+            model.n_epochs = e.div_ceil(2);
+            model.n_epochs_decay = e - model.n_epochs;
+        }
+        if let Some(s) = a.seed {
+            model.seed = s;
+        }
+        Some(RunConfig { model, data: DataConfig { domain, day, adverse } })
+    };
+    let report = md4all_forkgan::train::train(config, &opts)?;
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}
+
+fn newest_checkpoint(run: &Path) -> anyhow::Result<PathBuf> {
+    md4all_runtime::RunDir::latest_checkpoint(run).with_context(|| {
+        format!(
+            "{} holds no checkpoint: train first (forkgan train --run {}) or pass --checkpoint",
+            run.display(),
+            run.display()
+        )
+    })
+}
+
+fn translate_cmd(rt: &RuntimeArgs, a: &TranslateArgs) -> anyhow::Result<()> {
+    let domain: Condition = a.domain.parse()?;
+    let ckpt = match &a.checkpoint {
+        Some(c) => c.clone(),
+        None => newest_checkpoint(
+            &a.run.clone().unwrap_or_else(|| PathBuf::from(format!("runs/forkgan-{domain}"))),
+        )?,
+    };
+    let tr = Translator::load(&ckpt, rt.device()?)?;
+    let condition = tr.domain.unwrap_or(domain);
+    let opts = TranslateOptions {
+        input: a.input.clone(),
+        out: a.out.clone(),
+        condition,
+        batch: a.batch,
+        shard: a.shard,
+        resize_to_train: a.resize_to_train,
+        skip_bad: a.skip_bad,
+    };
+    let n = md4all_forkgan::translate::inputs(&a.input)?.0.len();
+    let bar = md4all_runtime::logging::progress(a.shard.take(&vec![(); n]).len() as u64, "translate");
+    let report = md4all_forkgan::translate::translate(&tr, &opts, &|| bar.inc(1))?;
+    bar.finish_and_clear();
+    tracing::info!(
+        "{} translated, {} already there, {} bad, {:.1} images/s; manifest {}",
+        report.translated,
+        report.skipped_existing,
+        report.skipped_bad,
+        report.images_per_second,
+        report.manifest
+    );
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}
+
+fn info_cmd(rt: &RuntimeArgs, args: &InfoArgs, model: bool, preset: &str) -> anyhow::Result<()> {
+    cli::info(rt, "forkgan", args)?;
+    if model {
+        let cfg = ForkGanConfig::preset(preset).with_context(|| format!("unknown preset '{preset}'"))?;
+        let m = ForkGan::new(&cfg, tch::Device::Cpu);
+        let counts = m.parameter_counts();
+        if args.json {
+            println!("{}", serde_json::to_string_pretty(&counts)?);
+        } else {
+            println!("parameters ({preset} preset):");
+            for (k, v) in &counts {
+                println!("  {k:<24} {v:>12}");
+            }
+        }
+    }
+    Ok(())
 }
 
 fn main() {
@@ -23,7 +266,9 @@ fn main() {
     cli::exit_on_error(|| {
         args.runtime.start();
         match &args.command {
-            Command::Info(a) => cli::info(&args.runtime, "forkgan", a),
+            Command::Info { args: a, model, preset } => info_cmd(&args.runtime, a, *model, preset),
+            Command::Train(a) => train_cmd(&args.runtime, a),
+            Command::Translate(a) => translate_cmd(&args.runtime, a),
         }
     });
 }

@@ -194,7 +194,7 @@ impl ForkGan {
         // Discriminator steps on pooled, detached fakes; reals are (y, x, y, x, y, x).
         let reals = [y, x, y, x, y, x];
         let mut d_losses = [0.0f64; 3];
-        for k in 0..3 {
+        for (k, d_loss) in d_losses.iter_mut().enumerate() {
             let mut loss = Tensor::zeros([], (tch::Kind::Float, self.device));
             for i in [2 * k, 2 * k + 1] {
                 let pooled = self.pools[i].query(&fakes[i].detach(), cfg.seed, step, i as u64 + 1);
@@ -203,7 +203,7 @@ impl ForkGan {
             self.opt_d[k].zero_grad();
             loss.backward();
             self.opt_d[k].step();
-            d_losses[k] = loss.double_value(&[]);
+            *d_loss = loss.double_value(&[]);
         }
 
         // Classifier step on detached latents.
@@ -307,6 +307,8 @@ pub fn checkpoint_config(ck: &Checkpoint) -> Result<ForkGanConfig, CheckpointErr
 /// The day→adverse translator of a checkpoint, ready for inference.
 pub struct Translator {
     pub cfg: ForkGanConfig,
+    /// The adverse condition it translates into (from the checkpoint's metadata).
+    pub domain: Option<md4all_dataset::Condition>,
     pub generator: Generator,
     pub device: Device,
     _vs: VarStore,
@@ -319,6 +321,7 @@ impl Translator {
         let vs = VarStore::new(device);
         let generator = Generator::new(&(vs.root() / "netG_A"), &cfg);
         ck.load_into(&vs)?;
-        Ok(Self { cfg, generator, device, _vs: vs })
+        let domain = ck.metadata.get("domain").and_then(|d| d.parse().ok());
+        Ok(Self { cfg, domain, generator, device, _vs: vs })
     }
 }

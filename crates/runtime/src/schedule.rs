@@ -36,7 +36,7 @@ impl LrSchedule {
             Self::Constant => base,
             Self::Linear { n_epochs, n_epochs_decay } => {
                 let past = (t as f64 + 1.0 - n_epochs as f64).max(0.0);
-                base * (1.0 - past / (n_epochs_decay as f64 + 1.0))
+                base * (1.0 - past / (n_epochs_decay as f64 + 1.0)).max(0.0)
             }
             Self::TfLinear { epoch_step, epochs } => {
                 if t < epoch_step || epochs <= epoch_step {

@@ -1,0 +1,80 @@
+//! Plain folders of images as unlabeled domains (`day/`, `night/`, …): every image below a root,
+//! recursively, in a stable order, as manifest samples of one condition.
+use crate::manifest::{Manifest, Sample};
+use crate::Condition;
+use std::path::{Path, PathBuf};
+
+/// The file extensions read as images.
+pub const IMAGE_EXTENSIONS: [&str; 4] = ["png", "jpg", "jpeg", "bmp"];
+
+pub fn is_image(p: &Path) -> bool {
+    p.extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| IMAGE_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum FolderError {
+    #[error("image folder {0} does not exist")]
+    Missing(PathBuf),
+    #[error("image folder {0} holds no images (.png, .jpg, .jpeg, .bmp)")]
+    Empty(PathBuf),
+    #[error("walking {path}: {cause}")]
+    Walk { path: PathBuf, cause: String },
+}
+
+/// Every image below `root`, relative to it, sorted.
+pub fn images_below(root: &Path) -> Result<Vec<String>, FolderError> {
+    if !root.is_dir() {
+        return Err(FolderError::Missing(root.into()));
+    }
+    let mut out = Vec::new();
+    for entry in walkdir::WalkDir::new(root).follow_links(true) {
+        let entry = entry.map_err(|e| FolderError::Walk { path: root.into(), cause: e.to_string() })?;
+        if entry.file_type().is_file() && is_image(entry.path()) {
+            let rel = entry.path().strip_prefix(root).expect("below the root");
+            out.push(rel.to_string_lossy().replace('\\', "/"));
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+/// A manifest of the images below `root`, all labelled `condition`. Sizes are read from the
+/// image headers; intrinsics are unknown, so a 60°-wide pinhole at the centre stands in (a
+/// translation domain needs none).
+pub fn manifest(root: &Path, condition: Condition) -> Result<Manifest, FolderError> {
+    let files = images_below(root)?;
+    if files.is_empty() {
+        return Err(FolderError::Empty(root.into()));
+    }
+    let samples = files
+        .into_iter()
+        .enumerate()
+        .map(|(i, rel)| {
+            let (w, h) = image::image_dimensions(root.join(&rel)).unwrap_or((0, 0));
+            let f = w as f64 / 2.0 / (30f64).to_radians().tan();
+            Sample {
+                id: rel.clone(),
+                sequence: "folder".into(),
+                frame: i as u32,
+                timestamp: 0.0,
+                condition,
+                image: rel,
+                prev: None,
+                next: None,
+                width: w,
+                height: h,
+                intrinsics: [f, f, w as f64 / 2.0, h as f64 / 2.0],
+                translation_prev: None,
+                translation_next: None,
+                speed: None,
+                pose: None,
+                depth: None,
+                dense_depth: None,
+                translations: Default::default(),
+            }
+        })
+        .collect();
+    Ok(Manifest { root: root.into(), samples })
+}

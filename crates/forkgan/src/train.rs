@@ -1,0 +1,239 @@
+//! `forkgan train`: the training loop around [`ForkGan::train_step`] — unpaired day and adverse
+//! loaders, the constant-then-linear learning rate, logs, sample grids, checkpoints, exact resume.
+use crate::config::ForkGanConfig;
+use crate::model::{checkpoint_config, ForkGan, Visuals, KIND};
+use anyhow::{bail, Context};
+use md4all_dataset::loader::{BatchIter, Loader, LoaderConfig};
+use md4all_dataset::manifest::Manifest;
+use md4all_dataset::normalize::Normalization;
+use md4all_dataset::Condition;
+use md4all_runtime::checkpoint::Checkpoint;
+use md4all_runtime::images::{grid, tensor_to_rgb};
+use md4all_runtime::{LrSchedule, RunDir};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use tch::{Device, Tensor};
+
+/// What a run trains on, as its `config.toml` records it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataConfig {
+    /// The adverse condition Y.
+    pub domain: Condition,
+    /// Manifests (or image folders) of the day (X) and adverse (Y) domains.
+    pub day: PathBuf,
+    pub adverse: PathBuf,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    pub model: ForkGanConfig,
+    pub data: DataConfig,
+}
+
+/// Reads a domain: a manifest (`.jsonl`) or a folder of images.
+pub fn read_domain(path: &Path, condition: Condition) -> anyhow::Result<Manifest> {
+    if path.is_dir() {
+        return Ok(md4all_dataset::folder::manifest(path, condition)?);
+    }
+    Ok(Manifest::read(path)?)
+}
+
+fn loader_config(cfg: &ForkGanConfig) -> LoaderConfig {
+    LoaderConfig {
+        height: cfg.load_height,
+        width: cfg.load_width,
+        batch_size: cfg.batch_size,
+        neighbours: false,
+        depth: false,
+        jitter: None,
+        flip_probability: cfg.flip_probability,
+        noise: md4all_dataset::augment::NoiseConfig { probability: 0.0, ..Default::default() },
+        mix: None,
+        normalization: Normalization::None,
+        shuffle: true,
+        drop_last: true,
+        random_crop: Some([cfg.height, cfg.width]),
+        ..LoaderConfig::default()
+    }
+}
+
+/// One domain's endless stream of batches: it moves to the next epoch when one runs out, and
+/// can start anywhere (resume).
+struct Stream {
+    loader: Loader,
+    epoch: u64,
+    iter: BatchIter,
+}
+
+impl Stream {
+    fn new(manifest: Manifest, cfg: &ForkGanConfig, seed: u64, step: u64) -> anyhow::Result<Self> {
+        let loader = Loader::new(manifest, loader_config(cfg), seed);
+        let n = loader.batches_per_epoch() as u64;
+        if n == 0 {
+            bail!("{} has fewer images than one batch ({})", loader.manifest.root.display(), cfg.batch_size);
+        }
+        let (epoch, batch) = (step / n, (step % n) as usize);
+        let iter = loader.epoch(epoch, batch);
+        Ok(Self { loader, epoch, iter })
+    }
+
+    fn next(&mut self) -> anyhow::Result<Tensor> {
+        loop {
+            match self.iter.next() {
+                Some(b) => return Ok(b?.color[0].shallow_clone()),
+                None => {
+                    self.epoch += 1;
+                    self.iter = self.loader.epoch(self.epoch, 0);
+                }
+            }
+        }
+    }
+}
+
+/// Options of one `forkgan train` call.
+pub struct TrainOptions {
+    pub run: PathBuf,
+    pub resume: bool,
+    pub init_from: Option<PathBuf>,
+    /// Stop after this many steps in total (benchmarks, tests); None = the configured epochs.
+    pub max_steps: Option<u64>,
+    pub device: Device,
+    pub progress: bool,
+}
+
+/// What a finished (or stopped) call did.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainReport {
+    pub run: String,
+    pub steps_done: u64,
+    pub total_steps: u64,
+    pub steps_per_epoch: u64,
+    pub seconds: f64,
+    pub steps_per_second: f64,
+    pub last_checkpoint: Option<String>,
+    pub first_losses: BTreeMap<String, f64>,
+    pub last_losses: BTreeMap<String, f64>,
+}
+
+fn visuals_grid(v: &Visuals) -> image::RgbImage {
+    let rows: Vec<Vec<image::RgbImage>> =
+        v.rows.iter().map(|r| r.iter().map(|t| tensor_to_rgb(&((t + 1.0) / 2.0))).collect()).collect();
+    grid(&rows, 2)
+}
+
+/// Trains (or resumes) a run.
+pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<TrainReport> {
+    let (rc, mut run, start_ck) = if opts.resume {
+        let latest = RunDir::latest_checkpoint(&opts.run);
+        let text = RunDir::read_config(&opts.run)?;
+        let rc: RunConfig =
+            toml::from_str(&text).with_context(|| format!("{}/config.toml", opts.run.display()))?;
+        let ck = match latest {
+            Some(p) => Some(Checkpoint::load(&p, Some(KIND))?),
+            None => None,
+        };
+        let step = ck.as_ref().map_or(0, |c| c.step);
+        (rc, RunDir::resume(&opts.run, step)?, ck)
+    } else {
+        let rc = config.context("a new run needs a config")?;
+        let text = toml::to_string(&rc)?;
+        (rc.clone(), RunDir::create(&opts.run, &text)?, None)
+    };
+    let cfg = rc.model.clone();
+    md4all_runtime::device::seed_all(cfg.seed);
+    let mut model = ForkGan::new(&cfg, opts.device);
+    let start = match &start_ck {
+        Some(ck) => {
+            let saved = checkpoint_config(ck)?;
+            if saved != cfg {
+                bail!("{}: the checkpoint's config differs from the run's config.toml", ck.path.display());
+            }
+            model.load(ck)?;
+            tracing::info!("resuming {} from step {}", opts.run.display(), ck.step);
+            ck.step
+        }
+        None => {
+            if let Some(init) = &opts.init_from {
+                let ck = Checkpoint::load(init, Some(KIND))?;
+                model.load_weights(&ck).with_context(|| format!("--init-from {}", init.display()))?;
+                tracing::info!("initialised from {}", init.display());
+            }
+            0
+        }
+    };
+    let day = read_domain(&rc.data.day, Condition::DayClear)?;
+    let adverse = read_domain(&rc.data.adverse, rc.data.domain)?;
+    let batches = |n: usize| (n / cfg.batch_size.max(1)) as u64;
+    let steps_per_epoch = batches(day.samples.len()).max(batches(adverse.samples.len()));
+    if steps_per_epoch == 0 {
+        bail!("the day and adverse sets hold fewer images than one batch");
+    }
+    let epoch_total = steps_per_epoch * (cfg.n_epochs + cfg.n_epochs_decay);
+    let total = opts.max_steps.map_or(epoch_total, |m| m.min(epoch_total));
+    let mut xs = Stream::new(day, &cfg, cfg.seed ^ 0xD4, start)?;
+    let mut ys = Stream::new(adverse, &cfg, cfg.seed ^ 0xAD, start)?;
+    let schedule = LrSchedule::Linear { n_epochs: cfg.n_epochs, n_epochs_decay: cfg.n_epochs_decay };
+    let bar = md4all_runtime::logging::progress(total, "forkgan");
+    if !opts.progress {
+        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    bar.set_position(start);
+    let t0 = std::time::Instant::now();
+    let mut first = BTreeMap::new();
+    let mut last = BTreeMap::new();
+    let mut last_ck = None;
+    for step in start..total {
+        let epoch = step / steps_per_epoch;
+        let lr = schedule.lr(cfg.lr, epoch);
+        let x = (xs.next()? * 2.0 - 1.0).to_device(opts.device);
+        let y = (ys.next()? * 2.0 - 1.0).to_device(opts.device);
+        let (losses, visuals) = model.train_step(&x, &y, step, lr);
+        if !losses.g_total.is_finite() || !losses.d_translation.is_finite() {
+            bail!("step {step}: the losses are not finite ({losses:?}); the last good checkpoint is kept");
+        }
+        let named: BTreeMap<String, f64> = losses.named().iter().map(|(k, v)| (k.to_string(), *v)).collect();
+        if first.is_empty() {
+            first = named.clone();
+        }
+        last = named;
+        let done = step + 1;
+        bar.inc(1);
+        bar.set_prefix(format!(
+            "G {:.3} cyc {:.3} rec {:.3} D {:.3}",
+            losses.g_total, losses.cycle, losses.reconstruction, losses.d_translation
+        ));
+        if done % cfg.log_every == 0 || done == total {
+            let mut values: Vec<(&str, f64)> = losses.named().to_vec();
+            values.push(("lr", lr));
+            values.push(("epoch", epoch as f64));
+            run.log(done, &values)?;
+        }
+        if done % cfg.sample_every == 0 || done == total {
+            run.log_image(done, "samples/x_translation_reconstruction_cycle", &visuals_grid(&visuals))?;
+        }
+        if done % cfg.checkpoint_every == 0 || done == total {
+            let path = run.checkpoint_path(done);
+            let meta = BTreeMap::from([("domain".to_string(), rc.data.domain.to_string())]);
+            model.save(&path, done, &meta)?;
+            last_ck = Some(path.display().to_string());
+        }
+    }
+    bar.finish_and_clear();
+    let secs = t0.elapsed().as_secs_f64();
+    let done = total.saturating_sub(start);
+    Ok(TrainReport {
+        run: opts.run.display().to_string(),
+        steps_done: done,
+        total_steps: total,
+        steps_per_epoch,
+        seconds: secs,
+        steps_per_second: done as f64 / secs.max(1e-9),
+        last_checkpoint: last_ck
+            .or_else(|| RunDir::latest_checkpoint(&opts.run).map(|p| p.display().to_string())),
+        first_losses: first,
+        last_losses: last,
+    })
+}

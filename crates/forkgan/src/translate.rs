@@ -1,0 +1,244 @@
+//! `forkgan translate`: a folder (recursively) or a manifest in, translations out under the same
+//! relative paths, plus a translations manifest for the depth trainer.
+//!
+//! - fully convolutional at any size (reflect-pad to multiples of 4, crop back), or
+//!   `--resize-to-train` (Lanczos to the training size, translate, Lanczos back);
+//! - `--shard I/N` takes every N-th input from the I-th (a job array covers each input once);
+//! - resumable: finished outputs are skipped; every write is atomic, so a killed run leaves no
+//!   partial file;
+//! - never writes inside the input folder;
+//! - an undecodable input stops the run naming its path, or with `--skip-bad` is counted.
+use crate::model::Translator;
+use anyhow::{bail, Context};
+use md4all_dataset::augment::{self, Crop, Planar};
+use md4all_dataset::manifest::{write_jsonl, Manifest, Translation};
+use md4all_dataset::Condition;
+use md4all_runtime::fsutil::write_atomic;
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use tch::{Kind, Tensor};
+
+/// One input: its id, its path, and the relative path its output keeps.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Input {
+    pub id: String,
+    pub path: PathBuf,
+    pub rel: String,
+}
+
+/// Lists the inputs of a folder (every image below it) or a manifest (its samples' images).
+pub fn inputs(src: &Path) -> anyhow::Result<(Vec<Input>, PathBuf)> {
+    if src.is_dir() {
+        let files = md4all_dataset::folder::images_below(src)?;
+        let list =
+            files.into_iter().map(|rel| Input { id: rel.clone(), path: src.join(&rel), rel }).collect();
+        return Ok((list, src.to_path_buf()));
+    }
+    let m = Manifest::read(src)?;
+    let list = m
+        .samples
+        .iter()
+        .map(|s| Input { id: s.id.clone(), path: m.resolve(&s.image), rel: s.image.clone() })
+        .collect();
+    Ok((list, m.root.clone()))
+}
+
+/// `I/N`: this job's share of the inputs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Shard {
+    pub index: usize,
+    pub count: usize,
+}
+
+impl std::str::FromStr for Shard {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let (i, n) = s.split_once('/').ok_or_else(|| format!("--shard '{s}': expected I/N, e.g. 0/8"))?;
+        let index: usize = i.trim().parse().map_err(|_| format!("--shard '{s}': bad index"))?;
+        let count: usize = n.trim().parse().map_err(|_| format!("--shard '{s}': bad count"))?;
+        if count == 0 || index >= count {
+            return Err(format!("--shard '{s}': need 0 ≤ I < N"));
+        }
+        Ok(Self { index, count })
+    }
+}
+
+impl Shard {
+    pub const ALL: Shard = Shard { index: 0, count: 1 };
+    pub fn take<T: Clone>(&self, items: &[T]) -> Vec<T> {
+        items.iter().skip(self.index).step_by(self.count).cloned().collect()
+    }
+    /// The translations manifest of this shard.
+    pub fn manifest_name(&self) -> String {
+        if self.count == 1 {
+            "translations.jsonl".into()
+        } else {
+            format!("translations.shard-{}-of-{}.jsonl", self.index, self.count)
+        }
+    }
+}
+
+pub struct TranslateOptions {
+    pub input: PathBuf,
+    pub out: PathBuf,
+    pub condition: Condition,
+    pub batch: usize,
+    pub shard: Shard,
+    pub resize_to_train: bool,
+    pub skip_bad: bool,
+}
+
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct TranslateReport {
+    pub inputs: usize,
+    pub translated: usize,
+    pub skipped_existing: usize,
+    pub skipped_bad: usize,
+    pub seconds: f64,
+    pub images_per_second: f64,
+    pub manifest: String,
+}
+
+fn canonical(p: &Path) -> PathBuf {
+    std::fs::canonicalize(p).unwrap_or_else(|_| std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf()))
+}
+
+/// Where an output may not go: inside (or onto) the input folder.
+fn check_outside(input_root: &Path, out: &Path) -> anyhow::Result<()> {
+    let (i, o) = (canonical(input_root), canonical(out));
+    if o.starts_with(&i) {
+        bail!("--out {} lies inside the input folder {}: translations never overwrite or mix with their originals", out.display(), input_root.display());
+    }
+    Ok(())
+}
+
+fn planar_to_tensor(p: &Planar) -> Tensor {
+    Tensor::from_slice(&p.data).view([1, 3, p.height as i64, p.width as i64])
+}
+
+fn encode(rgb: &image::RgbImage, path: &Path) -> anyhow::Result<Vec<u8>> {
+    let mut bytes = std::io::Cursor::new(Vec::new());
+    let format = image::ImageFormat::from_path(path).unwrap_or(image::ImageFormat::Png);
+    let format = if matches!(format, image::ImageFormat::Jpeg) { format } else { image::ImageFormat::Png };
+    rgb.write_to(&mut bytes, format).with_context(|| format!("encoding {}", path.display()))?;
+    Ok(bytes.into_inner())
+}
+
+/// Translates the inputs with `tr`; `on_image` ticks a progress bar.
+pub fn translate(
+    tr: &Translator,
+    opts: &TranslateOptions,
+    on_image: &dyn Fn(),
+) -> anyhow::Result<TranslateReport> {
+    let (all, root) = inputs(&opts.input)?;
+    check_outside(&root, &opts.out)?;
+    std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
+    let mine = opts.shard.take(&all);
+    let mut report = TranslateReport { inputs: mine.len(), ..Default::default() };
+    let t0 = std::time::Instant::now();
+    let (th, tw) = (tr.cfg.height, tr.cfg.width);
+    let mut pending: Vec<Input> = Vec::new();
+    for inp in &mine {
+        if opts.out.join(&inp.rel).exists() {
+            report.skipped_existing += 1;
+            on_image();
+        } else {
+            pending.push(inp.clone());
+        }
+    }
+    for chunk in pending.chunks(opts.batch.max(1)) {
+        // Decode in parallel; one failure either stops the run or is skipped.
+        use rayon::prelude::*;
+        type Decoded = anyhow::Result<(Planar, (u32, u32))>;
+        let decoded: Vec<(Input, Decoded)> = chunk
+            .par_iter()
+            .map(|inp| {
+                let r = image::image_dimensions(&inp.path)
+                    .map_err(|e| anyhow::anyhow!("{}: cannot read image: {e}", inp.path.display()))
+                    .and_then(|(w, h)| {
+                        let (lw, lh) = if opts.resize_to_train { (tw, th) } else { (w, h) };
+                        augment::load(&inp.path, &Crop::default(), lw, lh).map_err(anyhow::Error::from)
+                    });
+                (inp.clone(), r)
+            })
+            .collect();
+        let mut ok: Vec<(Input, Planar, (u32, u32))> = Vec::new();
+        for (inp, r) in decoded {
+            match r {
+                Ok((p, size)) => ok.push((inp, p, size)),
+                Err(e) if opts.skip_bad => {
+                    tracing::warn!("skipping {e:#}");
+                    report.skipped_bad += 1;
+                    on_image();
+                }
+                Err(e) => return Err(e),
+            }
+        }
+        // Same-size images go through the network together.
+        let mut i = 0;
+        while i < ok.len() {
+            let (w, h) = (ok[i].1.width, ok[i].1.height);
+            if (w as i64) < crate::generator::MIN_SIDE || (h as i64) < crate::generator::MIN_SIDE {
+                bail!(
+                    "{}: {w}×{h} is smaller than the {} px the generator needs",
+                    ok[i].0.path.display(),
+                    crate::generator::MIN_SIDE
+                );
+            }
+            let j = (i..ok.len()).find(|&k| (ok[k].1.width, ok[k].1.height) != (w, h)).unwrap_or(ok.len());
+            let batch =
+                Tensor::cat(&ok[i..j].iter().map(|(_, p, _)| planar_to_tensor(p)).collect::<Vec<_>>(), 0)
+                    .to_device(tr.device);
+            let out =
+                tch::no_grad(|| crate::generator::translate_any_size(&tr.generator, &(batch * 2.0 - 1.0)));
+            let out = ((out + 1.0) / 2.0).clamp(0.0, 1.0).to_device(tch::Device::Cpu).to_kind(Kind::Float);
+            for (k, (inp, _, (sw, sh))) in ok[i..j].iter().enumerate() {
+                let mut rgb = md4all_runtime::images::tensor_to_rgb(&out.get(k as i64));
+                if opts.resize_to_train && (rgb.width(), rgb.height()) != (*sw, *sh) {
+                    rgb = image::imageops::resize(&rgb, *sw, *sh, image::imageops::FilterType::Lanczos3);
+                }
+                let dst = opts.out.join(&inp.rel);
+                if let Some(d) = dst.parent() {
+                    std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+                }
+                write_atomic(&dst, &encode(&rgb, &dst)?)
+                    .with_context(|| format!("writing {}", dst.display()))?;
+                report.translated += 1;
+                on_image();
+            }
+            i = j;
+        }
+    }
+    // The manifest lists every output of this shard that exists now.
+    let records: Vec<Translation> = mine
+        .iter()
+        .filter(|inp| opts.out.join(&inp.rel).exists())
+        .map(|inp| Translation { id: inp.id.clone(), condition: opts.condition, image: inp.rel.clone() })
+        .collect();
+    let manifest = opts.out.join(opts.shard.manifest_name());
+    write_jsonl(&manifest, &records)?;
+    report.manifest = manifest.display().to_string();
+    report.seconds = t0.elapsed().as_secs_f64();
+    report.images_per_second = report.translated as f64 / report.seconds.max(1e-9);
+    Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shards_cover_every_input_exactly_once() {
+        let items: Vec<usize> = (0..23).collect();
+        for n in [1, 2, 3, 8, 30] {
+            let mut seen: Vec<usize> =
+                (0..n).flat_map(|i| Shard { index: i, count: n }.take(&items)).collect();
+            seen.sort();
+            assert_eq!(seen, items, "{n} shards");
+        }
+        assert_eq!("2/8".parse::<Shard>().unwrap(), Shard { index: 2, count: 8 });
+        assert!("8/8".parse::<Shard>().is_err());
+        assert!("x".parse::<Shard>().is_err());
+        assert_eq!(Shard::ALL.manifest_name(), "translations.jsonl");
+    }
+}

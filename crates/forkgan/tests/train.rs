@@ -1,0 +1,157 @@
+//! ForkGAN end to end at tiny sizes: a short training run whose cycle and reconstruction losses
+//! fall, resume from the run folder, and `translate` on folders with bad and finished files.
+use md4all_dataset::synth::{self, SynthConfig};
+use md4all_dataset::Condition;
+use md4all_forkgan::model::{ForkGan, Translator};
+use md4all_forkgan::train::{train, DataConfig, RunConfig, TrainOptions};
+use md4all_forkgan::translate::{translate, Shard, TranslateOptions};
+use md4all_forkgan::ForkGanConfig;
+use std::collections::BTreeMap;
+use std::path::Path;
+use tch::Device;
+
+fn world(dir: &Path) {
+    let cfg = SynthConfig {
+        height: 64,
+        width: 128,
+        hfov_deg: 64.6,
+        camera_height: 1.5,
+        frame_rate: 10.0,
+        train_sequences: 1,
+        train_frames: 10,
+        gan_sequences: 1,
+        gan_frames: 8,
+        val_sequences: 0,
+        val_frames: 0,
+        test_sequences: 0,
+        test_frames: 0,
+        oracle: false,
+        jpeg: false,
+    };
+    synth::generate(dir, &cfg, 2, &|| {}).unwrap();
+}
+
+fn metric(run: &Path, key: &str) -> Vec<f64> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()[key].as_f64().unwrap())
+        .collect()
+}
+
+#[test]
+fn a_short_run_learns_and_resumes_from_its_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    world(dir.path());
+    let model = ForkGanConfig {
+        lr: 2e-3,
+        n_epochs: 20,
+        n_epochs_decay: 10,
+        sample_every: 100,
+        checkpoint_every: 150,
+        ..ForkGanConfig::tiny()
+    };
+    let rc = RunConfig {
+        model,
+        data: DataConfig {
+            domain: Condition::Night,
+            day: dir.path().join("train.jsonl"),
+            adverse: dir.path().join("gan-night.jsonl"),
+        },
+    };
+    let run = dir.path().join("run");
+    let opts = |resume: bool, max: u64| TrainOptions {
+        run: run.clone(),
+        resume,
+        init_from: None,
+        max_steps: Some(max),
+        device: Device::Cpu,
+        progress: false,
+    };
+    let report = train(Some(rc.clone()), &opts(false, 150)).unwrap();
+    assert_eq!(report.steps_per_epoch, 8, "max(8 day, 8 night) batches of 1");
+    assert_eq!(report.steps_done, 150);
+    // A second `train` without --resume refuses the folder.
+    let e = train(Some(rc), &opts(false, 10)).unwrap_err().to_string();
+    assert!(e.contains("already holds a run"), "{e}");
+    // Resume continues from step 150 to 240.
+    let report = train(None, &opts(true, 240)).unwrap();
+    assert_eq!(report.steps_done, 90);
+    assert!(run.join("checkpoints/step-00000240.safetensors").exists());
+    assert!(run.join("samples").read_dir().unwrap().count() >= 2);
+
+    let cycle = metric(&run, "loss/cycle");
+    let rec = metric(&run, "loss/reconstruction");
+    assert_eq!(cycle.len(), 240, "one record per step, none duplicated by the resume");
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let (c0, c1) = (mean(&cycle[..20]), mean(&cycle[220..]));
+    let (r0, r1) = (mean(&rec[..20]), mean(&rec[220..]));
+    assert!(c1 < 0.7 * c0, "cycle loss {c0} → {c1}");
+    assert!(r1 < 0.7 * r0, "reconstruction loss {r0} → {r1}");
+}
+
+#[test]
+fn translate_skips_finished_outputs_names_bad_inputs_and_shards() {
+    let dir = tempfile::tempdir().unwrap();
+    world(dir.path());
+    // A translator straight from a fresh tiny model: what it outputs does not matter here.
+    tch::manual_seed(0);
+    let model = ForkGan::new(&ForkGanConfig::tiny(), Device::Cpu);
+    let ck = dir.path().join("g.safetensors");
+    model.save(&ck, 0, &BTreeMap::from([("domain".to_string(), "night".to_string())])).unwrap();
+    let tr = Translator::load(&ck, Device::Cpu).unwrap();
+    assert_eq!(tr.domain, Some(Condition::Night));
+
+    let input = dir.path().join("images/train");
+    let out = dir.path().join("night");
+    let opts = |shard: Shard, skip_bad: bool| TranslateOptions {
+        input: input.clone(),
+        out: out.clone(),
+        condition: Condition::Night,
+        batch: 3,
+        shard,
+        resize_to_train: false,
+        skip_bad,
+    };
+    // One output finished before, and the temporary file of a killed write.
+    let finished = out.join("s000/000004.png");
+    std::fs::create_dir_all(finished.parent().unwrap()).unwrap();
+    std::fs::write(&finished, b"finished earlier").unwrap();
+    std::fs::write(out.join("s000/.000005.png.tmp-999"), b"partial").unwrap();
+    // A corrupt input.
+    std::fs::write(input.join("s000/000007.png"), b"\x89PNG broken").unwrap();
+
+    let e = translate(&tr, &opts(Shard::ALL, false), &|| {}).unwrap_err().to_string();
+    assert!(e.contains("000007.png") && e.contains("cannot read image"), "{e}");
+    // The batches before the bad one were written (atomically): the rerun skips them.
+    let written = md4all_dataset::folder::images_below(&out).unwrap().len();
+    assert!(written > 1, "{written}");
+    let r = translate(&tr, &opts(Shard::ALL, true), &|| {}).unwrap();
+    assert_eq!((r.inputs, r.skipped_existing, r.skipped_bad), (10, written, 1));
+    assert_eq!(r.translated + r.skipped_existing, 9);
+    assert_eq!(std::fs::read(&finished).unwrap(), b"finished earlier", "finished outputs are kept");
+    let t5 = image::open(out.join("s000/000005.png")).unwrap();
+    assert_eq!((t5.width(), t5.height()), (128, 64));
+    let records: Vec<md4all_dataset::manifest::Translation> =
+        md4all_dataset::manifest::read_jsonl(&out.join("translations.jsonl")).unwrap();
+    assert_eq!(records.len(), 9, "every existing output is listed");
+    assert!(records.iter().all(|r| r.condition == Condition::Night && out.join(&r.image).exists()));
+    // A second run does nothing new.
+    let again = translate(&tr, &opts(Shard::ALL, true), &|| {}).unwrap();
+    assert_eq!(again.translated, 0);
+
+    // Shards split a fresh output folder without overlap.
+    let out2 = dir.path().join("sharded");
+    let mut total = 0;
+    for i in 0..3 {
+        let o = TranslateOptions { out: out2.clone(), ..opts(Shard { index: i, count: 3 }, true) };
+        let r = translate(&tr, &o, &|| {}).unwrap();
+        total += r.translated + r.skipped_bad;
+        assert_eq!(r.skipped_existing, 0, "shard {i} found another shard's output");
+    }
+    assert_eq!(total, 10);
+    // Never inside the input folder.
+    let inside = TranslateOptions { out: input.join("sub"), ..opts(Shard::ALL, true) };
+    let e = translate(&tr, &inside, &|| {}).unwrap_err().to_string();
+    assert!(e.contains("lies inside the input folder"), "{e}");
+}
