@@ -63,6 +63,11 @@ pub struct LoaderConfig {
     /// A random `[height, width]` crop of every frame after the resize (ForkGAN's load → crop).
     #[serde(default)]
     pub random_crop: Option<[u32; 2]>,
+    /// Decoding threads: 0 = the global rayon pool, 1 = the producer thread alone, N = a pool
+    /// of N. On a CPU that also trains, 1 keeps the loader from fighting libtorch's OpenMP
+    /// threads for the cores (idle rayon workers spin, and OpenMP's barriers then wait on them).
+    #[serde(default)]
+    pub workers: usize,
 }
 
 impl LoaderConfig {
@@ -95,6 +100,7 @@ impl Default for LoaderConfig {
             prefetch: 2,
             skip_bad: false,
             random_crop: None,
+            workers: 0,
         }
     }
 }
@@ -244,10 +250,16 @@ impl Loader {
         let seed = self.seed;
         let skipped = Arc::clone(&self.skipped);
         let handle = std::thread::spawn(move || {
+            let pool =
+                (cfg.workers > 1).then(|| rayon::ThreadPoolBuilder::new().num_threads(cfg.workers).build());
             for batch in start..n_batches {
                 let entries = &order[batch * b..((batch + 1) * b).min(order.len())];
-                let items: Vec<Result<Item, LoaderError>> =
-                    entries.par_iter().map(|&e| load_item(&manifest, &cfg, seed, epoch, e)).collect();
+                let load = |&e: &usize| load_item(&manifest, &cfg, seed, epoch, e);
+                let items: Vec<Result<Item, LoaderError>> = match (&pool, cfg.workers) {
+                    (_, 1) => entries.iter().map(load).collect(),
+                    (Some(Ok(pool)), _) => pool.install(|| entries.par_iter().map(load).collect()),
+                    _ => entries.par_iter().map(load).collect(),
+                };
                 let mut ok = Vec::with_capacity(items.len());
                 let mut failure = None;
                 for it in items {
@@ -263,10 +275,13 @@ impl Loader {
                         }
                     }
                 }
+                // Items, not tensors, cross the channel: libtorch is only called on the trainer's
+                // thread (a libtorch call here would start a second OpenMP team whose idle
+                // threads compete with the trainer's for the cores).
                 let msg = match failure {
                     Some(e) => Err(e),
                     None if ok.is_empty() => continue,
-                    None => Ok(collate(epoch, batch, ok, &cfg)),
+                    None => Ok((batch, ok)),
                 };
                 let stop = msg.is_err();
                 if tx.send(msg).is_err() || stop {
@@ -274,20 +289,24 @@ impl Loader {
                 }
             }
         });
-        BatchIter { rx, _handle: handle }
+        BatchIter { rx, epoch, cfg: self.config.clone(), _handle: handle }
     }
 }
 
-/// The batches of one epoch, as the background producer delivers them.
+/// The batches of one epoch, as the background producer delivers them (collated into tensors
+/// on the calling thread).
 pub struct BatchIter {
-    rx: Receiver<Result<Batch, LoaderError>>,
+    rx: Receiver<Result<(usize, Vec<Item>), LoaderError>>,
+    epoch: u64,
+    cfg: LoaderConfig,
     _handle: std::thread::JoinHandle<()>,
 }
 
 impl Iterator for BatchIter {
     type Item = Result<Batch, LoaderError>;
     fn next(&mut self) -> Option<Self::Item> {
-        self.rx.recv().ok()
+        let msg = self.rx.recv().ok()?;
+        Some(msg.map(|(batch, items)| collate(self.epoch, batch, items, &self.cfg)))
     }
 }
 

@@ -2,6 +2,7 @@
 //! day→adverse translators whose outputs md4all-AD and md4all-DD train on. See
 //! `../shared/spec/forkgan.md`; this crate implements its md4all preset (the PyTorch port's
 //! architecture and losses, with our decisions).
+pub mod bench;
 pub mod config;
 pub mod discriminator;
 pub mod generator;

@@ -36,6 +36,22 @@ enum Command {
     Train(TrainArgs),
     /// Translate a folder or a manifest with a trained translator.
     Translate(TranslateArgs),
+    /// Training steps/s and translate images/s with peak memory, as JSON.
+    Bench(BenchArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct BenchArgs {
+    #[arg(long, default_value = "md4all")]
+    preset: String,
+    /// Size HxW (default: the preset's training size).
+    #[arg(long)]
+    size: Option<String>,
+    #[arg(long, default_value_t = 1)]
+    batch: usize,
+    /// Timed steps (after one warm-up).
+    #[arg(long, default_value_t = 3)]
+    steps: usize,
 }
 
 #[derive(Debug, clap::Args)]
@@ -261,6 +277,18 @@ fn info_cmd(rt: &RuntimeArgs, args: &InfoArgs, model: bool, preset: &str) -> any
     Ok(())
 }
 
+fn bench_cmd(rt: &RuntimeArgs, a: &BenchArgs) -> anyhow::Result<()> {
+    let mut cfg =
+        ForkGanConfig::preset(&a.preset).with_context(|| format!("unknown preset '{}'", a.preset))?;
+    if let Some(s) = &a.size {
+        let (h, w) = parse_hw(s)?;
+        (cfg.height, cfg.width, cfg.load_height, cfg.load_width) = (h, w, h, w);
+    }
+    let report = md4all_forkgan::bench::bench(&cfg, a.batch, a.steps, rt.device()?);
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}
+
 fn main() {
     let args = Cli::parse();
     cli::exit_on_error(|| {
@@ -269,6 +297,7 @@ fn main() {
             Command::Info { args: a, model, preset } => info_cmd(&args.runtime, a, *model, preset),
             Command::Train(a) => train_cmd(&args.runtime, a),
             Command::Translate(a) => translate_cmd(&args.runtime, a),
+            Command::Bench(a) => bench_cmd(&args.runtime, a),
         }
     });
 }

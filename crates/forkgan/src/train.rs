@@ -56,6 +56,9 @@ fn loader_config(cfg: &ForkGanConfig) -> LoaderConfig {
         shuffle: true,
         drop_last: true,
         random_crop: Some([cfg.height, cfg.width]),
+        // A batch of one or two images decodes in the producer thread alone, leaving the cores
+        // to libtorch (see `LoaderConfig::workers`).
+        workers: if cfg.batch_size <= 2 { 1 } else { 0 },
         ..LoaderConfig::default()
     }
 }
@@ -113,6 +116,10 @@ pub struct TrainReport {
     pub steps_per_epoch: u64,
     pub seconds: f64,
     pub steps_per_second: f64,
+    /// Time spent waiting for data, in the training step itself, and on logs/samples/checkpoints.
+    pub data_seconds: f64,
+    pub step_seconds: f64,
+    pub io_seconds: f64,
     pub last_checkpoint: Option<String>,
     pub first_losses: BTreeMap<String, f64>,
     pub last_losses: BTreeMap<String, f64>,
@@ -185,12 +192,18 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
     let mut first = BTreeMap::new();
     let mut last = BTreeMap::new();
     let mut last_ck = None;
+    let (mut data_s, mut step_s, mut io_s) = (0.0, 0.0, 0.0);
     for step in start..total {
         let epoch = step / steps_per_epoch;
         let lr = schedule.lr(cfg.lr, epoch);
+        let t_data = std::time::Instant::now();
         let x = (xs.next()? * 2.0 - 1.0).to_device(opts.device);
         let y = (ys.next()? * 2.0 - 1.0).to_device(opts.device);
+        let t_step = std::time::Instant::now();
+        data_s += (t_step - t_data).as_secs_f64();
         let (losses, visuals) = model.train_step(&x, &y, step, lr);
+        let t_io = std::time::Instant::now();
+        step_s += (t_io - t_step).as_secs_f64();
         if !losses.g_total.is_finite() || !losses.d_translation.is_finite() {
             bail!("step {step}: the losses are not finite ({losses:?}); the last good checkpoint is kept");
         }
@@ -220,6 +233,7 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
             model.save(&path, done, &meta)?;
             last_ck = Some(path.display().to_string());
         }
+        io_s += t_io.elapsed().as_secs_f64();
     }
     bar.finish_and_clear();
     let secs = t0.elapsed().as_secs_f64();
@@ -231,6 +245,9 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
         steps_per_epoch,
         seconds: secs,
         steps_per_second: done as f64 / secs.max(1e-9),
+        data_seconds: data_s,
+        step_seconds: step_s,
+        io_seconds: io_s,
         last_checkpoint: last_ck
             .or_else(|| RunDir::latest_checkpoint(&opts.run).map(|p| p.display().to_string())),
         first_losses: first,

@@ -84,10 +84,33 @@ pub fn load_cuda() -> &'static CudaLoad {
     })
 }
 
-/// Start-up of every binary and GPU test: the CUDA hook, then the torch thread count (if
-/// given), then the seeds. The order matters: libtorch seeds CUDA generators only if CUDA is
+/// Flushes denormal floats to zero (FTZ and DAZ in MXCSR, what `torch.set_flush_denormal(True)`
+/// does) on this thread and every thread it creates afterwards — libtorch's OpenMP pool among
+/// them. GAN training on CPU otherwise slows down several-fold once gradients underflow.
+/// Returns whether the CPU supports it.
+pub fn flush_denormals() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        // SAFETY: SSE is baseline on x86_64; setting bits 15 (FTZ) and 6 (DAZ) of MXCSR only
+        // changes how this thread rounds tiny floats.
+        #[allow(deprecated)]
+        unsafe {
+            use std::arch::x86_64::{_mm_getcsr, _mm_setcsr};
+            _mm_setcsr(_mm_getcsr() | 0x8040);
+        }
+        true
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Start-up of every binary and GPU test: denormals flushed, the CUDA hook, then the torch
+/// thread count (if given), then the seeds. The order matters: libtorch seeds CUDA generators only if CUDA is
 /// available when `manual_seed` runs.
 pub fn startup(threads: Option<usize>, seed: Option<u64>) -> &'static CudaLoad {
+    flush_denormals();
     let load = load_cuda();
     if let Some(n) = threads {
         tch::set_num_threads(n.max(1) as i32);
