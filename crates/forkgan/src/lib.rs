@@ -5,6 +5,7 @@
 pub mod bench;
 pub mod config;
 pub mod discriminator;
+pub mod eval;
 pub mod generator;
 pub mod losses;
 pub mod model;

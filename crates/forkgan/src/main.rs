@@ -38,6 +38,25 @@ enum Command {
     Translate(TranslateArgs),
     /// Training steps/s and translate images/s with peak memory, as JSON.
     Bench(BenchArgs),
+    /// PSNR/SSIM against the synthetic world's oracle translations, with two baselines.
+    Eval(EvalArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct EvalArgs {
+    /// The synthetic world (rendered with oracle translations).
+    #[arg(long, default_value = "data/synth-tiny")]
+    world: PathBuf,
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// The run to evaluate (default runs/forkgan-<domain>); the report goes to its eval/.
+    #[arg(long)]
+    run: Option<PathBuf>,
+    #[arg(long, default_value = "night")]
+    domain: String,
+    /// At most this many oracle pairs.
+    #[arg(long, default_value_t = 200)]
+    pairs: usize,
 }
 
 #[derive(Debug, clap::Args)]
@@ -289,6 +308,27 @@ fn bench_cmd(rt: &RuntimeArgs, a: &BenchArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn eval_cmd(rt: &RuntimeArgs, a: &EvalArgs) -> anyhow::Result<()> {
+    let domain: Condition = a.domain.parse()?;
+    let run = a.run.clone().unwrap_or_else(|| PathBuf::from(format!("runs/forkgan-{domain}")));
+    let ckpt = match &a.checkpoint {
+        Some(c) => c.clone(),
+        None => newest_checkpoint(&run)?,
+    };
+    let tr = Translator::load(&ckpt, rt.device()?)?;
+    let condition = tr.domain.unwrap_or(domain);
+    let report = md4all_forkgan::eval::evaluate(&tr, &a.world, condition, a.pairs)?;
+    let md = report.markdown();
+    if run.join("config.toml").exists() {
+        let dir = run.join("eval");
+        std::fs::create_dir_all(&dir)?;
+        md4all_runtime::fsutil::write_atomic(&dir.join(format!("translation-{condition}.json")), serde_json::to_string_pretty(&report)?.as_bytes())?;
+        md4all_runtime::fsutil::write_atomic(&dir.join(format!("translation-{condition}.md")), md.as_bytes())?;
+    }
+    print!("{md}");
+    Ok(())
+}
+
 fn main() {
     let args = Cli::parse();
     cli::exit_on_error(|| {
@@ -298,6 +338,7 @@ fn main() {
             Command::Train(a) => train_cmd(&args.runtime, a),
             Command::Translate(a) => translate_cmd(&args.runtime, a),
             Command::Bench(a) => bench_cmd(&args.runtime, a),
+            Command::Eval(a) => eval_cmd(&args.runtime, a),
         }
     });
 }
