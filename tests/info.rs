@@ -41,3 +41,10 @@ fn device_cuda_without_cuda_is_a_clear_error() {
     assert_eq!(out.status.code(), Some(2), "clap rejects a bad --device");
     assert!(String::from_utf8_lossy(&out.stderr).contains("unknown device 'tpu'"));
 }
+
+#[test]
+fn forkgan_info_prints_parameter_counts() {
+    let out = run_ok("forkgan", &["info", "--model", "--preset", "md4all"]);
+    assert!(out.contains("netG_A.model_enc") && out.contains("6276288"), "{out}");
+    assert!(out.contains("netDC") && out.contains("1032833"), "{out}");
+}
