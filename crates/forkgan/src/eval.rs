@@ -83,7 +83,9 @@ impl Histograms {
         let mut out = img.clone();
         for c in 0..3 {
             let (src, dst) = (Self::cdf(&own.0[c]), Self::cdf(&self.0[c]));
-            let lut: Vec<f32> = (0..256).map(|v| dst.iter().position(|&q| q >= src[v]).unwrap_or(255) as f32 / 255.0).collect();
+            let lut: Vec<f32> = (0..256)
+                .map(|v| dst.iter().position(|&q| q >= src[v]).unwrap_or(255) as f32 / 255.0)
+                .collect();
             for x in &mut out.data[c * n..(c + 1) * n] {
                 *x = lut[(*x * 255.0).round().clamp(0.0, 255.0) as usize];
             }
@@ -135,7 +137,12 @@ fn to_tensor(p: &Planar) -> Tensor {
 }
 
 /// Evaluates `tr` on the oracle pairs of the synthetic world in `world` for `condition`.
-pub fn evaluate(tr: &Translator, world: &Path, condition: Condition, max_pairs: usize) -> anyhow::Result<EvalReport> {
+pub fn evaluate(
+    tr: &Translator,
+    world: &Path,
+    condition: Condition,
+    max_pairs: usize,
+) -> anyhow::Result<EvalReport> {
     let train = Manifest::read(&world.join("train.jsonl"))?;
     let domain = Manifest::read(&world.join(format!("gan-{condition}.jsonl")))
         .with_context(|| format!("the world in {} has no unpaired {condition} set", world.display()))?;
@@ -145,14 +152,19 @@ pub fn evaluate(tr: &Translator, world: &Path, condition: Condition, max_pairs: 
         let (img, _) = augment::load(&p, &Crop::default(), s.width, s.height)?;
         target.add(&img);
     }
-    let pairs: Vec<_> = train.samples.iter().filter(|s| s.translations.contains_key(&condition)).take(max_pairs).collect();
+    let pairs: Vec<_> =
+        train.samples.iter().filter(|s| s.translations.contains_key(&condition)).take(max_pairs).collect();
     if pairs.is_empty() {
-        bail!("{}: no sample has an oracle {condition} translation (render the world with oracle = true)", world.display());
+        bail!(
+            "{}: no sample has an oracle {condition} translation (render the world with oracle = true)",
+            world.display()
+        );
     }
     let (mut g, mut u, mut h) = (Scores::default(), Scores::default(), Scores::default());
     for s in &pairs {
         let (day, _) = augment::load(&train.resolve(&s.image), &Crop::default(), s.width, s.height)?;
-        let (oracle, _) = augment::load(&train.resolve(&s.translations[&condition]), &Crop::default(), s.width, s.height)?;
+        let (oracle, _) =
+            augment::load(&train.resolve(&s.translations[&condition]), &Crop::default(), s.width, s.height)?;
         let (d, o) = (to_tensor(&day), to_tensor(&oracle));
         let x = d.unsqueeze(0).to_device(tr.device) * 2.0 - 1.0;
         let t = tch::no_grad(|| crate::generator::translate_any_size(&tr.generator, &x));
@@ -176,7 +188,15 @@ pub fn evaluate(tr: &Translator, world: &Path, condition: Condition, max_pairs: 
     } else {
         "ForkGAN does NOT beat both baselines: as a translator it has learned nothing a histogram match does not give (train longer, or wider).".to_string()
     };
-    Ok(EvalReport { condition, pairs: pairs.len(), forkgan: g, untranslated: u, histogram_match: h, beats_baselines: beats, verdict })
+    Ok(EvalReport {
+        condition,
+        pairs: pairs.len(),
+        forkgan: g,
+        untranslated: u,
+        histogram_match: h,
+        beats_baselines: beats,
+        verdict,
+    })
 }
 
 #[cfg(test)]

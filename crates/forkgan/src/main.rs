@@ -322,8 +322,14 @@ fn eval_cmd(rt: &RuntimeArgs, a: &EvalArgs) -> anyhow::Result<()> {
     if run.join("config.toml").exists() {
         let dir = run.join("eval");
         std::fs::create_dir_all(&dir)?;
-        md4all_runtime::fsutil::write_atomic(&dir.join(format!("translation-{condition}.json")), serde_json::to_string_pretty(&report)?.as_bytes())?;
-        md4all_runtime::fsutil::write_atomic(&dir.join(format!("translation-{condition}.md")), md.as_bytes())?;
+        md4all_runtime::fsutil::write_atomic(
+            &dir.join(format!("translation-{condition}.json")),
+            serde_json::to_string_pretty(&report)?.as_bytes(),
+        )?;
+        md4all_runtime::fsutil::write_atomic(
+            &dir.join(format!("translation-{condition}.md")),
+            md.as_bytes(),
+        )?;
     }
     print!("{md}");
     Ok(())
