@@ -151,15 +151,6 @@ fn check_cmd(a: &CheckArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn parse_hw(s: &str) -> anyhow::Result<(u32, u32)> {
-    let (h, w) =
-        s.split_once(['x', 'X']).with_context(|| format!("size '{s}': expected HxW, e.g. 320x576"))?;
-    Ok((
-        h.trim().parse().with_context(|| format!("size '{s}': bad height"))?,
-        w.trim().parse().with_context(|| format!("size '{s}': bad width"))?,
-    ))
-}
-
 fn stats_cmd(a: &StatsArgs) -> anyhow::Result<()> {
     use md4all_dataset::translations::{attach, TranslationSource};
     let mut m = md4all_dataset::Manifest::read(&a.manifest)?;
@@ -185,11 +176,11 @@ fn bench_cmd(a: &BenchArgs) -> anyhow::Result<()> {
     if let Some(n) = a.workers {
         rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("setting the worker count")?;
     }
-    let (h, w) = parse_hw(&a.size)?;
+    let (h, w) = cli::parse_hw(&a.size)?;
     let manifest = match &a.manifest {
         Some(m) => m.clone(),
         None => {
-            let (sh, sw) = parse_hw(&a.source_size)?;
+            let (sh, sw) = cli::parse_hw(&a.source_size)?;
             let dir = PathBuf::from(format!("data/bench-loader-{sh}x{sw}"));
             let cfg = SynthConfig {
                 height: sh,

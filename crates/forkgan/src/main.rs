@@ -8,7 +8,7 @@ use md4all_forkgan::train::{DataConfig, RunConfig, TrainOptions};
 use md4all_forkgan::translate::{Shard, TranslateOptions};
 use md4all_forkgan::ForkGanConfig;
 use md4all_runtime::cli::{self, InfoArgs, RuntimeArgs};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// ForkGAN translators from day-clear to night, rain, fog and snow (md4all).
 #[derive(Debug, Parser)]
@@ -42,18 +42,47 @@ enum Command {
     Eval(EvalArgs),
 }
 
+/// Which translator: a checkpoint, or the newest checkpoint of a run.
+#[derive(Debug, clap::Args)]
+struct CheckpointArgs {
+    /// The checkpoint (default: the newest of --run).
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// The run (default runs/forkgan-<domain>).
+    #[arg(long)]
+    run: Option<PathBuf>,
+    /// The adverse domain, when the checkpoint does not record it.
+    #[arg(long, default_value = "night")]
+    domain: String,
+}
+
+impl CheckpointArgs {
+    /// `(checkpoint, run folder, domain)`.
+    fn resolve(&self) -> anyhow::Result<(PathBuf, PathBuf, Condition)> {
+        let domain: Condition = self.domain.parse()?;
+        let run = self.run.clone().unwrap_or_else(|| PathBuf::from(format!("runs/forkgan-{domain}")));
+        let ckpt = match &self.checkpoint {
+            Some(c) => c.clone(),
+            None => md4all_runtime::RunDir::latest_checkpoint(&run).with_context(|| {
+                format!(
+                    "{} holds no checkpoint: train first (forkgan train --run {}) or pass --checkpoint",
+                    run.display(),
+                    run.display()
+                )
+            })?,
+        };
+        Ok((ckpt, run, domain))
+    }
+}
+
 #[derive(Debug, clap::Args)]
 struct EvalArgs {
     /// The synthetic world (rendered with oracle translations).
     #[arg(long, default_value = "data/synth-tiny")]
     world: PathBuf,
-    #[arg(long)]
-    checkpoint: Option<PathBuf>,
-    /// The run to evaluate (default runs/forkgan-<domain>); the report goes to its eval/.
-    #[arg(long)]
-    run: Option<PathBuf>,
-    #[arg(long, default_value = "night")]
-    domain: String,
+    /// The report goes to the run's eval/.
+    #[command(flatten)]
+    translator: CheckpointArgs,
     /// At most this many oracle pairs.
     #[arg(long, default_value_t = 200)]
     pairs: usize,
@@ -122,14 +151,8 @@ struct TranslateArgs {
     /// Output folder: translations under the inputs' relative paths, plus translations.jsonl.
     #[arg(long)]
     out: PathBuf,
-    /// The checkpoint (default: the newest of --run).
-    #[arg(long)]
-    checkpoint: Option<PathBuf>,
-    /// The run whose newest checkpoint translates (default runs/forkgan-<domain>).
-    #[arg(long)]
-    run: Option<PathBuf>,
-    #[arg(long, default_value = "night")]
-    domain: String,
+    #[command(flatten)]
+    translator: CheckpointArgs,
     #[arg(long, default_value_t = 4)]
     batch: usize,
     /// I/N: translate every N-th input from the I-th (for job arrays).
@@ -141,11 +164,6 @@ struct TranslateArgs {
     /// Skip (and count) inputs that fail to decode instead of stopping.
     #[arg(long)]
     skip_bad: bool,
-}
-
-fn parse_hw(s: &str) -> anyhow::Result<(u32, u32)> {
-    let (h, w) = s.split_once(['x', 'X']).with_context(|| format!("--size '{s}': expected HxW"))?;
-    Ok((h.trim().parse().context("--size: bad height")?, w.trim().parse().context("--size: bad width")?))
 }
 
 /// The synthetic world of `preset`, rendered on first use.
@@ -216,7 +234,7 @@ fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
             model = table.try_into().with_context(|| format!("{}: not a ForkGAN config", p.display()))?;
         }
         if let Some(s) = &a.size {
-            let (h, w) = parse_hw(s)?;
+            let (h, w) = cli::parse_hw(s)?;
             (model.height, model.width, model.load_height, model.load_width) = (h, w, h, w);
         }
         if let Some(e) = a.epochs {
@@ -233,24 +251,8 @@ fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn newest_checkpoint(run: &Path) -> anyhow::Result<PathBuf> {
-    md4all_runtime::RunDir::latest_checkpoint(run).with_context(|| {
-        format!(
-            "{} holds no checkpoint: train first (forkgan train --run {}) or pass --checkpoint",
-            run.display(),
-            run.display()
-        )
-    })
-}
-
 fn translate_cmd(rt: &RuntimeArgs, a: &TranslateArgs) -> anyhow::Result<()> {
-    let domain: Condition = a.domain.parse()?;
-    let ckpt = match &a.checkpoint {
-        Some(c) => c.clone(),
-        None => newest_checkpoint(
-            &a.run.clone().unwrap_or_else(|| PathBuf::from(format!("runs/forkgan-{domain}"))),
-        )?,
-    };
+    let (ckpt, _, domain) = a.translator.resolve()?;
     let tr = Translator::load(&ckpt, rt.device()?)?;
     let condition = tr.domain.unwrap_or(domain);
     let opts = TranslateOptions {
@@ -300,7 +302,7 @@ fn bench_cmd(rt: &RuntimeArgs, a: &BenchArgs) -> anyhow::Result<()> {
     let mut cfg =
         ForkGanConfig::preset(&a.preset).with_context(|| format!("unknown preset '{}'", a.preset))?;
     if let Some(s) = &a.size {
-        let (h, w) = parse_hw(s)?;
+        let (h, w) = cli::parse_hw(s)?;
         (cfg.height, cfg.width, cfg.load_height, cfg.load_width) = (h, w, h, w);
     }
     let report = md4all_forkgan::bench::bench(&cfg, a.batch, a.steps, rt.device()?);
@@ -309,12 +311,7 @@ fn bench_cmd(rt: &RuntimeArgs, a: &BenchArgs) -> anyhow::Result<()> {
 }
 
 fn eval_cmd(rt: &RuntimeArgs, a: &EvalArgs) -> anyhow::Result<()> {
-    let domain: Condition = a.domain.parse()?;
-    let run = a.run.clone().unwrap_or_else(|| PathBuf::from(format!("runs/forkgan-{domain}")));
-    let ckpt = match &a.checkpoint {
-        Some(c) => c.clone(),
-        None => newest_checkpoint(&run)?,
-    };
+    let (ckpt, run, domain) = a.translator.resolve()?;
     let tr = Translator::load(&ckpt, rt.device()?)?;
     let condition = tr.domain.unwrap_or(domain);
     let report = md4all_forkgan::eval::evaluate(&tr, &a.world, condition, a.pairs)?;

@@ -52,6 +52,16 @@ pub fn info(runtime: &RuntimeArgs, binary: &str, args: &InfoArgs) -> anyhow::Res
     Ok(())
 }
 
+/// Parses a size `HxW` (e.g. `320x576`).
+pub fn parse_hw(s: &str) -> anyhow::Result<(u32, u32)> {
+    use anyhow::Context;
+    let (h, w) =
+        s.split_once(['x', 'X']).with_context(|| format!("size '{s}': expected HxW, e.g. 320x576"))?;
+    let h = h.trim().parse().with_context(|| format!("size '{s}': bad height"))?;
+    let w = w.trim().parse().with_context(|| format!("size '{s}': bad width"))?;
+    Ok((h, w))
+}
+
 /// One line for an error and its causes, `: `-joined; a cause already spelled out by the message
 /// before it (library errors often include their source) is not repeated.
 pub fn one_line(e: &anyhow::Error) -> String {
@@ -83,6 +93,14 @@ mod tests {
     struct Read {
         path: String,
         source: std::io::Error,
+    }
+
+    #[test]
+    fn sizes_parse() {
+        assert_eq!(super::parse_hw("320x576").unwrap(), (320, 576));
+        assert_eq!(super::parse_hw(" 64 X 192").unwrap(), (64, 192));
+        assert!(super::parse_hw("320").unwrap_err().to_string().contains("expected HxW"));
+        assert!(super::parse_hw("ax5").is_err());
     }
 
     #[test]
