@@ -147,11 +147,10 @@ impl Sequence {
         let k = cfg.intrinsics();
         let mut cameras = Vec::with_capacity(frames as usize);
         let mut s = 0.0f64;
-        for (i, v) in speeds.iter().enumerate() {
+        for i in 0..speeds.len() {
             if i > 0 {
                 s += (speeds[i - 1] * dt) as f64;
             }
-            let _ = v;
             let z = z_at(s);
             let pos = v3(road.center_x(z) + LANE_OFFSET, cfg.camera_height, z);
             cameras.push(Camera::level(pos, road.heading(z), k, cfg.width, cfg.height));

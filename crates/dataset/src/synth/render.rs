@@ -152,20 +152,19 @@ fn sky_overcast(view: V3) -> V3 {
 }
 
 /// The light sources of a night frame.
-pub struct NightLights<'a> {
+pub struct NightLights {
     pub headlights: [(V3, V3); 2],
     pub lamps: Vec<V3>,
-    _world: &'a World,
 }
 
-impl<'a> NightLights<'a> {
-    pub fn new(world: &'a World, cam: &Camera) -> Self {
+impl NightLights {
+    pub fn new(world: &World, cam: &Camera) -> Self {
         let down_tilt = 0.07;
         let dir = (cam.forward + cam.down * down_tilt).normalized();
         let base = cam.pos + cam.down * 0.8 + cam.forward * 0.5;
         let headlights = [(base - cam.right * 0.75, dir), (base + cam.right * 0.75, dir)];
         let lamps = world.lamps.iter().map(|l| l.pos).filter(|p| (*p - cam.pos).len() < 90.0).collect();
-        Self { headlights, lamps, _world: world }
+        Self { headlights, lamps }
     }
 }
 
