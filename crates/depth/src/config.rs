@@ -1,0 +1,332 @@
+//! The typed configuration of a depth run: every hyperparameter is a field with md4all's value
+//! as its default (depth.md §3, §11), written into the run's `config.toml` and reloaded with the
+//! checkpoint. Presets: [`DepthConfig::md4all`] (the paper: ResNet-18 at 320×576, batch 16,
+//! 20 epochs — GPU work), [`DepthConfig::demo`] and [`DepthConfig::tiny`] (narrow CPU presets,
+//! compute-budget.md).
+use crate::decoder::DecoderChannels;
+use crate::geometry::{Padding, PoseParameterization};
+use crate::resnet::ResNetConfig;
+use md4all_dataset::augment::{JitterConfig, NoiseConfig};
+use md4all_dataset::normalize::{DaytimeStats, Normalization};
+use md4all_dataset::Condition;
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+
+/// Which model and objective a run trains (depth.md §2, §4, §5).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// Monodepth2 + weak velocity supervision on day-clear samples only.
+    Baseline,
+    /// md4all-AD: translated keyframes into the depth net with probability `mix`, every loss on
+    /// the original easy frames.
+    Ad,
+    /// md4all-DD: a frozen day-trained teacher on the original image supervises the student on
+    /// the mixed one; absRel between their depths is the only loss.
+    Dd,
+}
+
+impl Method {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Baseline => "baseline",
+            Self::Ad => "md4all-AD",
+            Self::Dd => "md4all-DD",
+        }
+    }
+    /// Whether the method mixes translations into the depth input.
+    pub fn mixes(&self) -> bool {
+        matches!(self, Self::Ad | Self::Dd)
+    }
+}
+
+/// How the disparity of scale s reaches the full resolution (§2.4).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DisparityUpsampling {
+    /// md4all: the scaled disparity d_s, nearest.
+    #[default]
+    Nearest,
+    /// Monodepth2: the sigmoid σ_s, bilinear (align corners false), before disp_to_depth.
+    Bilinear,
+}
+
+/// The networks (§1).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// Depth encoder. md4all: ResNet-18, width 64.
+    pub encoder: ResNetConfig,
+    /// Pose encoder (a separate ResNet with a 6-channel input). md4all: ResNet-18, width 64.
+    pub pose_encoder: ResNetConfig,
+    /// Depth decoder channels. Monodepth2: [16, 32, 64, 128, 256].
+    pub decoder_channels: DecoderChannels,
+    /// Depth range of disp_to_depth. md4all: 0.1–80 m.
+    pub min_depth: f64,
+    pub max_depth: f64,
+    /// md4all: Euler; Monodepth2: axis-angle.
+    pub pose_parameterization: PoseParameterization,
+    /// md4all: pose pairs always [key, ref], M used directly. false = Monodepth2's temporal
+    /// order ([prev, key] for frame −1, inverted).
+    pub pose_key_first: bool,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        Self {
+            encoder: ResNetConfig::default(),
+            pose_encoder: ResNetConfig::default(),
+            decoder_channels: DecoderChannels::default(),
+            min_depth: crate::geometry::MIN_DEPTH,
+            max_depth: crate::geometry::MAX_DEPTH,
+            pose_parameterization: PoseParameterization::Euler,
+            pose_key_first: true,
+        }
+    }
+}
+
+/// Loss weights and the conventions where the references differ (§2, §11 decision 11).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LossConfig {
+    /// w_ph. 1 (baseline, AD); DD: 0.
+    pub photometric_weight: f64,
+    /// w_s, divided by 2^s at scale s. 1e-3.
+    pub smoothness_weight: f64,
+    /// w_v (weak velocity supervision). md4all: 0.02 (PackNet 0.1).
+    pub velocity_weight: f64,
+    /// w_sup of the distillation loss (DD). 1.
+    pub distillation_weight: f64,
+    pub disparity_upsampling: DisparityUpsampling,
+    /// Warping padding. md4all: zeros; Monodepth2: border.
+    pub padding: Padding,
+    /// Epsilon added to the projected z. md4all: 0; Monodepth2: 1e-7.
+    pub projection_eps: f64,
+}
+
+impl Default for LossConfig {
+    fn default() -> Self {
+        Self {
+            photometric_weight: 1.0,
+            smoothness_weight: 1e-3,
+            velocity_weight: 0.02,
+            distillation_weight: 1.0,
+            disparity_upsampling: DisparityUpsampling::Nearest,
+            padding: Padding::Zeros,
+            projection_eps: 0.0,
+        }
+    }
+}
+
+/// How the depth input is normalized (§6). The statistics of `daytime` come from the training
+/// set (`md4all-data stats`) and are written into the run's config.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum NormalizationMode {
+    /// 0.45 / 0.225 (the baseline).
+    Dataset,
+    /// Day or night statistics by the (target) condition label (md4all-AD/-DD).
+    Daytime,
+}
+
+/// The training recipe (§3).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    pub method: Method,
+    /// Network input size. md4all nuScenes: 320×576.
+    pub height: u32,
+    pub width: u32,
+    /// md4all: 16.
+    pub batch_size: usize,
+    /// md4all: 20.
+    pub epochs: u64,
+    /// Each epoch lists the training set this many times (md4all `TRAINING.REPEAT` = 2).
+    pub epoch_repeat: usize,
+    /// Adam, both groups (depth, pose). md4all: 2e-4.
+    pub lr: f64,
+    /// StepLR at each epoch end: ×`lr_gamma` every `lr_step_epochs`. md4all: 5, 0.5.
+    pub lr_step_epochs: u64,
+    pub lr_gamma: f64,
+    /// Probability x that the depth input is a translation (AD, DD). md4all nuScenes: 0.66.
+    pub mix_probability: f64,
+    /// Conditions whose translations the mixer may pick. md4all nuScenes: night, day-rain.
+    pub mix_conditions: Vec<Condition>,
+    pub normalization: NormalizationMode,
+    /// Colour jitter (p = 1, ±0.2, hue ±0.05), one draw per sample.
+    pub jitter: Option<JitterConfig>,
+    /// Noise on the network inputs (p = 0.5, U(0.005, 0.05)); off for RobotCar.
+    pub noise: NoiseConfig,
+    /// Horizontal flip probability. 0.5.
+    pub flip_probability: f64,
+    pub seed: u64,
+    /// Metrics every N steps, depth grids every M, a checkpoint every K (and at the end).
+    pub log_every: u64,
+    pub sample_every: u64,
+    pub checkpoint_every: u64,
+    /// Loader threads (see `LoaderConfig::workers`); 0 = the global pool.
+    pub workers: usize,
+    /// The day and night statistics of `daytime` normalization, computed from the training set
+    /// (with its translations) when the run is created.
+    #[serde(default)]
+    pub daytime_stats: Option<DaytimeStats>,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            method: Method::Baseline,
+            height: 320,
+            width: 576,
+            batch_size: 16,
+            epochs: 20,
+            epoch_repeat: 2,
+            lr: 2e-4,
+            lr_step_epochs: 5,
+            lr_gamma: 0.5,
+            mix_probability: 0.66,
+            mix_conditions: vec![Condition::Night, Condition::DayRain],
+            normalization: NormalizationMode::Dataset,
+            jitter: Some(JitterConfig::default()),
+            noise: NoiseConfig::default(),
+            flip_probability: 0.5,
+            seed: 42,
+            log_every: 50,
+            sample_every: 500,
+            checkpoint_every: 2000,
+            workers: 0,
+            daytime_stats: None,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// The normalization of the network inputs (§6).
+    pub fn input_normalization(&self) -> Normalization {
+        match (self.normalization, self.daytime_stats) {
+            (NormalizationMode::Daytime, Some(stats)) => Normalization::Daytime { stats },
+            (NormalizationMode::Daytime, None) => Normalization::Daytime { stats: DaytimeStats::nuscenes() },
+            (NormalizationMode::Dataset, _) => Normalization::Dataset,
+        }
+    }
+}
+
+/// What a run trains on.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataConfig {
+    /// The easy training manifest (day-clear samples with prev/next frames).
+    pub train: PathBuf,
+    /// Translation sources for AD/DD: translation manifests, `COND=FOLDER`, or `oracle` (the
+    /// translations the manifest embeds, e.g. the synthetic world's physically rendered twins).
+    #[serde(default)]
+    pub translations: Vec<String>,
+    /// md4all-DD's frozen teacher (a baseline checkpoint).
+    #[serde(default)]
+    pub teacher: Option<PathBuf>,
+    /// A torchvision ResNet state dict (safetensors) for both encoders; none = from scratch.
+    #[serde(default)]
+    pub encoder_weights: Option<PathBuf>,
+}
+
+/// A whole depth configuration: networks, losses, training, data.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DepthConfig {
+    pub model: ModelConfig,
+    pub loss: LossConfig,
+    pub train: TrainConfig,
+    #[serde(default)]
+    pub data: DataConfig,
+}
+
+impl DepthConfig {
+    /// The paper's recipe (md4all on nuScenes): ResNet-18 at 320×576, batch 16, 20 epochs.
+    pub fn md4all() -> Self {
+        Self {
+            model: ModelConfig::default(),
+            loss: LossConfig::default(),
+            train: TrainConfig::default(),
+            data: DataConfig::default(),
+        }
+    }
+
+    /// The CPU demo: ResNet-18 at width 16 on 64×192 frames, batch 4.
+    pub fn demo() -> Self {
+        let mut c = Self::md4all();
+        c.model.encoder.width = 16;
+        c.model.pose_encoder.width = 16;
+        c.train.height = 64;
+        c.train.width = 192;
+        c.train.batch_size = 4;
+        c.train.epochs = 30;
+        c.train.epoch_repeat = 1;
+        c.train.lr = 5e-4;
+        c.train.lr_step_epochs = 10;
+        c.train.log_every = 10;
+        c.train.sample_every = 100;
+        c.train.checkpoint_every = 200;
+        c.train.workers = 1;
+        c
+    }
+
+    /// Tests: width 8 on 64×96 frames, batch 2.
+    pub fn tiny() -> Self {
+        let mut c = Self::demo();
+        c.model.encoder.width = 8;
+        c.model.pose_encoder.width = 8;
+        c.model.decoder_channels = DecoderChannels([8, 8, 16, 16, 32]);
+        c.train.height = 64;
+        c.train.width = 96;
+        c.train.batch_size = 2;
+        c.train.epochs = 1;
+        c.train.log_every = 1;
+        c.train.sample_every = 2;
+        c.train.checkpoint_every = 2;
+        c
+    }
+
+    pub fn preset(name: &str) -> Result<Self, String> {
+        match name {
+            "md4all" => Ok(Self::md4all()),
+            "demo" => Ok(Self::demo()),
+            "tiny" => Ok(Self::tiny()),
+            other => Err(format!("unknown depth preset '{other}' (md4all, demo, tiny)")),
+        }
+    }
+
+    /// Sets the method and what follows from it: DD trains on the distillation loss alone, AD
+    /// and DD normalize by daytime.
+    pub fn with_method(mut self, method: Method) -> Self {
+        self.train.method = method;
+        match method {
+            Method::Baseline => self.train.normalization = NormalizationMode::Dataset,
+            Method::Ad => self.train.normalization = NormalizationMode::Daytime,
+            Method::Dd => {
+                self.train.normalization = NormalizationMode::Daytime;
+                self.loss.photometric_weight = 0.0;
+                self.loss.smoothness_weight = 0.0;
+                self.loss.velocity_weight = 0.0;
+                self.loss.distillation_weight = 1.0;
+            }
+        }
+        self
+    }
+
+    /// Checks what a config must satisfy before anything is built.
+    pub fn validate(&self) -> Result<(), String> {
+        self.model.encoder.blocks()?;
+        self.model.pose_encoder.blocks()?;
+        let (h, w) = (self.train.height, self.train.width);
+        if h % 32 != 0 || w % 32 != 0 || h == 0 || w == 0 {
+            return Err(format!("the input size {h}×{w} must be a positive multiple of 32 in both sides"));
+        }
+        if !(0.0..=1.0).contains(&self.train.mix_probability) {
+            return Err(format!("mix probability {} is not in [0, 1]", self.train.mix_probability));
+        }
+        if self.model.min_depth <= 0.0 || self.model.max_depth <= self.model.min_depth {
+            return Err(format!("bad depth range {}–{} m", self.model.min_depth, self.model.max_depth));
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,509 @@
+//! `md4all-depth train`: one trainer for the baseline (Monodepth2 + weak velocity supervision),
+//! md4all-AD and md4all-DD (depth.md §2–§5): the loader with the mixer, the losses, Adam with a
+//! depth and a pose group, StepLR at epoch ends, logs, depth grids, checkpoints and exact resume.
+use crate::config::{DepthConfig, DisparityUpsampling, Method};
+use crate::geometry::{disp_to_depth, intrinsics_matrix, warp};
+use crate::losses::{day_distillation, min_reprojection, photometric, smoothness, velocity};
+use crate::model::{self, DepthNet, LoadedDepthNet, PoseNet, DEPTH_PREFIX, KIND, POSE_PREFIX};
+use anyhow::{bail, Context};
+use md4all_dataset::loader::{Batch, Loader, LoaderConfig};
+use md4all_dataset::manifest::Manifest;
+use md4all_dataset::mix::Mixer;
+use md4all_dataset::normalize::Normalization;
+use md4all_dataset::translations::{attach, TranslationSource};
+use md4all_dataset::Condition;
+use md4all_runtime::checkpoint::{named_variables, Checkpoint};
+use md4all_runtime::images::{colorize_depth, grid, tensor_to_rgb};
+use md4all_runtime::{Adam, AdamConfig, LrSchedule, ParamGroup, RunDir};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use tch::nn::VarStore;
+use tch::{Device, Kind, Tensor};
+
+/// Reads the training manifest and attaches the translations the config names, keeping only the
+/// conditions the mixer may pick.
+pub fn training_manifest(cfg: &DepthConfig) -> anyhow::Result<Manifest> {
+    let path = &cfg.data.train;
+    let mut manifest =
+        Manifest::read(path).with_context(|| format!("training manifest {}", path.display()))?;
+    let keep_embedded = cfg.data.translations.iter().any(|t| t == "oracle");
+    if !keep_embedded {
+        for s in &mut manifest.samples {
+            s.translations.clear();
+        }
+    }
+    let sources: Vec<TranslationSource> = cfg
+        .data
+        .translations
+        .iter()
+        .filter(|t| *t != "oracle")
+        .map(|t| TranslationSource::parse(t))
+        .collect::<Result<_, _>>()?;
+    if !sources.is_empty() {
+        let report = attach(&mut manifest, &sources)?;
+        tracing::info!("translations: {}", report.summary());
+    }
+    let allowed = &cfg.train.mix_conditions;
+    for s in &mut manifest.samples {
+        s.translations.retain(|c, _| allowed.contains(c));
+    }
+    if cfg.train.method.mixes() {
+        let with = manifest.samples.iter().filter(|s| !s.translations.is_empty()).count();
+        if with == 0 {
+            bail!(
+                "{} needs translations of {:?} for its training samples: pass --translations (a \
+                 `forkgan translate` output, COND=FOLDER, or `oracle` for the translations the manifest embeds)",
+                cfg.train.method.name(),
+                allowed.iter().map(|c| c.to_string()).collect::<Vec<_>>()
+            );
+        }
+    }
+    if cfg.train.method == Method::Baseline {
+        for s in &mut manifest.samples {
+            s.translations.clear();
+        }
+    }
+    Ok(manifest)
+}
+
+/// The loader of a training run.
+pub fn loader_config(cfg: &DepthConfig) -> LoaderConfig {
+    let t = &cfg.train;
+    LoaderConfig {
+        height: t.height,
+        width: t.width,
+        batch_size: t.batch_size,
+        neighbours: t.method != Method::Dd,
+        depth: false,
+        jitter: t.jitter,
+        flip_probability: t.flip_probability,
+        noise: t.noise,
+        mix: t.method.mixes().then_some(Mixer { probability: t.mix_probability }),
+        normalization: t.input_normalization(),
+        shuffle: true,
+        drop_last: true,
+        repeat: t.epoch_repeat.max(1),
+        workers: t.workers,
+        ..LoaderConfig::default()
+    }
+}
+
+/// Normalizes a batch of [0, 1] images [B, 3, H, W] per sample by its condition label.
+pub fn normalize_batch(x: &Tensor, normalization: &Normalization, conditions: &[Condition]) -> Tensor {
+    match normalization {
+        Normalization::None => x.shallow_clone(),
+        Normalization::Dataset => (x - 0.45) / 0.225,
+        Normalization::Image => {
+            let mean = x.mean_dim([1i64, 2, 3].as_slice(), true, Kind::Float);
+            let std = x.std_dim([1i64, 2, 3].as_slice(), false, true).clamp_min(1e-6);
+            (x - mean) / std
+        }
+        Normalization::Daytime { stats } => {
+            let (mean, std): (Vec<f32>, Vec<f32>) = conditions
+                .iter()
+                .map(|c| {
+                    let s = stats.of(*c);
+                    (s.mean as f32, s.std as f32)
+                })
+                .unzip();
+            let b = conditions.len() as i64;
+            let mean = Tensor::from_slice(&mean).view([b, 1, 1, 1]).to_device(x.device());
+            let std = Tensor::from_slice(&std).view([b, 1, 1, 1]).to_device(x.device());
+            (x - mean) / std
+        }
+    }
+}
+
+/// The losses of one step, by name.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Losses {
+    pub total: f64,
+    pub photometric: f64,
+    pub smoothness: f64,
+    pub velocity: f64,
+    pub distillation: f64,
+    /// Share of pixels whose minimum is an identity term (the automask).
+    pub automask: f64,
+    /// Mean predicted translation norm to the neighbours (m) and the target's.
+    pub translation_norm: f64,
+    pub translation_target: f64,
+}
+
+impl Losses {
+    pub fn named(&self) -> Vec<(&'static str, f64)> {
+        vec![
+            ("loss/total", self.total),
+            ("loss/photometric", self.photometric),
+            ("loss/smoothness", self.smoothness),
+            ("loss/velocity", self.velocity),
+            ("loss/distillation", self.distillation),
+            ("train/automask_share", self.automask),
+            ("train/translation_norm", self.translation_norm),
+            ("train/translation_target", self.translation_target),
+        ]
+    }
+}
+
+/// What one forward pass produced, for logging and grids.
+pub struct StepOutput {
+    pub loss: Tensor,
+    pub losses: Losses,
+    /// Full-resolution depth of scale 0 [B, 1, H, W], and the teacher's (DD).
+    pub depth: Tensor,
+    pub teacher_depth: Option<Tensor>,
+}
+
+/// The networks and the optimizer of a run.
+pub struct DepthTrainer {
+    pub cfg: DepthConfig,
+    pub vs: VarStore,
+    pub depth: DepthNet,
+    /// None in DD, where no loss uses the pose (depth.md §11 proposal: skip it).
+    pub pose: Option<PoseNet>,
+    pub teacher: Option<LoadedDepthNet>,
+    pub opt: Adam,
+    pub device: Device,
+}
+
+impl DepthTrainer {
+    pub fn new(cfg: &DepthConfig, device: Device) -> anyhow::Result<Self> {
+        cfg.validate().map_err(anyhow::Error::msg)?;
+        let vs = VarStore::new(device);
+        let depth = DepthNet::new(&(vs.root() / DEPTH_PREFIX), &cfg.model).map_err(anyhow::Error::msg)?;
+        let pose = (cfg.train.method != Method::Dd)
+            .then(|| PoseNet::new(&(vs.root() / POSE_PREFIX), &cfg.model))
+            .transpose()
+            .map_err(anyhow::Error::msg)?;
+        if let Some(w) = &cfg.data.encoder_weights {
+            let n = model::load_torchvision_encoder(w, &vs, &format!("{DEPTH_PREFIX}.encoder.encoder"))?;
+            if pose.is_some() {
+                model::load_torchvision_encoder(w, &vs, &format!("{POSE_PREFIX}.encoder.encoder"))?;
+            }
+            tracing::info!("encoders initialised from {} ({n} tensors)", w.display());
+        }
+        let teacher = match (cfg.train.method, &cfg.data.teacher) {
+            (Method::Dd, Some(p)) => {
+                let mut t =
+                    LoadedDepthNet::load(p, device).with_context(|| format!("teacher {}", p.display()))?;
+                t.vs.freeze();
+                Some(t)
+            }
+            (Method::Dd, None) => bail!("md4all-DD needs a frozen baseline: pass --teacher CHECKPOINT"),
+            _ => None,
+        };
+        let groups = vec![
+            ParamGroup::from_var_store("depth", &vs, 1.0, |n| n.starts_with(DEPTH_PREFIX)),
+            ParamGroup::from_var_store("pose", &vs, 1.0, |n| n.starts_with(POSE_PREFIX)),
+        ];
+        let opt = Adam::new(AdamConfig::adam(cfg.train.lr, 0.9, 0.999), groups);
+        Ok(Self { cfg: cfg.clone(), vs, depth, pose, teacher, opt, device })
+    }
+
+    /// Forward pass and losses of one batch (train mode), without the update.
+    pub fn forward(&self, batch: &Batch) -> anyhow::Result<StepOutput> {
+        let dev = self.device;
+        let lc = &self.cfg.loss;
+        let mc = &self.cfg.model;
+        let sigmas = self.depth.forward_t(&batch.depth_input.to_device(dev), true);
+        let disps = self.depth.scaled_disparities(&sigmas);
+        let (h, w) = (self.cfg.train.height as i64, self.cfg.train.width as i64);
+        let full_depth = disps[0].reciprocal();
+        let zero = || Tensor::zeros([], (Kind::Float, dev));
+        if self.cfg.train.method == Method::Dd {
+            let teacher = self.teacher.as_ref().context("DD without a teacher")?;
+            let norm = teacher.config.train.input_normalization();
+            let input = normalize_batch(&batch.color[0], &norm, &batch.condition).to_device(dev);
+            let teacher_disps =
+                tch::no_grad(|| teacher.net.scaled_disparities(&teacher.net.forward_t(&input, false)));
+            let l = day_distillation(&disps, &teacher_disps);
+            let loss = &l * lc.distillation_weight;
+            let losses = Losses {
+                total: loss.double_value(&[]),
+                distillation: l.double_value(&[]),
+                ..Default::default()
+            };
+            return Ok(StepOutput {
+                loss,
+                losses,
+                depth: full_depth,
+                teacher_depth: Some(teacher_disps[0].reciprocal()),
+            });
+        }
+        let pose = self.pose.as_ref().context("a pose net")?;
+        let color: Vec<Tensor> = batch.color.iter().map(|c| c.to_device(dev)).collect();
+        let pose_in: Vec<Tensor> = batch.pose_inputs.iter().map(|c| c.to_device(dev)).collect();
+        let k = intrinsics_matrix(&batch.intrinsics.to_device(dev));
+        let mut transforms = Vec::new();
+        let mut translations = Vec::new();
+        for (f, previous) in [(1usize, true), (2usize, false)] {
+            let (m, t) = pose.transform(&pose_in[0], &pose_in[f], previous, mc, true);
+            transforms.push(m);
+            translations.push(t);
+        }
+        let n_scales = disps.len();
+        let (mut photo, mut smooth) = (zero(), zero());
+        let mut automask = 0.0;
+        for (s, (d, sigma)) in disps.iter().zip(&sigmas).enumerate() {
+            let d_full = match lc.disparity_upsampling {
+                DisparityUpsampling::Nearest => d.upsample_nearest2d([h, w], None, None),
+                DisparityUpsampling::Bilinear => {
+                    let sig = sigma.upsample_bilinear2d([h, w], false, None, None);
+                    disp_to_depth(&sig, mc.min_depth, mc.max_depth).0
+                }
+            };
+            let depth = d_full.reciprocal();
+            let mut errors = Vec::with_capacity(4);
+            for (i, f) in [1usize, 2].iter().enumerate() {
+                let warped = warp(&color[*f], &depth, &k, &transforms[i], lc.padding, lc.projection_eps);
+                errors.push(photometric(&warped, &color[0]));
+                errors.push(photometric(&color[*f], &color[0]));
+            }
+            let (l, _, argmin) = min_reprojection(&errors);
+            photo += l;
+            automask += (argmin.remainder(2).eq(1)).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]);
+            smooth += smoothness(&d_full, &color[0]) / 2f64.powi(s as i32);
+        }
+        let photo = photo / n_scales as f64;
+        let smooth = smooth / n_scales as f64;
+        let target = batch.translation.to_device(dev);
+        let vel = velocity(&translations, &target);
+        let loss =
+            &photo * lc.photometric_weight + &smooth * lc.smoothness_weight + &vel * lc.velocity_weight;
+        let norms: f64 = translations
+            .iter()
+            .map(|t| t.norm_scalaropt_dim(2, [1i64].as_slice(), false).mean(Kind::Float).double_value(&[]))
+            .sum::<f64>()
+            / 2.0;
+        let known = target.isfinite();
+        let target_mean = target.masked_select(&known).mean(Kind::Float).double_value(&[]);
+        let losses = Losses {
+            total: loss.double_value(&[]),
+            photometric: photo.double_value(&[]),
+            smoothness: smooth.double_value(&[]),
+            velocity: vel.double_value(&[]),
+            distillation: 0.0,
+            automask: automask / n_scales as f64,
+            translation_norm: norms,
+            translation_target: target_mean,
+        };
+        Ok(StepOutput { loss, losses, depth: full_depth, teacher_depth: None })
+    }
+
+    /// One training step at learning rate `lr`.
+    pub fn step(&mut self, batch: &Batch, lr: f64) -> anyhow::Result<StepOutput> {
+        let out = self.forward(batch)?;
+        self.opt.set_lr(lr);
+        self.opt.zero_grad();
+        out.loss.backward();
+        self.opt.step();
+        Ok(out)
+    }
+
+    fn state(&self) -> Vec<(String, Tensor)> {
+        let mut t = named_variables(&self.vs);
+        t.extend(self.opt.state_tensors("optimizer"));
+        t
+    }
+
+    /// Saves weights, optimizer moments, step and config.
+    pub fn save(&self, path: &Path, step: u64) -> anyhow::Result<()> {
+        let config = toml::to_string(&self.cfg)?;
+        let meta = BTreeMap::from([("method".to_string(), self.cfg.train.method.name().to_string())]);
+        Checkpoint::save(path, KIND, step, &config, &meta, &self.state())?;
+        Ok(())
+    }
+
+    /// Restores weights and optimizer state.
+    pub fn load(&mut self, ck: &Checkpoint) -> anyhow::Result<()> {
+        ck.load_into(&self.vs)?;
+        self.opt.load_state(ck, "optimizer")?;
+        Ok(())
+    }
+}
+
+/// Options of one `md4all-depth train` call.
+pub struct TrainOptions {
+    pub run: PathBuf,
+    pub resume: bool,
+    /// Stop after this many steps in total; None = the configured epochs.
+    pub max_steps: Option<u64>,
+    pub device: Device,
+    pub progress: bool,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainReport {
+    pub run: String,
+    pub method: String,
+    pub steps_done: u64,
+    pub total_steps: u64,
+    pub steps_per_epoch: u64,
+    pub seconds: f64,
+    pub samples_per_second: f64,
+    pub data_seconds: f64,
+    pub step_seconds: f64,
+    pub last_checkpoint: Option<String>,
+    pub first_losses: Losses,
+    pub last_losses: Losses,
+    pub translated_share: f64,
+}
+
+/// A grid row per sample (up to 4): clean key | depth input | predicted depth | teacher depth.
+fn depth_grid(batch: &Batch, out: &StepOutput) -> image::RgbImage {
+    let n = batch.len().min(4);
+    let mut rows = Vec::new();
+    for i in 0..n as i64 {
+        let key = tensor_to_rgb(&batch.color[0].get(i));
+        let input = batch.depth_input.get(i);
+        let (lo, hi) = (input.min(), input.max());
+        let shown = tensor_to_rgb(&((&input - &lo) / (hi - &lo).clamp_min(1e-6)));
+        let mut row = vec![key, shown];
+        for d in std::iter::once(&out.depth).chain(out.teacher_depth.as_ref()) {
+            let d = d.get(i).get(0).detach().to_device(Device::Cpu).contiguous();
+            let (h, w) = (d.size()[0] as u32, d.size()[1] as u32);
+            let v: Vec<f32> = Vec::try_from(d.flatten(0, -1)).expect("f32 depth");
+            row.push(colorize_depth(&v, w, h, 0));
+        }
+        rows.push(row);
+    }
+    grid(&rows, 2)
+}
+
+/// Trains (or resumes) a run. A new run computes the daytime statistics of its training set
+/// (for AD and DD) and writes the resolved config.
+pub fn train(config: Option<DepthConfig>, opts: &TrainOptions) -> anyhow::Result<TrainReport> {
+    let (cfg, mut run, start_ck) = if opts.resume {
+        let text = RunDir::read_config(&opts.run)?;
+        let cfg: DepthConfig =
+            toml::from_str(&text).with_context(|| format!("{}/config.toml", opts.run.display()))?;
+        let ck = match RunDir::latest_checkpoint(&opts.run) {
+            Some(p) => Some(Checkpoint::load(&p, Some(KIND))?),
+            None => None,
+        };
+        let step = ck.as_ref().map_or(0, |c| c.step);
+        (cfg, RunDir::resume(&opts.run, step)?, ck)
+    } else {
+        let mut cfg = config.context("a new run needs a config")?;
+        cfg.validate().map_err(anyhow::Error::msg)?;
+        if cfg.train.normalization == crate::config::NormalizationMode::Daytime
+            && cfg.train.daytime_stats.is_none()
+        {
+            let manifest = training_manifest(&cfg)?;
+            let stats = md4all_dataset::stats::compute(
+                &manifest,
+                Some(md4all_dataset::normalize::DaytimeStats::nuscenes()),
+            )?;
+            tracing::info!(
+                "daytime statistics: day {:.4}/{:.4}, night {:.4}/{:.4}",
+                stats.day.mean,
+                stats.day.std,
+                stats.night.mean,
+                stats.night.std
+            );
+            cfg.train.daytime_stats = Some(stats);
+        }
+        let text = toml::to_string(&cfg)?;
+        (cfg.clone(), RunDir::create(&opts.run, &text)?, None)
+    };
+    md4all_runtime::device::seed_all(cfg.train.seed);
+    let mut trainer = DepthTrainer::new(&cfg, opts.device)?;
+    let start = match &start_ck {
+        Some(ck) => {
+            let saved = model::checkpoint_config(ck)?;
+            if saved != cfg {
+                bail!("{}: the checkpoint's config differs from the run's config.toml", ck.path.display());
+            }
+            trainer.load(ck)?;
+            tracing::info!("resuming {} from step {}", opts.run.display(), ck.step);
+            ck.step
+        }
+        None => 0,
+    };
+    let manifest = training_manifest(&cfg)?;
+    let loader = Loader::new(manifest, loader_config(&cfg), cfg.train.seed);
+    let per_epoch = loader.batches_per_epoch() as u64;
+    if per_epoch == 0 {
+        bail!("{} has fewer samples than one batch ({})", cfg.data.train.display(), cfg.train.batch_size);
+    }
+    let epoch_total = per_epoch * cfg.train.epochs;
+    let total = opts.max_steps.map_or(epoch_total, |m| m.min(epoch_total));
+    let schedule = LrSchedule::Step { step_size: cfg.train.lr_step_epochs, gamma: cfg.train.lr_gamma };
+    let bar = md4all_runtime::logging::progress(total, cfg.train.method.name());
+    if !opts.progress {
+        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    bar.set_position(start);
+    let t0 = std::time::Instant::now();
+    let (mut first, mut last) = (None, Losses::default());
+    let (mut data_s, mut step_s) = (0.0, 0.0);
+    let (mut translated, mut seen) = (0usize, 0usize);
+    let mut last_ck = None;
+    let mut step = start;
+    let mut epoch = start / per_epoch;
+    let mut iter = loader.epoch(epoch, (start % per_epoch) as usize);
+    while step < total {
+        let t_data = std::time::Instant::now();
+        let batch = match iter.next() {
+            Some(b) => b?,
+            None => {
+                epoch += 1;
+                iter = loader.epoch(epoch, 0);
+                continue;
+            }
+        };
+        let t_step = std::time::Instant::now();
+        data_s += (t_step - t_data).as_secs_f64();
+        let lr = schedule.lr(cfg.train.lr, step / per_epoch);
+        let out = trainer.step(&batch, lr)?;
+        step_s += t_step.elapsed().as_secs_f64();
+        if !out.losses.total.is_finite() {
+            bail!(
+                "step {step}: the loss is not finite ({:?}); the run stops, the last good checkpoint is kept",
+                out.losses
+            );
+        }
+        translated += batch.translated.iter().filter(|t| t.is_some()).count();
+        seen += batch.len();
+        step += 1;
+        bar.inc(1);
+        bar.set_prefix(format!("loss {:.4}", out.losses.total));
+        if first.is_none() {
+            first = Some(out.losses.clone());
+        }
+        if step % cfg.train.log_every == 0 || step == total {
+            let mut values = out.losses.named();
+            values.push(("lr", lr));
+            values.push(("epoch", (step / per_epoch) as f64));
+            run.log(step, &values)?;
+        }
+        if step % cfg.train.sample_every == 0 || step == total {
+            run.log_image(step, "samples/key_input_depth", &depth_grid(&batch, &out))?;
+        }
+        if step % cfg.train.checkpoint_every == 0 || step == total {
+            let path = run.checkpoint_path(step);
+            trainer.save(&path, step)?;
+            last_ck = Some(path.display().to_string());
+        }
+        last = out.losses;
+    }
+    bar.finish_and_clear();
+    let secs = t0.elapsed().as_secs_f64();
+    let done = total.saturating_sub(start);
+    Ok(TrainReport {
+        run: opts.run.display().to_string(),
+        method: cfg.train.method.name().into(),
+        steps_done: done,
+        total_steps: total,
+        steps_per_epoch: per_epoch,
+        seconds: secs,
+        samples_per_second: (done as usize * cfg.train.batch_size) as f64 / secs.max(1e-9),
+        data_seconds: data_s,
+        step_seconds: step_s,
+        last_checkpoint: last_ck
+            .or_else(|| RunDir::latest_checkpoint(&opts.run).map(|p| p.display().to_string())),
+        first_losses: first.unwrap_or_default(),
+        last_losses: last,
+        translated_share: translated as f64 / seen.max(1) as f64,
+    })
+}
