@@ -12,6 +12,7 @@
 //! - [`metrics`], [`eval`]: the evaluation protocol and its report.
 pub mod config;
 pub mod decoder;
+pub mod eval;
 pub mod geometry;
 pub mod losses;
 pub mod metrics;

@@ -1,6 +1,14 @@
 //! `md4all-depth`: argument parsing and wiring only; the work is in the library.
+use anyhow::Context;
 use clap::{Parser, Subcommand};
+use md4all_dataset::manifest::Manifest;
+use md4all_dataset::synth;
+use md4all_depth::config::{DepthConfig, Method};
+use md4all_depth::eval::{self, Predictor};
+use md4all_depth::model::LoadedDepthNet;
+use md4all_depth::train::TrainOptions;
 use md4all_runtime::cli::{self, InfoArgs, RuntimeArgs};
+use std::path::PathBuf;
 
 /// md4all depth: baseline, md4all-AD, md4all-DD and supervised training, evaluation per condition.
 #[derive(Debug, Parser)]
@@ -16,6 +24,190 @@ struct Cli {
 enum Command {
     /// The libtorch version, thread counts, whether CUDA loaded, and the devices.
     Info(InfoArgs),
+    /// Train the baseline, md4all-AD or md4all-DD (default: on the synthetic world).
+    Train(TrainArgs),
+    /// Evaluate a checkpoint per condition and distance cap (JSON and Markdown).
+    Eval(EvalArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct TrainArgs {
+    /// baseline (day-clear, Monodepth2 + velocity), ad (md4all-AD) or dd (md4all-DD).
+    #[arg(long, value_enum, default_value = "baseline")]
+    method: Method,
+    /// Probability x that the depth input is a translation (AD, DD). md4all nuScenes: 0.66.
+    #[arg(long)]
+    mix: Option<f64>,
+    /// The easy training manifest; without it the synthetic world's train.jsonl (rendered into
+    /// data/synth-<synth-preset> on first use).
+    #[arg(long)]
+    data: Option<PathBuf>,
+    #[arg(long, default_value = "tiny")]
+    synth_preset: String,
+    /// Translations for AD/DD (repeatable): a `forkgan translate` output (folder with
+    /// translations.jsonl, or the .jsonl), COND=FOLDER, or `oracle` (the manifest's own).
+    #[arg(long)]
+    translations: Vec<String>,
+    /// md4all-DD's frozen teacher: a baseline checkpoint or run folder (its newest checkpoint).
+    #[arg(long)]
+    teacher: Option<PathBuf>,
+    /// A torchvision ResNet state dict in safetensors for both encoders (see
+    /// scripts/convert_torchvision_resnet.py); without it the encoders start from scratch.
+    #[arg(long)]
+    encoder_weights: Option<PathBuf>,
+    /// md4all (the paper: ResNet-18 at 320×576, batch 16, 20 epochs; the default with --data),
+    /// demo (narrow, 64×192; the default on the synthetic world) or tiny (tests).
+    #[arg(long)]
+    preset: Option<String>,
+    /// A complete DepthConfig TOML (e.g. a run's config.toml) instead of a preset.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Training size HxW (multiples of 32).
+    #[arg(long)]
+    size: Option<String>,
+    #[arg(long)]
+    epochs: Option<u64>,
+    #[arg(long)]
+    batch: Option<usize>,
+    /// Stop after this many steps in total.
+    #[arg(long)]
+    max_steps: Option<u64>,
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Run folder (default runs/depth-<method>).
+    #[arg(long)]
+    run: Option<PathBuf>,
+    /// Continue the run in --run from its newest checkpoint.
+    #[arg(long)]
+    resume: bool,
+}
+
+/// A checkpoint, or the newest checkpoint of a run.
+fn resolve_checkpoint(checkpoint: &Option<PathBuf>, run: &Option<PathBuf>) -> anyhow::Result<PathBuf> {
+    match (checkpoint, run) {
+        (Some(c), _) if c.is_dir() => md4all_runtime::RunDir::latest_checkpoint(c)
+            .with_context(|| format!("{} holds no checkpoint", c.display())),
+        (Some(c), _) => Ok(c.clone()),
+        (None, Some(r)) => md4all_runtime::RunDir::latest_checkpoint(r).with_context(|| {
+            format!(
+                "{} holds no checkpoint: train first (md4all-depth train --run {})",
+                r.display(),
+                r.display()
+            )
+        }),
+        (None, None) => anyhow::bail!("pass --checkpoint FILE or --run DIR"),
+    }
+}
+
+#[derive(Debug, clap::Args)]
+struct EvalArgs {
+    /// The checkpoint (or a run folder: its newest checkpoint).
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// The run whose newest checkpoint to evaluate; the report goes to its eval/.
+    #[arg(long)]
+    run: Option<PathBuf>,
+    /// A manifest with ground truth (default: the synthetic world's test.jsonl).
+    #[arg(long)]
+    manifest: Option<PathBuf>,
+    #[arg(long, default_value = "tiny")]
+    synth_preset: String,
+    /// Test-time normalization by the condition label (md4all); off = dataset statistics.
+    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
+    test_time_normalization: String,
+    /// Report path stem (writes STEM.json and STEM.md); default <run>/eval/<manifest name>.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// The cap (m) of the printed table. nuScenes 80, RobotCar 50.
+    #[arg(long, default_value = "80")]
+    cap: String,
+    #[arg(long, default_value_t = 8)]
+    batch: usize,
+}
+
+fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
+    let device = rt.device()?;
+    let run =
+        a.run.clone().unwrap_or_else(|| PathBuf::from(format!("runs/depth-{:?}", a.method).to_lowercase()));
+    let config = if a.resume {
+        None
+    } else {
+        let (train, default_preset) = match &a.data {
+            Some(d) => (d.clone(), "md4all"),
+            None => (synth::default_world(&a.synth_preset)?.join("train.jsonl"), "demo"),
+        };
+        let mut cfg = match (&a.config, &a.preset) {
+            (Some(path), _) => {
+                let text =
+                    std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+                toml::from_str(&text).with_context(|| format!("{}", path.display()))?
+            }
+            (None, p) => {
+                DepthConfig::preset(p.as_deref().unwrap_or(default_preset)).map_err(anyhow::Error::msg)?
+            }
+        };
+        cfg = cfg.with_method(a.method);
+        cfg.data.train = train;
+        cfg.data.translations = a.translations.clone();
+        cfg.data.teacher = match &a.teacher {
+            Some(t) => Some(resolve_checkpoint(&Some(t.clone()), &None)?),
+            None => None,
+        };
+        cfg.data.encoder_weights = a.encoder_weights.clone();
+        if let Some(x) = a.mix {
+            cfg.train.mix_probability = x;
+        }
+        if let Some(s) = &a.size {
+            let (h, w) = cli::parse_hw(s)?;
+            cfg.train.height = h;
+            cfg.train.width = w;
+        }
+        if let Some(e) = a.epochs {
+            cfg.train.epochs = e;
+        }
+        if let Some(b) = a.batch {
+            cfg.train.batch_size = b;
+        }
+        if let Some(s) = a.seed {
+            cfg.train.seed = s;
+        }
+        Some(cfg)
+    };
+    let opts = TrainOptions { run, resume: a.resume, max_steps: a.max_steps, device, progress: true };
+    let report = md4all_depth::train::train(config, &opts)?;
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}
+
+fn eval_cmd(rt: &RuntimeArgs, a: &EvalArgs) -> anyhow::Result<()> {
+    let device = rt.device()?;
+    let ckpt = resolve_checkpoint(&a.checkpoint, &a.run)?;
+    let manifest_path = match &a.manifest {
+        Some(m) => m.clone(),
+        None => synth::default_world(&a.synth_preset)?.join("test.jsonl"),
+    };
+    let manifest = Manifest::read(&manifest_path)?;
+    let model = LoadedDepthNet::load(&ckpt, device)?;
+    let name = format!("{} ({})", model.config.train.method.name(), ckpt.display());
+    let predictor = Predictor::new(model, a.test_time_normalization == "on", device);
+    let run = eval::evaluate(&predictor, manifest, &name, a.batch, true)?;
+    let stem_name =
+        manifest_path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or("eval".into());
+    let out = match (&a.out, &a.run) {
+        (Some(o), _) => o.clone(),
+        (None, Some(r)) => r.join("eval").join(&stem_name),
+        (None, None) => ckpt.parent().unwrap_or(std::path::Path::new(".")).join(format!("eval-{stem_name}")),
+    };
+    eval::write_report(&run, &out, &a.cap)?;
+    println!("{}", md4all_depth::metrics::markdown_conditions(&run.report, "raw", &a.cap));
+    eprintln!(
+        "wrote {}.json and {}.md ({} images, {:.1} images/s)",
+        out.display(),
+        out.display(),
+        run.report.images,
+        run.images_per_second
+    );
+    Ok(())
 }
 
 fn main() {
@@ -24,6 +216,8 @@ fn main() {
         args.runtime.start();
         match &args.command {
             Command::Info(a) => cli::info(&args.runtime, "md4all-depth", a),
+            Command::Train(a) => train_cmd(&args.runtime, a),
+            Command::Eval(a) => eval_cmd(&args.runtime, a),
         }
     });
 }

@@ -244,6 +244,8 @@ impl DepthTrainer {
         let n_scales = disps.len();
         let (mut photo, mut smooth) = (zero(), zero());
         let mut automask = 0.0;
+        // The identity terms of the automask do not depend on the scale: computed once.
+        let identity: Vec<Tensor> = [1usize, 2].iter().map(|f| photometric(&color[*f], &color[0])).collect();
         for (s, (d, sigma)) in disps.iter().zip(&sigmas).enumerate() {
             let d_full = match lc.disparity_upsampling {
                 DisparityUpsampling::Nearest => d.upsample_nearest2d([h, w], None, None),
@@ -257,7 +259,7 @@ impl DepthTrainer {
             for (i, f) in [1usize, 2].iter().enumerate() {
                 let warped = warp(&color[*f], &depth, &k, &transforms[i], lc.padding, lc.projection_eps);
                 errors.push(photometric(&warped, &color[0]));
-                errors.push(photometric(&color[*f], &color[0]));
+                errors.push(identity[i].shallow_clone());
             }
             let (l, _, argmin) = min_reprojection(&errors);
             photo += l;

@@ -1,7 +1,7 @@
 //! `forkgan`: argument parsing and wiring only; the work is in the library.
 use anyhow::{bail, Context};
 use clap::{Parser, Subcommand};
-use md4all_dataset::synth::{self, SynthConfig};
+use md4all_dataset::synth;
 use md4all_dataset::Condition;
 use md4all_forkgan::model::{ForkGan, Translator};
 use md4all_forkgan::train::{DataConfig, RunConfig, TrainOptions};
@@ -166,19 +166,6 @@ struct TranslateArgs {
     skip_bad: bool,
 }
 
-/// The synthetic world of `preset`, rendered on first use.
-fn synthetic_world(preset: &str) -> anyhow::Result<PathBuf> {
-    let dir = PathBuf::from(format!("data/synth-{preset}"));
-    let cfg = SynthConfig::preset(preset)?;
-    if !dir.join("test.jsonl").exists() {
-        tracing::info!("rendering the synthetic world ({preset}) into {}", dir.display());
-        let bar = md4all_runtime::logging::progress(synth::frame_count(&cfg), "synth");
-        synth::generate(&dir, &cfg, 0, &|| bar.inc(1))?;
-        bar.finish_and_clear();
-    }
-    Ok(dir)
-}
-
 fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
     let domain: Condition = a.domain.parse()?;
     let run = a.run.clone().unwrap_or_else(|| PathBuf::from(format!("runs/forkgan-{domain}")));
@@ -196,7 +183,7 @@ fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
     } else {
         let (day, adverse, default_preset) = match &a.data {
             None => {
-                let world = synthetic_world(&a.synth_preset)?;
+                let world = synth::default_world(&a.synth_preset)?;
                 (world.join("train.jsonl"), world.join(format!("gan-{domain}.jsonl")), "demo")
             }
             Some(spec) => {

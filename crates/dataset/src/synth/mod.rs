@@ -576,3 +576,17 @@ pub fn contact_sheet(cfg: &SynthConfig, seed: u64, frame: usize) -> image::RgbIm
 
 #[cfg(test)]
 mod tests;
+
+/// The default data of every command: the synthetic world of `preset` in
+/// `data/synth-<preset>`, rendered (resumably, with a progress bar) on first use.
+pub fn default_world(preset: &str) -> Result<PathBuf, SynthError> {
+    let dir = PathBuf::from(format!("data/synth-{preset}"));
+    let cfg = SynthConfig::preset(preset)?;
+    if !dir.join("test.jsonl").exists() {
+        tracing::info!("rendering the synthetic world ({preset}) into {}", dir.display());
+        let bar = md4all_runtime::logging::progress(frame_count(&cfg), "synth");
+        generate(&dir, &cfg, 0, &|| bar.inc(1))?;
+        bar.finish_and_clear();
+    }
+    Ok(dir)
+}

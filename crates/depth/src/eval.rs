@@ -1,0 +1,168 @@
+//! `md4all-depth eval`: the evaluation protocol of depth.md §8.1 on a manifest with ground truth
+//! — predict (test-time normalization by the condition label, or `dataset` statistics when it is
+//! off), optional flip post-processing on inverse depth, bilinear (align corners) upsampling of
+//! depth to the GT resolution, then [`crate::metrics`] per image and per condition bucket, for
+//! every mode (raw, pp, gt = median-scaled, pp_gt) and cap (40/50/60/80 m).
+use crate::geometry::flip_post_process;
+use crate::metrics::{cap_key, image_metrics, mode_name, Aggregator, EvalProtocol, EvalReport, CAPS};
+use crate::model::LoadedDepthNet;
+use crate::train::normalize_batch;
+use anyhow::Context;
+use md4all_dataset::loader::{Loader, LoaderConfig};
+use md4all_dataset::manifest::Manifest;
+use md4all_dataset::normalize::Normalization;
+use md4all_dataset::Condition;
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::path::Path;
+use tch::{Device, Tensor};
+
+/// A trained depth net ready for inference at its training size.
+pub struct Predictor {
+    pub model: LoadedDepthNet,
+    /// Test-time normalization by the condition label (on) or `dataset` statistics (off).
+    pub normalization: Normalization,
+    pub device: Device,
+}
+
+impl Predictor {
+    pub fn new(model: LoadedDepthNet, test_time_normalization: bool, device: Device) -> Self {
+        let normalization = if test_time_normalization {
+            model.config.train.input_normalization()
+        } else {
+            Normalization::Dataset
+        };
+        Self { model, normalization, device }
+    }
+
+    /// The network input size (height, width).
+    pub fn size(&self) -> (u32, u32) {
+        (self.model.config.train.height, self.model.config.train.width)
+    }
+
+    /// Scaled inverse depth d at scale 0, optionally flip post-processed.
+    /// Shapes: RGB in [0, 1] [B, 3, H, W] -> [B, 1, H, W].
+    pub fn disparity(&self, rgb: &Tensor, conditions: &[Condition], post_process: bool) -> Tensor {
+        let x = normalize_batch(rgb, &self.normalization, conditions).to_device(self.device);
+        tch::no_grad(|| {
+            let net = &self.model.net;
+            let d = net.scaled_disparities(&net.forward_t(&x, false)).swap_remove(0);
+            if !post_process {
+                return d;
+            }
+            let flipped = net.scaled_disparities(&net.forward_t(&x.flip([3]), false)).swap_remove(0);
+            flip_post_process(&d, &flipped.flip([3]))
+        })
+    }
+}
+
+/// Depth [B, 1, h, w] to `height`×`width`, bilinear with align corners (§8.1 step 3).
+pub fn upsample_depth(depth: &Tensor, height: i64, width: i64) -> Tensor {
+    depth.upsample_bilinear2d([height, width], true, None, None)
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalRun {
+    pub report: EvalReport,
+    pub seconds: f64,
+    pub images_per_second: f64,
+}
+
+/// Evaluates `predictor` on every sample of `manifest` that has ground truth.
+pub fn evaluate(
+    predictor: &Predictor,
+    manifest: Manifest,
+    name: &str,
+    batch: usize,
+    progress: bool,
+) -> anyhow::Result<EvalRun> {
+    let (h, w) = predictor.size();
+    let samples: BTreeMap<String, md4all_dataset::manifest::Sample> =
+        manifest.samples.iter().map(|s| (s.id.clone(), s.clone())).collect();
+    let root = manifest.root.clone();
+    let cfg = LoaderConfig {
+        height: h,
+        width: w,
+        batch_size: batch.max(1),
+        neighbours: false,
+        depth: false,
+        jitter: None,
+        flip_probability: 0.0,
+        noise: md4all_dataset::augment::NoiseConfig { probability: 0.0, ..Default::default() },
+        mix: None,
+        normalization: Normalization::None,
+        shuffle: false,
+        drop_last: false,
+        ..LoaderConfig::default()
+    };
+    let loader = Loader::new(manifest, cfg, 0);
+    let bar = md4all_runtime::logging::progress(loader.epoch_len() as u64, "eval");
+    if !progress {
+        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let t0 = std::time::Instant::now();
+    let mut aggregators: BTreeMap<(String, String), Aggregator> = BTreeMap::new();
+    let mut images = 0;
+    for b in loader.epoch(0, 0) {
+        let b = b?;
+        let raw = predictor.disparity(&b.color[0], &b.condition, false).to_device(Device::Cpu);
+        let pp = predictor.disparity(&b.color[0], &b.condition, true).to_device(Device::Cpu);
+        for (i, id) in b.ids.iter().enumerate() {
+            let s = &samples[id];
+            let condition = s.condition.to_string();
+            let Some(rel) = &s.depth else { continue };
+            let path = root.join(rel);
+            let (gw, gh, gt) = md4all_dataset::depth_png::read(&path)
+                .map_err(|e| anyhow::anyhow!("sample '{id}': ground truth {}: {e}", path.display()))?;
+            images += 1;
+            for (post, disp) in [(false, &raw), (true, &pp)] {
+                let depth =
+                    upsample_depth(&disp.get(i as i64).unsqueeze(0).reciprocal(), gh as i64, gw as i64);
+                let pred: Vec<f32> = Vec::try_from(depth.flatten(0, -1)).context("depth to f32")?;
+                for median in [false, true] {
+                    for cap in CAPS {
+                        let protocol = EvalProtocol::new(cap, median);
+                        let key = (mode_name(post, median).to_string(), cap_key(cap));
+                        let agg = aggregators.entry(key).or_default();
+                        match image_metrics(&pred, &gt, &protocol) {
+                            Some(r) => agg.add(&condition, &r),
+                            None => agg.add_skipped(&condition),
+                        }
+                    }
+                }
+            }
+        }
+        bar.inc(b.len() as u64);
+    }
+    bar.finish_and_clear();
+    let mut results: BTreeMap<String, BTreeMap<String, BTreeMap<String, _>>> = BTreeMap::new();
+    for ((mode, cap), agg) in aggregators {
+        results.entry(mode).or_default().insert(cap, agg.finish());
+    }
+    let secs = t0.elapsed().as_secs_f64();
+    Ok(EvalRun {
+        report: EvalReport { model: name.to_string(), images, results },
+        seconds: secs,
+        images_per_second: images as f64 / secs.max(1e-9),
+    })
+}
+
+/// Writes `<stem>.json` and `<stem>.md` (the per-condition table of every mode at `cap`).
+pub fn write_report(run: &EvalRun, out_stem: &Path, cap: &str) -> anyhow::Result<()> {
+    if let Some(dir) = out_stem.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let json = serde_json::to_string_pretty(run)?;
+    let jp = out_stem.with_extension("json");
+    md4all_runtime::fsutil::write_atomic(&jp, json.as_bytes())
+        .with_context(|| format!("writing {}", jp.display()))?;
+    let mut md = format!("# {} — {} images, cap {cap} m\n", run.report.model, run.report.images);
+    for mode in crate::metrics::MODES {
+        md.push_str(&format!("\n## mode `{mode}`\n\n"));
+        md.push_str(&crate::metrics::markdown_conditions(&run.report, mode, cap));
+    }
+    let mp = out_stem.with_extension("md");
+    md4all_runtime::fsutil::write_atomic(&mp, md.as_bytes())
+        .with_context(|| format!("writing {}", mp.display()))?;
+    Ok(())
+}
