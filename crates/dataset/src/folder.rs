@@ -78,3 +78,56 @@ pub fn manifest(root: &Path, condition: Condition) -> Result<Manifest, FolderErr
         .collect();
     Ok(Manifest { root: root.into(), samples })
 }
+
+/// One input of a batch job (translate, predict): its id, its path, the relative path its
+/// output keeps, and its condition when a manifest names it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Input {
+    pub id: String,
+    pub path: PathBuf,
+    pub rel: String,
+    pub condition: Option<crate::Condition>,
+}
+
+/// Lists the inputs of a folder (every image below it) or a manifest (its samples' images),
+/// with the root their relative paths start from.
+pub fn inputs(src: &Path) -> anyhow::Result<(Vec<Input>, PathBuf)> {
+    if src.is_dir() {
+        let files = images_below(src)?;
+        let list = files
+            .into_iter()
+            .map(|rel| Input { id: rel.clone(), path: src.join(&rel), rel, condition: None })
+            .collect();
+        return Ok((list, src.to_path_buf()));
+    }
+    let m = crate::manifest::Manifest::read(src)?;
+    let list = m
+        .samples
+        .iter()
+        .map(|s| Input {
+            id: s.id.clone(),
+            path: m.resolve(&s.image),
+            rel: s.image.clone(),
+            condition: Some(s.condition),
+        })
+        .collect();
+    Ok((list, m.root.clone()))
+}
+
+fn canonical(p: &Path) -> PathBuf {
+    std::fs::canonicalize(p).unwrap_or_else(|_| std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf()))
+}
+
+/// Refuses an output folder inside (or onto) the input folder: outputs never overwrite or mix
+/// with their originals.
+pub fn check_outside(input_root: &Path, out: &Path) -> anyhow::Result<()> {
+    let (i, o) = (canonical(input_root), canonical(out));
+    if o.starts_with(&i) {
+        anyhow::bail!(
+            "--out {} lies inside the input folder {}: outputs never overwrite or mix with their originals",
+            out.display(),
+            input_root.display()
+        );
+    }
+    Ok(())
+}

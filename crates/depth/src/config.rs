@@ -69,6 +69,13 @@ pub struct ModelConfig {
     /// md4all: pose pairs always [key, ref], M used directly. false = Monodepth2's temporal
     /// order ([prev, key] for frame −1, inverted).
     pub pose_key_first: bool,
+    /// Start every pixel near this depth (m) by setting the disparity convs' bias; None =
+    /// PyTorch's default init (σ ≈ 0.5, i.e. about 0.2 m with the 0.1–80 m range). From 0.2 m
+    /// the photometric loss first pulls the pose net's translations towards zero, against the
+    /// velocity term, which a 20-epoch GPU run outgrows but a CPU demo of a few hundred steps
+    /// does not; the CPU presets start at 10 m.
+    #[serde(default)]
+    pub initial_depth: Option<f64>,
 }
 
 impl Default for ModelConfig {
@@ -81,6 +88,7 @@ impl Default for ModelConfig {
             max_depth: crate::geometry::MAX_DEPTH,
             pose_parameterization: PoseParameterization::Euler,
             pose_key_first: true,
+            initial_depth: None,
         }
     }
 }
@@ -256,6 +264,7 @@ impl DepthConfig {
         let mut c = Self::md4all();
         c.model.encoder.width = 16;
         c.model.pose_encoder.width = 16;
+        c.model.initial_depth = Some(10.0);
         c.train.height = 64;
         c.train.width = 192;
         c.train.batch_size = 4;

@@ -19,6 +19,14 @@ pub fn torch_conv(p: &nn::Path, c_in: i64, c_out: i64, k: i64, padding: i64) -> 
 struct Conv3x3(nn::Conv2D);
 
 impl Conv3x3 {
+    fn set_bias(&mut self, value: f64) {
+        if let Some(b) = &mut self.0.bs {
+            let _ = tch::no_grad(|| b.fill_(value));
+        }
+    }
+}
+
+impl Conv3x3 {
     fn new(p: &nn::Path, c_in: i64, c_out: i64) -> Self {
         Self(torch_conv(&(p / "conv"), c_in, c_out, 3, 0))
     }
@@ -81,6 +89,13 @@ impl DepthDecoder {
         }
         let dispconvs = (0..4).map(|s| Conv3x3::new(&(&d / (10 + s)), dec[s], 1)).collect();
         Self { upconvs, dispconvs }
+    }
+
+    /// Sets the bias of every disparity conv to `logit` (all pixels start near σ(logit)).
+    pub fn set_disparity_bias(&mut self, logit: f64) {
+        for c in &mut self.dispconvs {
+            c.set_bias(logit);
+        }
     }
 
     /// Shapes: taps [B, c_k, H/2^(k+1), W/2^(k+1)] -> sigmoid disparities σ_s [B, 1, H/2^s, W/2^s],

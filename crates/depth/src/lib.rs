@@ -10,12 +10,15 @@
 //! - [`model`]: the depth and pose nets, checkpoints, torchvision weights;
 //! - [`train`]: the trainer of all three methods;
 //! - [`metrics`], [`eval`]: the evaluation protocol and its report.
+pub mod bench;
 pub mod config;
 pub mod decoder;
 pub mod eval;
+pub mod export;
 pub mod geometry;
 pub mod losses;
 pub mod metrics;
 pub mod model;
+pub mod predict;
 pub mod resnet;
 pub mod train;

@@ -28,6 +28,75 @@ enum Command {
     Train(TrainArgs),
     /// Evaluate a checkpoint per condition and distance cap (JSON and Markdown).
     Eval(EvalArgs),
+    /// Depth maps of a folder or manifest: 16-bit PNGs, coloured PNGs with a colour bar.
+    Predict(PredictArgs),
+    /// The trained depth net as TorchScript (tracing), loadable without this toolkit.
+    Export(ExportArgs),
+    /// Training samples/s and peak memory for a size, batch, method and device, as JSON.
+    Bench(BenchArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct PredictArgs {
+    /// A folder (recursively) or a manifest of images.
+    #[arg(long = "in")]
+    input: PathBuf,
+    /// Output folder (mirrors the inputs' relative paths).
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    #[arg(long)]
+    run: Option<PathBuf>,
+    /// The condition label of folder inputs (selects the normalization statistics).
+    #[arg(long, default_value = "day-clear")]
+    condition: String,
+    /// Test-time normalization by the condition label; off = dataset statistics.
+    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
+    test_time_normalization: String,
+    /// Flip post-processing.
+    #[arg(long)]
+    post_process: bool,
+    /// Also write the input beside its coloured depth.
+    #[arg(long)]
+    side_by_side: bool,
+    #[arg(long, default_value_t = 4)]
+    batch: usize,
+}
+
+#[derive(Debug, clap::Args)]
+struct ExportArgs {
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    #[arg(long)]
+    run: Option<PathBuf>,
+    /// The TorchScript file to write (e.g. depth.pt).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Debug, clap::Args)]
+struct BenchArgs {
+    #[arg(long, value_enum, default_value = "baseline")]
+    method: Method,
+    /// md4all (ResNet-18, width 64), demo or tiny.
+    #[arg(long, default_value = "md4all")]
+    preset: String,
+    /// Size HxW (default: the preset's).
+    #[arg(long)]
+    size: Option<String>,
+    #[arg(long, default_value_t = 2)]
+    batch: usize,
+    /// ResNet depth (18, 50…) and base width (64 = torchvision), overriding the preset's.
+    #[arg(long)]
+    layers: Option<u32>,
+    #[arg(long)]
+    width_mult: Option<i64>,
+    /// Timed steps after the warm-up.
+    #[arg(long, default_value_t = 5)]
+    steps: usize,
+    #[arg(long, default_value_t = 1)]
+    warmup: usize,
 }
 
 #[derive(Debug, clap::Args)]
@@ -210,6 +279,61 @@ fn eval_cmd(rt: &RuntimeArgs, a: &EvalArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn predict_cmd(rt: &RuntimeArgs, a: &PredictArgs) -> anyhow::Result<()> {
+    let device = rt.device()?;
+    let ckpt = resolve_checkpoint(&a.checkpoint, &a.run)?;
+    let model = LoadedDepthNet::load(&ckpt, device)?;
+    let predictor = Predictor::new(model, a.test_time_normalization == "on", device);
+    let opts = md4all_depth::predict::PredictOptions {
+        input: a.input.clone(),
+        out: a.out.clone(),
+        condition: a.condition.parse()?,
+        post_process: a.post_process,
+        side_by_side: a.side_by_side,
+        batch: a.batch,
+        progress: true,
+    };
+    let report = md4all_depth::predict::predict(&predictor, &opts)?;
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}
+
+fn export_cmd(rt: &RuntimeArgs, a: &ExportArgs) -> anyhow::Result<()> {
+    let device = rt.device()?;
+    let ckpt = resolve_checkpoint(&a.checkpoint, &a.run)?;
+    let model = LoadedDepthNet::load(&ckpt, device)?;
+    md4all_depth::export::export(&model, &a.out)?;
+    let (h, w) = (model.config.train.height, model.config.train.width);
+    eprintln!(
+        "wrote {}: forward(rgb [B, 3, {h}, {w}] in [0, 1]) -> depth in metres [B, 1, {h}, {w}]",
+        a.out.display()
+    );
+    Ok(())
+}
+
+fn bench_cmd(rt: &RuntimeArgs, a: &BenchArgs) -> anyhow::Result<()> {
+    let device = rt.device()?;
+    let mut cfg = DepthConfig::preset(&a.preset).map_err(anyhow::Error::msg)?.with_method(a.method);
+    if let Some(s) = &a.size {
+        let (h, w) = cli::parse_hw(s)?;
+        cfg.train.height = h;
+        cfg.train.width = w;
+    }
+    cfg.train.batch_size = a.batch;
+    if let Some(l) = a.layers {
+        cfg.model.encoder.layers = l;
+        cfg.model.pose_encoder.layers = l;
+    }
+    if let Some(w) = a.width_mult {
+        cfg.model.encoder.width = w;
+        cfg.model.pose_encoder.width = w;
+    }
+    cfg.validate().map_err(anyhow::Error::msg)?;
+    let report = md4all_depth::bench::bench(&cfg, a.steps, a.warmup, device)?;
+    println!("{}", serde_json::to_string(&report)?);
+    Ok(())
+}
+
 fn main() {
     let args = Cli::parse();
     cli::exit_on_error(|| {
@@ -218,6 +342,9 @@ fn main() {
             Command::Info(a) => cli::info(&args.runtime, "md4all-depth", a),
             Command::Train(a) => train_cmd(&args.runtime, a),
             Command::Eval(a) => eval_cmd(&args.runtime, a),
+            Command::Predict(a) => predict_cmd(&args.runtime, a),
+            Command::Export(a) => export_cmd(&args.runtime, a),
+            Command::Bench(a) => bench_cmd(&args.runtime, a),
         }
     });
 }

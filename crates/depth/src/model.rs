@@ -27,7 +27,14 @@ pub struct DepthNet {
 impl DepthNet {
     pub fn new(p: &nn::Path, cfg: &ModelConfig) -> Result<Self, String> {
         let encoder = ResNet::new(&(p / "encoder" / "encoder"), cfg.encoder, 3)?;
-        let decoder = DepthDecoder::new(&(p / "decoder"), cfg.encoder.tap_channels(), cfg.decoder_channels);
+        let mut decoder =
+            DepthDecoder::new(&(p / "decoder"), cfg.encoder.tap_channels(), cfg.decoder_channels);
+        if let Some(d) = cfg.initial_depth {
+            // σ with disp_to_depth(σ) = d: the sigmoid of the disparity convs' bias.
+            let sigma = (1.0 / d - 1.0 / cfg.max_depth) / (1.0 / cfg.min_depth - 1.0 / cfg.max_depth);
+            let sigma = sigma.clamp(1e-4, 1.0 - 1e-4);
+            decoder.set_disparity_bias((sigma / (1.0 - sigma)).ln());
+        }
         Ok(Self { encoder, decoder, min_depth: cfg.min_depth, max_depth: cfg.max_depth })
     }
 
@@ -105,7 +112,7 @@ pub fn load_depth_weights(ck: &Checkpoint, vs: &VarStore) -> Result<(), Checkpoi
     ck.load_into(vs)
 }
 
-/// A trained depth net loaded for inference, with its config.
+/// A trained depth net loaded for inference (frozen), with its config.
 pub struct LoadedDepthNet {
     pub vs: VarStore,
     pub net: DepthNet,
@@ -117,12 +124,14 @@ impl LoadedDepthNet {
     pub fn load(path: &Path, device: Device) -> Result<Self, CheckpointError> {
         let ck = Checkpoint::load(path, Some(KIND))?;
         let config = checkpoint_config(&ck)?;
-        let (vs, net) = depth_net(&config.model, device).map_err(|cause| CheckpointError::Metadata {
+        let (mut vs, net) = depth_net(&config.model, device).map_err(|cause| CheckpointError::Metadata {
             path: path.into(),
             key: "config".into(),
             cause,
         })?;
         load_depth_weights(&ck, &vs)?;
+        // Inference and the DD teacher: no gradient ever reaches these weights.
+        vs.freeze();
         Ok(Self { vs, net, config, step: ck.step })
     }
 }

@@ -11,37 +11,14 @@
 use crate::model::Translator;
 use anyhow::{bail, Context};
 use md4all_dataset::augment::{self, Crop, Planar};
-use md4all_dataset::manifest::{write_jsonl, Manifest, Translation};
+use md4all_dataset::manifest::{write_jsonl, Translation};
 use md4all_dataset::Condition;
 use md4all_runtime::fsutil::write_atomic;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use tch::{Kind, Tensor};
 
-/// One input: its id, its path, and the relative path its output keeps.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Input {
-    pub id: String,
-    pub path: PathBuf,
-    pub rel: String,
-}
-
-/// Lists the inputs of a folder (every image below it) or a manifest (its samples' images).
-pub fn inputs(src: &Path) -> anyhow::Result<(Vec<Input>, PathBuf)> {
-    if src.is_dir() {
-        let files = md4all_dataset::folder::images_below(src)?;
-        let list =
-            files.into_iter().map(|rel| Input { id: rel.clone(), path: src.join(&rel), rel }).collect();
-        return Ok((list, src.to_path_buf()));
-    }
-    let m = Manifest::read(src)?;
-    let list = m
-        .samples
-        .iter()
-        .map(|s| Input { id: s.id.clone(), path: m.resolve(&s.image), rel: s.image.clone() })
-        .collect();
-    Ok((list, m.root.clone()))
-}
+pub use md4all_dataset::folder::{check_outside, inputs, Input};
 
 /// `I/N`: this job's share of the inputs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -97,19 +74,6 @@ pub struct TranslateReport {
     pub seconds: f64,
     pub images_per_second: f64,
     pub manifest: String,
-}
-
-fn canonical(p: &Path) -> PathBuf {
-    std::fs::canonicalize(p).unwrap_or_else(|_| std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf()))
-}
-
-/// Where an output may not go: inside (or onto) the input folder.
-fn check_outside(input_root: &Path, out: &Path) -> anyhow::Result<()> {
-    let (i, o) = (canonical(input_root), canonical(out));
-    if o.starts_with(&i) {
-        bail!("--out {} lies inside the input folder {}: translations never overwrite or mix with their originals", out.display(), input_root.display());
-    }
-    Ok(())
 }
 
 fn planar_to_tensor(p: &Planar) -> Tensor {

@@ -105,10 +105,16 @@ pub fn magma(t: f32) -> [u8; 3] {
 /// 95th percentile of inverse depth is the top of the map (as Monodepth2 shows disparity);
 /// invalid pixels are black. `dilate` > 0 grows sparse points to squares.
 pub fn colorize_depth(depth: &[f32], width: u32, height: u32, dilate: u32) -> RgbImage {
+    colorize_depth_scaled(depth, width, height, dilate).0
+}
+
+/// [`colorize_depth`], also returning the inverse depth (1/m) that maps to the top of the map
+/// (0 when nothing is valid), for a [`colour_bar`].
+pub fn colorize_depth_scaled(depth: &[f32], width: u32, height: u32, dilate: u32) -> (RgbImage, f32) {
     let mut img = RgbImage::new(width, height);
     let mut inv: Vec<f32> = depth.iter().filter(|d| **d > 0.0 && d.is_finite()).map(|d| 1.0 / d).collect();
     if inv.is_empty() {
-        return img;
+        return (img, 0.0);
     }
     let k = ((inv.len() - 1) as f32 * 0.95) as usize;
     let (_, p95, _) = inv.select_nth_unstable_by(k, f32::total_cmp);
@@ -129,6 +135,77 @@ pub fn colorize_depth(depth: &[f32], width: u32, height: u32, dilate: u32) -> Rg
                     }
                 }
             }
+        }
+    }
+    (img, vmax)
+}
+
+/// 3×5 glyphs of the digits, '.', 'm' and '∞' (as '~'), one row per 3 bits (MSB left).
+fn glyph(c: char) -> Option<[u8; 5]> {
+    Some(match c {
+        '0' => [7, 5, 5, 5, 7],
+        '1' => [2, 6, 2, 2, 7],
+        '2' => [7, 1, 7, 4, 7],
+        '3' => [7, 1, 7, 1, 7],
+        '4' => [5, 5, 7, 1, 1],
+        '5' => [7, 4, 7, 1, 7],
+        '6' => [7, 4, 7, 5, 7],
+        '7' => [7, 1, 1, 1, 1],
+        '8' => [7, 5, 7, 5, 7],
+        '9' => [7, 5, 7, 1, 7],
+        '.' => [0, 0, 0, 0, 2],
+        'm' => [0, 0, 7, 7, 5],
+        '~' => [0, 0, 5, 2, 5],
+        _ => return None,
+    })
+}
+
+/// Draws `text` (digits, '.', 'm') at (x, y) with pixel size `scale`.
+pub fn draw_text(img: &mut RgbImage, x: u32, y: u32, text: &str, scale: u32, colour: [u8; 3]) {
+    let mut cx = x;
+    for c in text.chars() {
+        if let Some(g) = glyph(c) {
+            for (row, bits) in g.iter().enumerate() {
+                for col in 0..3u32 {
+                    if bits & (4 >> col) != 0 {
+                        for dy in 0..scale {
+                            for dx in 0..scale {
+                                let (px, py) = (cx + col * scale + dx, y + row as u32 * scale + dy);
+                                if px < img.width() && py < img.height() {
+                                    img.put_pixel(px, py, Rgb(colour));
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        cx += 4 * scale;
+    }
+}
+
+/// A vertical colour bar for a map of [`colorize_depth_scaled`] with top inverse depth `vmax`:
+/// the magma ramp from near (top) to infinity (bottom), labelled with the depth in metres at
+/// 1, 1/2, 1/4 and 1/8 of the ramp.
+pub fn colour_bar(height: u32, vmax: f32) -> RgbImage {
+    let scale = if height >= 160 { 2 } else { 1 };
+    let (bar_w, label_w) = (12, 6 * 4 * scale + 4);
+    let mut img = RgbImage::from_pixel(bar_w + label_w, height, Rgb([255, 255, 255]));
+    for y in 0..height {
+        let t = 1.0 - y as f32 / (height - 1).max(1) as f32;
+        for x in 0..bar_w {
+            img.put_pixel(x, y, Rgb(magma(t)));
+        }
+    }
+    if vmax > 0.0 {
+        for frac in [1.0f32, 0.5, 0.25, 0.125] {
+            let y = ((1.0 - frac) * (height - 1) as f32) as u32;
+            let metres = 1.0 / (vmax * frac);
+            let text = if metres < 10.0 { format!("{metres:.1}m") } else { format!("{metres:.0}m") };
+            let ty = y
+                .saturating_sub(if frac < 1.0 { 2 * scale } else { 0 })
+                .min(height.saturating_sub(5 * scale));
+            draw_text(&mut img, bar_w + 2, ty, &text, scale, [0, 0, 0]);
         }
     }
     img
@@ -152,5 +229,20 @@ mod colormap_tests {
         assert_eq!(img.get_pixel(1, 0).0, magma(1.0));
         assert_eq!(img.get_pixel(3, 0).0, magma(0.5));
         assert_eq!(img.get_pixel(20, 0).0, [0, 0, 0]);
+        let (_, vmax) = colorize_depth_scaled(&depth, 21, 1, 0);
+        assert_eq!(vmax, 0.5);
+    }
+
+    #[test]
+    fn colour_bar_ramps_from_near_to_far_and_is_labelled() {
+        let bar = colour_bar(100, 0.5);
+        assert_eq!(bar.get_pixel(0, 0).0, magma(1.0));
+        assert_eq!(bar.get_pixel(0, 99).0, magma(0.0));
+        // The label area holds dark text pixels (the "2.0m" at the top).
+        let dark = (12..bar.width())
+            .flat_map(|x| (0..6).map(move |y| (x, y)))
+            .filter(|&(x, y)| bar.get_pixel(x, y).0 == [0, 0, 0])
+            .count();
+        assert!(dark > 10, "{dark} text pixels");
     }
 }

@@ -1,0 +1,126 @@
+//! `md4all-depth bench`: training samples/s and peak memory for a size, batch, method and
+//! device, as JSON. The batch is random (the loader has its own bench, `md4all-data bench`),
+//! so this times the step alone, like `benches/depth_pytorch.py`.
+use crate::config::{DepthConfig, Method};
+use crate::train::DepthTrainer;
+use md4all_dataset::loader::Batch;
+use md4all_dataset::Condition;
+use serde::Serialize;
+use tch::{Device, Kind, Tensor};
+
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchReport {
+    pub framework: &'static str,
+    pub method: String,
+    pub device: String,
+    pub threads: i32,
+    pub height: u32,
+    pub width: u32,
+    pub batch: usize,
+    pub layers: u32,
+    pub width_mult: i64,
+    pub step_s_median: f64,
+    pub step_s_all: Vec<f64>,
+    pub samples_per_s: f64,
+    pub peak_rss_mib: Option<f64>,
+    pub params_depth: i64,
+    pub params_pose: i64,
+    pub loss_first: f64,
+    pub loss_last: f64,
+}
+
+fn sync(device: Device) {
+    if let Device::Cuda(i) = device {
+        tch::Cuda::synchronize(i as i64);
+    }
+}
+
+/// A random batch at the config's size: frames in [0, 1], plausible intrinsics and speeds.
+pub fn random_batch(cfg: &DepthConfig) -> Batch {
+    let b = cfg.train.batch_size as i64;
+    let (h, w) = (cfg.train.height as i64, cfg.train.width as i64);
+    let img = || Tensor::rand([b, 3, h, w], (Kind::Float, Device::Cpu));
+    let color = vec![img(), img(), img()];
+    let k: Vec<f32> =
+        (0..b).flat_map(|_| [0.58 * w as f32, 1.92 * h as f32, w as f32 / 2.0, h as f32 / 2.0]).collect();
+    let n = b as usize;
+    Batch {
+        epoch: 0,
+        batch: 0,
+        ids: (0..n).map(|i| format!("bench-{i}")).collect(),
+        depth_input: (&color[0] - 0.45) / 0.225,
+        pose_inputs: color.iter().map(|c| (c - 0.45) / 0.225).collect(),
+        teacher_input: (&color[0] - 0.45) / 0.225,
+        color,
+        intrinsics: Tensor::from_slice(&k).view([b, 4]),
+        translation: Tensor::rand([b, 2], (Kind::Float, Device::Cpu)) * 1.2 + 0.3,
+        depth: None,
+        condition: vec![Condition::DayClear; n],
+        depth_condition: vec![Condition::DayClear; n],
+        translated: vec![None; n],
+        flipped: vec![false; n],
+    }
+}
+
+/// Times `steps` training steps after `warmup` untimed ones. DD gets a randomly initialised
+/// teacher of the same architecture (written to a temporary checkpoint and loaded back).
+pub fn bench(cfg: &DepthConfig, steps: usize, warmup: usize, device: Device) -> anyhow::Result<BenchReport> {
+    tch::manual_seed(0);
+    let mut cfg = cfg.clone();
+    let _teacher_dir;
+    if cfg.train.method == Method::Dd {
+        let dir = tempfile::tempdir()?;
+        let base = DepthTrainer::new(&cfg.clone().with_method(Method::Baseline), device)?;
+        let path = dir.path().join("teacher.safetensors");
+        base.save(&path, 0)?;
+        cfg.data.teacher = Some(path);
+        _teacher_dir = dir;
+    }
+    let mut trainer = DepthTrainer::new(&cfg, device)?;
+    let batch = random_batch(&cfg);
+    let count = |prefix: &str| -> i64 {
+        trainer
+            .vs
+            .variables()
+            .iter()
+            .filter(|(n, t)| n.starts_with(prefix) && t.requires_grad())
+            .map(|(_, t)| t.numel() as i64)
+            .sum()
+    };
+    let params_depth = count(crate::model::DEPTH_PREFIX);
+    let params_pose = count(crate::model::POSE_PREFIX);
+    let mut losses = Vec::new();
+    for _ in 0..warmup {
+        losses.push(trainer.step(&batch, cfg.train.lr)?.losses.total);
+    }
+    sync(device);
+    let mut times = Vec::new();
+    for _ in 0..steps.max(1) {
+        let t = std::time::Instant::now();
+        losses.push(trainer.step(&batch, cfg.train.lr)?.losses.total);
+        sync(device);
+        times.push(t.elapsed().as_secs_f64());
+    }
+    let mut sorted = times.clone();
+    sorted.sort_by(f64::total_cmp);
+    let median = sorted[sorted.len() / 2];
+    Ok(BenchReport {
+        framework: "md4all (tch)",
+        method: cfg.train.method.name().into(),
+        device: format!("{device:?}"),
+        threads: tch::get_num_threads(),
+        height: cfg.train.height,
+        width: cfg.train.width,
+        batch: cfg.train.batch_size,
+        layers: cfg.model.encoder.layers,
+        width_mult: cfg.model.encoder.width,
+        step_s_median: median,
+        step_s_all: times,
+        samples_per_s: cfg.train.batch_size as f64 / median,
+        peak_rss_mib: md4all_runtime::fsutil::peak_rss_bytes().map(|b| b as f64 / 1048576.0),
+        params_depth,
+        params_pose,
+        loss_first: losses[0],
+        loss_last: *losses.last().expect("a step"),
+    })
+}

@@ -1,0 +1,133 @@
+//! `md4all-depth predict`: a folder (recursively) or a manifest in; for every image, under its
+//! relative path in `--out`:
+//! - `<stem>_depth.png`: 16-bit depth at the input's resolution (metres × 256, the KITTI
+//!   convention our ground truth uses);
+//! - `<stem>_depth_color.png`: the depth coloured by inverse depth, with a labelled colour bar;
+//! - `<stem>_side.png` (with `--side-by-side`): the input beside the coloured depth.
+//!
+//! Finished images are skipped (resumable), every write is atomic, and `--out` may not lie
+//! inside the input folder.
+use crate::eval::{upsample_depth, Predictor};
+use anyhow::Context;
+use md4all_dataset::augment::{self, Crop};
+use md4all_dataset::folder::{check_outside, inputs, Input};
+use md4all_dataset::Condition;
+use md4all_runtime::fsutil::write_atomic;
+use md4all_runtime::images::{colorize_depth_scaled, colour_bar, grid, png_bytes};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use tch::{Device, Tensor};
+
+pub struct PredictOptions {
+    pub input: PathBuf,
+    pub out: PathBuf,
+    /// The condition label of folder inputs (manifests carry their own).
+    pub condition: Condition,
+    pub post_process: bool,
+    pub side_by_side: bool,
+    pub batch: usize,
+    pub progress: bool,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct PredictReport {
+    pub images: usize,
+    pub predicted: usize,
+    pub skipped_existing: usize,
+    pub seconds: f64,
+    pub images_per_second: f64,
+}
+
+/// The output paths of one input: (16-bit depth, coloured, side by side).
+pub fn output_paths(out: &Path, rel: &str) -> (PathBuf, PathBuf, PathBuf) {
+    let rel = Path::new(rel);
+    let stem = rel.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    let dir = out.join(rel.parent().unwrap_or(Path::new("")));
+    (
+        dir.join(format!("{stem}_depth.png")),
+        dir.join(format!("{stem}_depth_color.png")),
+        dir.join(format!("{stem}_side.png")),
+    )
+}
+
+fn write_png(path: &Path, img: &image::RgbImage) -> anyhow::Result<()> {
+    if let Some(d) = path.parent() {
+        std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+    }
+    write_atomic(path, &png_bytes(img)).with_context(|| format!("writing {}", path.display()))
+}
+
+fn write_depth16(path: &Path, width: u32, height: u32, depth: &[f32]) -> anyhow::Result<()> {
+    let encoded = md4all_dataset::depth_png::encode(depth);
+    let img = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(width, height, encoded)
+        .context("depth buffer size")?;
+    let mut bytes = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut bytes, image::ImageFormat::Png)?;
+    if let Some(d) = path.parent() {
+        std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+    }
+    write_atomic(path, bytes.get_ref()).with_context(|| format!("writing {}", path.display()))
+}
+
+/// The coloured depth with its colour bar on the right.
+pub fn coloured_with_bar(depth: &[f32], width: u32, height: u32) -> image::RgbImage {
+    let (img, vmax) = colorize_depth_scaled(depth, width, height, 0);
+    let bar = colour_bar(height, vmax);
+    grid(&[vec![img, bar]], 0)
+}
+
+/// Runs the prediction over every input.
+pub fn predict(predictor: &Predictor, opts: &PredictOptions) -> anyhow::Result<PredictReport> {
+    let (all, root) = inputs(&opts.input)?;
+    check_outside(&root, &opts.out)?;
+    let todo: Vec<&Input> = all
+        .iter()
+        .filter(|i| {
+            let (d, c, s) = output_paths(&opts.out, &i.rel);
+            !(d.exists() && c.exists() && (!opts.side_by_side || s.exists()))
+        })
+        .collect();
+    let (h, w) = predictor.size();
+    let bar = md4all_runtime::logging::progress(todo.len() as u64, "predict");
+    if !opts.progress {
+        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let t0 = std::time::Instant::now();
+    for chunk in todo.chunks(opts.batch.max(1)) {
+        let mut planes = Vec::new();
+        let mut sizes = Vec::new();
+        for i in chunk {
+            let (p, size) = augment::load(&i.path, &Crop::default(), w, h)?;
+            planes.push(Tensor::from_slice(&p.data).view([1, 3, h as i64, w as i64]));
+            sizes.push(size);
+        }
+        let x = Tensor::cat(&planes, 0);
+        let conditions: Vec<Condition> =
+            chunk.iter().map(|i| i.condition.unwrap_or(opts.condition)).collect();
+        let disp = predictor.disparity(&x, &conditions, opts.post_process).to_device(Device::Cpu);
+        for (k, i) in chunk.iter().enumerate() {
+            let (sw, sh) = sizes[k];
+            let depth = upsample_depth(&disp.get(k as i64).unsqueeze(0).reciprocal(), sh as i64, sw as i64);
+            let values: Vec<f32> = Vec::try_from(depth.flatten(0, -1))?;
+            let (dp, cp, sp) = output_paths(&opts.out, &i.rel);
+            write_depth16(&dp, sw, sh, &values)?;
+            let coloured = coloured_with_bar(&values, sw, sh);
+            write_png(&cp, &coloured)?;
+            if opts.side_by_side {
+                let input =
+                    image::open(&i.path).with_context(|| format!("{}", i.path.display()))?.into_rgb8();
+                write_png(&sp, &grid(&[vec![input, coloured]], 2))?;
+            }
+            bar.inc(1);
+        }
+    }
+    bar.finish_and_clear();
+    let secs = t0.elapsed().as_secs_f64();
+    Ok(PredictReport {
+        images: all.len(),
+        predicted: todo.len(),
+        skipped_existing: all.len() - todo.len(),
+        seconds: secs,
+        images_per_second: todo.len() as f64 / secs.max(1e-9),
+    })
+}
