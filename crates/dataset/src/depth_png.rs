@@ -21,11 +21,20 @@ pub fn encode(depth: &[f32]) -> Vec<u16> {
         .collect()
 }
 
-/// Writes a `width`×`height` depth map in metres.
-pub fn write(path: &Path, width: u32, height: u32, depth: &[f32]) -> image::ImageResult<()> {
+/// A `width`×`height` depth map in metres as PNG file bytes (16-bit grey; the encoder stores
+/// the samples big-endian, as PNG requires).
+pub fn png_bytes(width: u32, height: u32, depth: &[f32]) -> image::ImageResult<Vec<u8>> {
     let img: ImageBuffer<Luma<u16>, Vec<u16>> =
         ImageBuffer::from_raw(width, height, encode(depth)).expect("depth buffer matches its size");
-    img.save(path)
+    let mut bytes = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut bytes, image::ImageFormat::Png)?;
+    Ok(bytes.into_inner())
+}
+
+/// Writes a `width`×`height` depth map in metres, atomically.
+pub fn write(path: &Path, width: u32, height: u32, depth: &[f32]) -> image::ImageResult<()> {
+    let bytes = png_bytes(width, height, depth)?;
+    md4all_runtime::fsutil::write_atomic(path, &bytes).map_err(image::ImageError::IoError)
 }
 
 /// Reads a depth PNG into metres (0 = invalid) with its size.
@@ -48,6 +57,14 @@ pub fn read(path: &Path) -> image::ImageResult<(u32, u32, Vec<f32>)> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// 1.5 m = 384 = 0x0180 reads back as 384 (a byte swap would give 0x8001 = 128 m).
+    #[test]
+    fn samples_are_stored_big_endian() {
+        let bytes = png_bytes(1, 1, &[1.5]).unwrap();
+        let img = image::load_from_memory(&bytes).unwrap().into_luma16();
+        assert_eq!(img.get_pixel(0, 0).0[0], 384);
+    }
 
     #[test]
     fn kitti_encoding_round_trips() {

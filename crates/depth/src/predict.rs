@@ -58,15 +58,11 @@ fn write_png(path: &Path, img: &image::RgbImage) -> anyhow::Result<()> {
 }
 
 fn write_depth16(path: &Path, width: u32, height: u32, depth: &[f32]) -> anyhow::Result<()> {
-    let encoded = md4all_dataset::depth_png::encode(depth);
-    let img = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(width, height, encoded)
-        .context("depth buffer size")?;
-    let mut bytes = std::io::Cursor::new(Vec::new());
-    img.write_to(&mut bytes, image::ImageFormat::Png)?;
     if let Some(d) = path.parent() {
         std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
     }
-    write_atomic(path, bytes.get_ref()).with_context(|| format!("writing {}", path.display()))
+    md4all_dataset::depth_png::write(path, width, height, depth)
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 /// The coloured depth with its colour bar on the right.

@@ -388,10 +388,12 @@ fn write_image(root: &Path, rel: &str, img: &image::RgbImage, jpeg: bool) -> Res
     )
 }
 
-/// A 16-bit depth PNG (big-endian samples, as PNG stores them).
+/// A 16-bit depth PNG (the KITTI convention of [`crate::depth_png`]).
 fn write_depth(root: &Path, rel: &str, w: u32, h: u32, depth: &[f32]) -> Result<(), SynthError> {
-    let raw: Vec<u8> = crate::depth_png::encode(depth).iter().flat_map(|v| v.to_be_bytes()).collect();
-    write_encoded(&root.join(rel), &raw, w, h, image::ExtendedColorType::L16, false)
+    let path = root.join(rel);
+    let bytes = crate::depth_png::png_bytes(w, h, depth)
+        .map_err(|source| SynthError::Image { path: path.clone(), source })?;
+    write_file(&path, &bytes)
 }
 
 fn write_file(path: &Path, bytes: &[u8]) -> Result<(), SynthError> {

@@ -283,3 +283,21 @@ fn same_seed_gives_identical_bytes_with_one_and_two_threads() {
         assert!(report.is_ok(), "{name}: {:?}", report.problems);
     }
 }
+
+/// The depth files on disk hold metres as PNG stores 16-bit samples (big-endian): the bottom
+/// centre pixel of a train frame is the flat road, at z = h·f_y/(v − c_y). (A byte-swapped writer
+/// once stored 35 m for an 8 m road pixel here.)
+#[test]
+fn depth_files_read_back_in_metres() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = cfg();
+    generate(dir.path(), &cfg, 4, &|| {}).unwrap();
+    let m = Manifest::read(&dir.path().join("train.jsonl")).unwrap();
+    let s = &m.samples[0];
+    let (w, h, depth) = crate::depth_png::read(&m.resolve(s.dense_depth.as_ref().unwrap())).unwrap();
+    let [_, fy, _, cy] = s.intrinsics;
+    let v = (h - 1) as f64;
+    let road = cfg.camera_height as f64 * fy / (v - cy);
+    let got = depth[((h - 1) * w + w / 2) as usize] as f64;
+    assert!((got - road).abs() < 0.1 * road, "bottom centre {got} m, flat road {road} m");
+}
