@@ -27,6 +27,7 @@ fn world(dir: &Path) -> Manifest {
         test_frames: 0,
         oracle: true,
         jpeg: false,
+        supersample: 2,
     };
     synth::generate(dir, &cfg, 1, &|| {}).unwrap();
     let mut m = Manifest::read(&dir.join("train.jsonl")).unwrap();

@@ -34,6 +34,26 @@ enum Command {
     Export(ExportArgs),
     /// Training samples/s and peak memory for a size, batch, method and device, as JSON.
     Bench(BenchArgs),
+    /// Compare eval reports in the paper's table shape (absRel, RMSE, δ1 per condition).
+    Table(TableArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct TableArgs {
+    /// NAME=REPORT.json, one per row (the JSON `md4all-depth eval` writes).
+    #[arg(required = true)]
+    reports: Vec<String>,
+    /// raw, pp, gt (median-scaled) or pp_gt.
+    #[arg(long, default_value = "raw")]
+    mode: String,
+    #[arg(long, default_value = "80")]
+    cap: String,
+    /// Conditions, comma-separated.
+    #[arg(long, default_value = "day-clear,night,day-rain,night-rain,fog,snow")]
+    conditions: String,
+    /// Also write the table to this file.
+    #[arg(long)]
+    out: Option<PathBuf>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -334,6 +354,29 @@ fn bench_cmd(rt: &RuntimeArgs, a: &BenchArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn table_cmd(a: &TableArgs) -> anyhow::Result<()> {
+    let mut rows = Vec::new();
+    for spec in &a.reports {
+        let (name, path) =
+            spec.split_once('=').with_context(|| format!("'{spec}': expected NAME=REPORT.json"))?;
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {path}"))?;
+        let run: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{path}"))?;
+        let report: md4all_depth::metrics::EvalReport = serde_json::from_value(run["report"].clone())
+            .with_context(|| format!("{path}: not an `md4all-depth eval` report"))?;
+        rows.push((name.to_string(), report));
+    }
+    let conditions: Vec<&str> = a.conditions.split(',').map(str::trim).collect();
+    let refs: Vec<(&str, &md4all_depth::metrics::EvalReport)> =
+        rows.iter().map(|(n, r)| (n.as_str(), r)).collect();
+    let table = md4all_depth::metrics::markdown_comparison(&refs, &a.mode, &a.cap, &conditions);
+    print!("{table}");
+    if let Some(out) = &a.out {
+        md4all_runtime::fsutil::write_atomic(out, table.as_bytes())
+            .with_context(|| format!("writing {}", out.display()))?;
+    }
+    Ok(())
+}
+
 fn main() {
     let args = Cli::parse();
     cli::exit_on_error(|| {
@@ -345,6 +388,7 @@ fn main() {
             Command::Predict(a) => predict_cmd(&args.runtime, a),
             Command::Export(a) => export_cmd(&args.runtime, a),
             Command::Bench(a) => bench_cmd(&args.runtime, a),
+            Command::Table(a) => table_cmd(a),
         }
     });
 }

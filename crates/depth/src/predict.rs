@@ -13,7 +13,7 @@ use md4all_dataset::augment::{self, Crop};
 use md4all_dataset::folder::{check_outside, inputs, Input};
 use md4all_dataset::Condition;
 use md4all_runtime::fsutil::write_atomic;
-use md4all_runtime::images::{colorize_depth_scaled, colour_bar, grid, png_bytes};
+use md4all_runtime::images::{colorize_depth_scaled, colour_bar, hstack, png_bytes};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use tch::{Device, Tensor};
@@ -69,7 +69,7 @@ fn write_depth16(path: &Path, width: u32, height: u32, depth: &[f32]) -> anyhow:
 pub fn coloured_with_bar(depth: &[f32], width: u32, height: u32) -> image::RgbImage {
     let (img, vmax) = colorize_depth_scaled(depth, width, height, 0);
     let bar = colour_bar(height, vmax);
-    grid(&[vec![img, bar]], 0)
+    hstack(&[img, bar], 0)
 }
 
 /// Runs the prediction over every input.
@@ -112,7 +112,7 @@ pub fn predict(predictor: &Predictor, opts: &PredictOptions) -> anyhow::Result<P
             if opts.side_by_side {
                 let input =
                     image::open(&i.path).with_context(|| format!("{}", i.path.display()))?.into_rgb8();
-                write_png(&sp, &grid(&[vec![input, coloured]], 2))?;
+                write_png(&sp, &hstack(&[input, coloured], 2))?;
             }
             bar.inc(1);
         }

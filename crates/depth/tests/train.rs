@@ -34,6 +34,7 @@ fn world() -> &'static Path {
             test_frames: 3,
             oracle: true,
             jpeg: false,
+            supersample: 2,
         };
         synth::generate(dir.path(), &cfg, 5, &|| {}).unwrap();
         dir

@@ -27,6 +27,7 @@ fn world(dir: &Path) {
         test_frames: 0,
         oracle: false,
         jpeg: false,
+        supersample: 2,
     };
     synth::generate(dir, &cfg, 2, &|| {}).unwrap();
 }

@@ -41,6 +41,19 @@ pub fn grid(rows: &[Vec<RgbImage>], pad: u32) -> RgbImage {
     out
 }
 
+/// Images side by side, each at its own width (top-aligned), `pad` pixels apart.
+pub fn hstack(images: &[RgbImage], pad: u32) -> RgbImage {
+    let width = images.iter().map(|i| i.width()).sum::<u32>() + pad * images.len().saturating_sub(1) as u32;
+    let height = images.iter().map(|i| i.height()).max().unwrap_or(0);
+    let mut out = RgbImage::from_pixel(width.max(1), height.max(1), Rgb([24, 24, 24]));
+    let mut x = 0;
+    for img in images {
+        image::imageops::replace(&mut out, img, x as i64, 0);
+        x += img.width() + pad;
+    }
+    out
+}
+
 /// PNG bytes of an RGB image.
 pub fn png_bytes(img: &RgbImage) -> Vec<u8> {
     let mut out = std::io::Cursor::new(Vec::new());
@@ -63,6 +76,18 @@ mod tests {
         let back = rgb_to_tensor(&img);
         assert_eq!(back.size(), [3, 1, 2]);
         assert!((back.double_value(&[1, 0, 1]) - 64.0 / 255.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn hstack_keeps_each_width() {
+        let a = RgbImage::from_pixel(3, 2, Rgb([255, 0, 0]));
+        let b = RgbImage::from_pixel(1, 1, Rgb([0, 255, 0]));
+        let h = hstack(&[a, b], 1);
+        assert_eq!(h.dimensions(), (5, 2));
+        assert_eq!(h.get_pixel(2, 1).0, [255, 0, 0]);
+        assert_eq!(h.get_pixel(3, 0).0, [24, 24, 24]);
+        assert_eq!(h.get_pixel(4, 0).0, [0, 255, 0]);
+        assert_eq!(h.get_pixel(4, 1).0, [24, 24, 24]);
     }
 
     #[test]

@@ -36,6 +36,24 @@ impl Camera {
         }
     }
 
+    /// The same camera sampling each pixel s×s times: pixel u's sub-samples k = 0…s−1 sit at
+    /// u + (k + ½)/s − ½, i.e. column u·s + k of a camera with c′ = (c + ½)·s − ½ and f′ = f·s.
+    pub fn supersampled(&self, s: u32) -> Self {
+        if s <= 1 {
+            return *self;
+        }
+        let k = s as f32;
+        Self {
+            fx: self.fx * k,
+            fy: self.fy * k,
+            cx: (self.cx + 0.5) * k - 0.5,
+            cy: (self.cy + 0.5) * k - 0.5,
+            width: self.width * s,
+            height: self.height * s,
+            ..*self
+        }
+    }
+
     pub fn ray(&self, u: f32, v: f32) -> Ray {
         let dir =
             self.right * ((u - self.cx) / self.fx) + self.down * ((v - self.cy) / self.fy) + self.forward;

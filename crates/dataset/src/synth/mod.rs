@@ -51,6 +51,17 @@ pub struct SynthConfig {
     /// Write the camera images as JPEG (quality 92) instead of PNG. Default false.
     #[serde(default)]
     pub jpeg: bool,
+    /// Camera samples per pixel along each axis (s×s, box-filtered), as a real sensor
+    /// integrates over its pixel area. 1 = one ray per pixel, which aliases the procedural
+    /// textures at small sizes: the photometric loss of self-supervised depth then has basins
+    /// about one pixel wide (a pose descended from zero with the true depth stalls). Depth and
+    /// LiDAR ground truth are always taken at the pixel centres. tiny and small: 2.
+    #[serde(default = "one")]
+    pub supersample: u32,
+}
+
+fn one() -> u32 {
+    1
 }
 
 pub const PRESETS: [(&str, &str); 3] = [
@@ -109,6 +120,8 @@ pub struct Sequence {
     /// Commanded speed at each frame (m/s).
     pub speeds: Vec<f32>,
     pub frame_rate: f32,
+    /// Camera samples per pixel along each axis (see [`SynthConfig::supersample`]).
+    pub supersample: u32,
 }
 
 impl Sequence {
@@ -163,6 +176,7 @@ impl Sequence {
             cameras,
             speeds,
             frame_rate: cfg.frame_rate,
+            supersample: cfg.supersample.max(1),
         }
     }
 
@@ -188,12 +202,14 @@ pub fn render_frame(
     lidar_conditions: &[Condition],
 ) -> Frame {
     let cam = &seq.cameras[i];
-    let primary = render::gbuffer(&seq.world, cam);
+    let ss = seq.supersample.max(1);
+    let hi = cam.supersampled(ss);
+    let primary = render::gbuffer(&seq.world, &hi);
     let reflected =
-        conditions.iter().any(|c| c.is_rain()).then(|| render::reflections(&seq.world, cam, &primary));
+        conditions.iter().any(|c| c.is_rain()).then(|| render::reflections(&seq.world, &hi, &primary));
     let ctx = FrameContext {
         world: &seq.world,
-        cam,
+        cam: &hi,
         look: seq.look,
         frame_seed: seq.frame_seed(i),
         primary: &primary,
@@ -202,7 +218,10 @@ pub fn render_frame(
     let day = render::day_clear(&ctx);
     let images = conditions
         .iter()
-        .map(|&c| (c, render::quantize(&render::shade(&ctx, c, &day), cam.width, cam.height)))
+        .map(|&c| {
+            let lin = render::box_downsample(&render::shade(&ctx, c, &day), hi.width, hi.height, ss);
+            (c, render::quantize(&lin, cam.width, cam.height))
+        })
         .collect();
     let lidar = lidar_conditions
         .iter()
@@ -211,7 +230,12 @@ pub fn render_frame(
             (c, lidar::depth_map(&returns, cam.width, cam.height))
         })
         .collect();
-    Frame { images, dense_depth: primary.iter().map(|s| s.z).collect(), lidar }
+    let dense_depth = if ss == 1 {
+        primary.iter().map(|s| s.z).collect()
+    } else {
+        render::gbuffer(&seq.world, cam).iter().map(|s| s.z).collect()
+    };
+    Frame { images, dense_depth, lidar }
 }
 
 /// Which split a sequence belongs to.

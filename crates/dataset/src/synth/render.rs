@@ -502,6 +502,30 @@ pub fn shade(ctx: &FrameContext, condition: Condition, day: &Linear) -> Linear {
 }
 
 /// 8-bit RGB of a linear image.
+/// The mean of each s×s block of a `width`×`height` linear image (the sensor's pixel area).
+pub fn box_downsample(img: &Linear, width: u32, height: u32, s: u32) -> Linear {
+    if s <= 1 {
+        return img.clone();
+    }
+    let (w, h) = (width / s, height / s);
+    let norm = 1.0 / (s * s) as f32;
+    (0..h)
+        .into_par_iter()
+        .flat_map_iter(|v| {
+            (0..w).map(move |u| {
+                let mut acc = v3(0.0, 0.0, 0.0);
+                for dv in 0..s {
+                    let row = ((v * s + dv) * width + u * s) as usize;
+                    for du in 0..s as usize {
+                        acc = acc + img[row + du];
+                    }
+                }
+                acc * norm
+            })
+        })
+        .collect()
+}
+
 pub fn quantize(img: &Linear, width: u32, height: u32) -> image::RgbImage {
     let mut buf = Vec::with_capacity(img.len() * 3);
     for c in img {

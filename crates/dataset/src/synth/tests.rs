@@ -21,6 +21,7 @@ fn cfg() -> SynthConfig {
         test_frames: 0,
         oracle: true,
         jpeg: false,
+        supersample: 2,
     }
 }
 
@@ -151,8 +152,35 @@ fn lidar_corruptions_show_up_where_they_should() {
 }
 
 #[test]
+fn supersampling_averages_sub_pixels_centred_on_the_pixel() {
+    let cam = Sequence::new("s", 3, 2, &cfg()).cameras[1];
+    let hi = cam.supersampled(2);
+    assert_eq!((hi.width, hi.height), (2 * cam.width, 2 * cam.height));
+    // The image-plane coordinates of a pixel's 2×2 sub-samples average to the pixel's own.
+    for (u, v) in [(0u32, 0u32), (17, 5), (cam.width - 1, cam.height - 1)] {
+        let (mut x, mut y) = (0.0, 0.0);
+        for (du, dv) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+            let (uu, vv) = ((2 * u + du) as f32, (2 * v + dv) as f32);
+            x += (uu - hi.cx) / hi.fx / 4.0;
+            y += (vv - hi.cy) / hi.fy / 4.0;
+        }
+        assert!((x - (u as f32 - cam.cx) / cam.fx).abs() < 1e-6);
+        assert!((y - (v as f32 - cam.cy) / cam.fy).abs() < 1e-6);
+    }
+    // The box filter takes each 2×2 block's mean.
+    let img: render::Linear = (0..8).map(|i| v3(i as f32, 0.0, 1.0)).collect();
+    let small = render::box_downsample(&img, 4, 2, 2);
+    assert_eq!(small.len(), 2);
+    assert_eq!(
+        (small[0].x, small[1].x, small[1].z),
+        ((0.0 + 1.0 + 4.0 + 5.0) / 4.0, (2.0 + 3.0 + 6.0 + 7.0) / 4.0, 1.0)
+    );
+}
+
+#[test]
 fn fog_is_koschmieder_on_the_day_frame() {
-    let cfg = cfg();
+    // Per pixel, so one sample per pixel (the box filter of supersampling mixes depths at edges).
+    let cfg = SynthConfig { supersample: 1, ..cfg() };
     let seq = Sequence::new("s", 9, 3, &cfg);
     let f = render_frame(&seq, 1, &[Condition::DayClear, Condition::Fog], &[]);
     let cam = &seq.cameras[1];
