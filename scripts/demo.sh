@@ -7,6 +7,7 @@ cd "$(dirname "$0")/.."
 bin=target/release
 out=${DEMO_DIR:-demo}
 gan_steps=${DEMO_GAN_STEPS:-300}
+depth_steps=${DEMO_DEPTH_STEPS:-600}
 mkdir -p "$out"
 
 echo "== runtime"
@@ -34,4 +35,31 @@ for domain in night day-rain; do
   echo "== forkgan eval ($domain, against the oracle)"
   "$bin/forkgan" eval --domain "$domain" --run "$run" --world "$out/world"
 done
-echo "next stages (depth training, evaluation per condition) are not built yet"
+
+# Depth: the day-clear baseline, md4all-AD and md4all-DD (teacher = the baseline) on the
+# ForkGAN translations, each evaluated per condition on the test split.
+translations=(--translations "$out/translated/night" --translations "$out/translated/day-rain")
+depth_stage() { # name, extra args…
+  local name=$1; shift
+  local run="$out/runs/depth-$name"
+  echo "== md4all-depth train $name ($depth_steps steps) -> $run"
+  if [ -f "$run/config.toml" ]; then
+    "$bin/md4all-depth" train --run "$run" --resume --max-steps "$depth_steps" > "$out/depth-$name.json"
+  else
+    "$bin/md4all-depth" train --preset demo --data "$out/world/train.jsonl" --run "$run" \
+      --max-steps "$depth_steps" "$@" > "$out/depth-$name.json"
+  fi
+  if [ ! -f "$out/eval/$name.json" ] || [ "$run/checkpoints" -nt "$out/eval/$name.json" ]; then
+    "$bin/md4all-depth" eval --run "$run" --manifest "$out/world/test.jsonl" --out "$out/eval/$name" > /dev/null
+  fi
+}
+depth_stage baseline --method baseline
+depth_stage ad --method ad "${translations[@]}"
+depth_stage dd --method dd "${translations[@]}" --teacher "$out/runs/depth-baseline"
+echo "== absRel, RMSE, δ1 per condition (test split, 80 m cap, metric scale from the velocity supervision)"
+"$bin/md4all-depth" table --out "$out/results.md" \
+  baseline="$out/eval/baseline.json" md4all-AD="$out/eval/ad.json" md4all-DD="$out/eval/dd.json"
+echo "== the same, median-scaled per image"
+"$bin/md4all-depth" table --mode gt --out "$out/results-median-scaled.md" \
+  baseline="$out/eval/baseline.json" md4all-AD="$out/eval/ad.json" md4all-DD="$out/eval/dd.json"
+echo "written: $out/results.md, $out/results-median-scaled.md, $out/eval/*.md"
