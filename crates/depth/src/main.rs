@@ -360,7 +360,7 @@ fn table_cmd(a: &TableArgs) -> anyhow::Result<()> {
         let (name, path) =
             spec.split_once('=').with_context(|| format!("'{spec}': expected NAME=REPORT.json"))?;
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {path}"))?;
-        let run: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{path}"))?;
+        let run: serde_json::Value = serde_json::from_str(&text).with_context(|| path.to_string())?;
         let report: md4all_depth::metrics::EvalReport = serde_json::from_value(run["report"].clone())
             .with_context(|| format!("{path}: not an `md4all-depth eval` report"))?;
         rows.push((name.to_string(), report));
