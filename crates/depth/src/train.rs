@@ -21,6 +21,9 @@ use std::path::{Path, PathBuf};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
+const NO_TEACHER: &str =
+    "md4all-DD needs a frozen baseline: pass --teacher CHECKPOINT (or a baseline run folder)";
+
 /// Reads the training manifest and attaches the translations the config names, keeping only the
 /// conditions the mixer may pick.
 pub fn training_manifest(cfg: &DepthConfig) -> anyhow::Result<Manifest> {
@@ -189,7 +192,7 @@ impl DepthTrainer {
                 t.vs.freeze();
                 Some(t)
             }
-            (Method::Dd, None) => bail!("md4all-DD needs a frozen baseline: pass --teacher CHECKPOINT"),
+            (Method::Dd, None) => bail!(NO_TEACHER),
             _ => None,
         };
         let groups = vec![
@@ -388,6 +391,13 @@ pub fn train(config: Option<DepthConfig>, opts: &TrainOptions) -> anyhow::Result
     } else {
         let mut cfg = config.context("a new run needs a config")?;
         cfg.validate().map_err(anyhow::Error::msg)?;
+        // Refuse what cannot train before the run folder is written.
+        if cfg.train.method == Method::Dd {
+            let teacher = cfg.data.teacher.as_ref().context(NO_TEACHER)?;
+            Checkpoint::load(teacher, Some(KIND))
+                .with_context(|| format!("teacher {}", teacher.display()))?;
+        }
+        training_manifest(&cfg)?;
         if cfg.train.normalization == crate::config::NormalizationMode::Daytime
             && cfg.train.daytime_stats.is_none()
         {
