@@ -5,6 +5,7 @@ use crate::config::{DepthConfig, Method};
 use crate::train::DepthTrainer;
 use md4all_dataset::loader::Batch;
 use md4all_dataset::Condition;
+use md4all_runtime::device::synchronize;
 use serde::Serialize;
 use tch::{Device, Kind, Tensor};
 
@@ -27,12 +28,6 @@ pub struct BenchReport {
     pub params_pose: i64,
     pub loss_first: f64,
     pub loss_last: f64,
-}
-
-fn sync(device: Device) {
-    if let Device::Cuda(i) = device {
-        tch::Cuda::synchronize(i as i64);
-    }
 }
 
 /// A random batch at the config's size: frames in [0, 1], plausible intrinsics and speeds.
@@ -93,12 +88,12 @@ pub fn bench(cfg: &DepthConfig, steps: usize, warmup: usize, device: Device) -> 
     for _ in 0..warmup {
         losses.push(trainer.step(&batch, cfg.train.lr)?.losses.total);
     }
-    sync(device);
+    synchronize(device);
     let mut times = Vec::new();
     for _ in 0..steps.max(1) {
         let t = std::time::Instant::now();
         losses.push(trainer.step(&batch, cfg.train.lr)?.losses.total);
-        sync(device);
+        synchronize(device);
         times.push(t.elapsed().as_secs_f64());
     }
     let mut sorted = times.clone();

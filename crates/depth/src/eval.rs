@@ -43,15 +43,27 @@ impl Predictor {
     /// Scaled inverse depth d at scale 0, optionally flip post-processed.
     /// Shapes: RGB in [0, 1] [B, 3, H, W] -> [B, 1, H, W].
     pub fn disparity(&self, rgb: &Tensor, conditions: &[Condition], post_process: bool) -> Tensor {
+        let (d, pp) = self.disparities(rgb, conditions, post_process);
+        pp.unwrap_or(d)
+    }
+
+    /// The raw disparity and (with `post_process`) its flip post-processed version, sharing the
+    /// unflipped forward pass. Shapes: [B, 3, H, W] -> [B, 1, H, W] each.
+    pub fn disparities(
+        &self,
+        rgb: &Tensor,
+        conditions: &[Condition],
+        post_process: bool,
+    ) -> (Tensor, Option<Tensor>) {
         let x = normalize_batch(rgb, &self.normalization, conditions).to_device(self.device);
         tch::no_grad(|| {
             let net = &self.model.net;
             let d = net.scaled_disparities(&net.forward_t(&x, false)).swap_remove(0);
-            if !post_process {
-                return d;
-            }
-            let flipped = net.scaled_disparities(&net.forward_t(&x.flip([3]), false)).swap_remove(0);
-            flip_post_process(&d, &flipped.flip([3]))
+            let pp = post_process.then(|| {
+                let flipped = net.scaled_disparities(&net.forward_t(&x.flip([3]), false)).swap_remove(0);
+                flip_post_process(&d, &flipped.flip([3]))
+            });
+            (d, pp)
         })
     }
 }
@@ -105,8 +117,8 @@ pub fn evaluate(
     let mut images = 0;
     for b in loader.epoch(0, 0) {
         let b = b?;
-        let raw = predictor.disparity(&b.color[0], &b.condition, false).to_device(Device::Cpu);
-        let pp = predictor.disparity(&b.color[0], &b.condition, true).to_device(Device::Cpu);
+        let (raw, pp) = predictor.disparities(&b.color[0], &b.condition, true);
+        let (raw, pp) = (raw.to_device(Device::Cpu), pp.expect("post-processed").to_device(Device::Cpu));
         for (i, id) in b.ids.iter().enumerate() {
             let s = &samples[id];
             let condition = s.condition.to_string();

@@ -100,16 +100,7 @@ pub fn depth_net(cfg: &ModelConfig, device: Device) -> Result<(VarStore, DepthNe
 
 /// The resolved config stored in a depth checkpoint.
 pub fn checkpoint_config(ck: &Checkpoint) -> Result<DepthConfig, CheckpointError> {
-    toml::from_str(&ck.config).map_err(|e| CheckpointError::Metadata {
-        path: ck.path.clone(),
-        key: "config".into(),
-        cause: e.to_string(),
-    })
-}
-
-/// Copies the `depth_model.*` tensors of a checkpoint into a depth-only VarStore.
-pub fn load_depth_weights(ck: &Checkpoint, vs: &VarStore) -> Result<(), CheckpointError> {
-    ck.load_into(vs)
+    ck.config()
 }
 
 /// A trained depth net loaded for inference (frozen), with its config.
@@ -129,7 +120,8 @@ impl LoadedDepthNet {
             key: "config".into(),
             cause,
         })?;
-        load_depth_weights(&ck, &vs)?;
+        // The `depth_model.*` tensors; a full training checkpoint also holds pose and optimizer.
+        ck.load_into(&vs)?;
         // Inference and the DD teacher: no gradient ever reaches these weights.
         vs.freeze();
         Ok(Self { vs, net, config, step: ck.step })

@@ -21,9 +21,6 @@ use std::path::{Path, PathBuf};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
-const NO_TEACHER: &str =
-    "md4all-DD needs a frozen baseline: pass --teacher CHECKPOINT (or a baseline run folder)";
-
 /// Reads the training manifest and attaches the translations the config names, keeping only the
 /// conditions the mixer may pick.
 pub fn training_manifest(cfg: &DepthConfig) -> anyhow::Result<Manifest> {
@@ -192,7 +189,9 @@ impl DepthTrainer {
                 t.vs.freeze();
                 Some(t)
             }
-            (Method::Dd, None) => bail!(NO_TEACHER),
+            (Method::Dd, None) => bail!(
+                "md4all-DD needs a frozen baseline: pass --teacher CHECKPOINT (or a baseline run folder)"
+            ),
             _ => None,
         };
         let groups = vec![
@@ -378,30 +377,19 @@ fn depth_grid(batch: &Batch, out: &StepOutput) -> image::RgbImage {
 /// Trains (or resumes) a run. A new run computes the daytime statistics of its training set
 /// (for AD and DD) and writes the resolved config.
 pub fn train(config: Option<DepthConfig>, opts: &TrainOptions) -> anyhow::Result<TrainReport> {
-    let (cfg, mut run, start_ck) = if opts.resume {
+    let (cfg, manifest) = if opts.resume {
         let text = RunDir::read_config(&opts.run)?;
         let cfg: DepthConfig =
             toml::from_str(&text).with_context(|| format!("{}/config.toml", opts.run.display()))?;
-        let ck = match RunDir::latest_checkpoint(&opts.run) {
-            Some(p) => Some(Checkpoint::load(&p, Some(KIND))?),
-            None => None,
-        };
-        let step = ck.as_ref().map_or(0, |c| c.step);
-        (cfg, RunDir::resume(&opts.run, step)?, ck)
+        let manifest = training_manifest(&cfg)?;
+        (cfg, manifest)
     } else {
         let mut cfg = config.context("a new run needs a config")?;
         cfg.validate().map_err(anyhow::Error::msg)?;
-        // Refuse what cannot train before the run folder is written.
-        if cfg.train.method == Method::Dd {
-            let teacher = cfg.data.teacher.as_ref().context(NO_TEACHER)?;
-            Checkpoint::load(teacher, Some(KIND))
-                .with_context(|| format!("teacher {}", teacher.display()))?;
-        }
-        training_manifest(&cfg)?;
+        let manifest = training_manifest(&cfg)?;
         if cfg.train.normalization == crate::config::NormalizationMode::Daytime
             && cfg.train.daytime_stats.is_none()
         {
-            let manifest = training_manifest(&cfg)?;
             let stats = md4all_dataset::stats::compute(
                 &manifest,
                 Some(md4all_dataset::normalize::DaytimeStats::nuscenes()),
@@ -415,24 +403,36 @@ pub fn train(config: Option<DepthConfig>, opts: &TrainOptions) -> anyhow::Result
             );
             cfg.train.daytime_stats = Some(stats);
         }
-        let text = toml::to_string(&cfg)?;
-        (cfg.clone(), RunDir::create(&opts.run, &text)?, None)
+        (cfg, manifest)
     };
     md4all_runtime::device::seed_all(cfg.train.seed);
+    // Built before the run folder is written or resumed, so a run that cannot train (DD
+    // without a readable teacher, a bad config) leaves nothing behind.
     let mut trainer = DepthTrainer::new(&cfg, opts.device)?;
-    let start = match &start_ck {
-        Some(ck) => {
-            let saved = model::checkpoint_config(ck)?;
-            if saved != cfg {
-                bail!("{}: the checkpoint's config differs from the run's config.toml", ck.path.display());
+    let (mut run, start) = if opts.resume {
+        let ck = match RunDir::latest_checkpoint(&opts.run) {
+            Some(p) => Some(Checkpoint::load(&p, Some(KIND))?),
+            None => None,
+        };
+        let start = match &ck {
+            Some(ck) => {
+                let saved = model::checkpoint_config(ck)?;
+                if saved != cfg {
+                    bail!(
+                        "{}: the checkpoint's config differs from the run's config.toml",
+                        ck.path.display()
+                    );
+                }
+                trainer.load(ck)?;
+                tracing::info!("resuming {} from step {}", opts.run.display(), ck.step);
+                ck.step
             }
-            trainer.load(ck)?;
-            tracing::info!("resuming {} from step {}", opts.run.display(), ck.step);
-            ck.step
-        }
-        None => 0,
+            None => 0,
+        };
+        (RunDir::resume(&opts.run, start)?, start)
+    } else {
+        (RunDir::create(&opts.run, &toml::to_string(&cfg)?)?, 0)
     };
-    let manifest = training_manifest(&cfg)?;
     let loader = Loader::new(manifest, loader_config(&cfg), cfg.train.seed);
     let per_epoch = loader.batches_per_epoch() as u64;
     if per_epoch == 0 {

@@ -3,6 +3,7 @@
 use crate::config::ForkGanConfig;
 use crate::generator::translate_any_size;
 use crate::model::ForkGan;
+use md4all_runtime::device::synchronize;
 use serde::Serialize;
 use tch::{Device, Kind, Tensor};
 
@@ -21,12 +22,6 @@ pub struct BenchReport {
     pub cuda_peak_note: Option<String>,
 }
 
-fn sync(device: Device) {
-    if let Device::Cuda(i) = device {
-        tch::Cuda::synchronize(i as i64);
-    }
-}
-
 /// Times `steps` training steps (after one warm-up) and `steps` translate batches.
 pub fn bench(cfg: &ForkGanConfig, batch: usize, steps: usize, device: Device) -> BenchReport {
     tch::manual_seed(0);
@@ -35,20 +30,20 @@ pub fn bench(cfg: &ForkGanConfig, batch: usize, steps: usize, device: Device) ->
     let x = Tensor::rand([batch as i64, 3, h, w], (Kind::Float, device)) * 2.0 - 1.0;
     let y = Tensor::rand([batch as i64, 3, h, w], (Kind::Float, device)) * 2.0 - 1.0;
     model.train_step(&x, &y, 0, cfg.lr);
-    sync(device);
+    synchronize(device);
     let t0 = std::time::Instant::now();
     for s in 0..steps {
         model.train_step(&x, &y, s as u64 + 1, cfg.lr);
     }
-    sync(device);
+    synchronize(device);
     let train = t0.elapsed().as_secs_f64() / steps.max(1) as f64;
     let _ = tch::no_grad(|| translate_any_size(&model.g_xy, &x));
-    sync(device);
+    synchronize(device);
     let t1 = std::time::Instant::now();
     for _ in 0..steps {
         let _ = tch::no_grad(|| translate_any_size(&model.g_xy, &x));
     }
-    sync(device);
+    synchronize(device);
     let translate = t1.elapsed().as_secs_f64() / steps.max(1) as f64;
     BenchReport {
         preset: cfg.preset.clone(),

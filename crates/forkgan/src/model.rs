@@ -297,11 +297,7 @@ impl ForkGan {
 
 /// The config a checkpoint was trained with.
 pub fn checkpoint_config(ck: &Checkpoint) -> Result<ForkGanConfig, CheckpointError> {
-    toml::from_str(&ck.config).map_err(|e| CheckpointError::Metadata {
-        path: ck.path.clone(),
-        key: "config".into(),
-        cause: e.to_string(),
-    })
+    ck.config()
 }
 
 /// The day→adverse translator of a checkpoint, ready for inference.

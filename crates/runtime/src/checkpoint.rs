@@ -179,6 +179,15 @@ impl Checkpoint {
         Ok(Self { path: path.into(), kind, step, config, metadata, tensors })
     }
 
+    /// The run config the checkpoint was saved with, parsed from its TOML metadata.
+    pub fn config<T: serde::de::DeserializeOwned>(&self) -> Result<T, CheckpointError> {
+        toml::from_str(&self.config).map_err(|e| CheckpointError::Metadata {
+            path: self.path.clone(),
+            key: KEY_CONFIG.into(),
+            cause: e.to_string(),
+        })
+    }
+
     /// The tensor `name`, with the shape `expected` (when given) checked.
     pub fn tensor(&self, name: &str, expected: Option<&[i64]>) -> Result<&Tensor, CheckpointError> {
         let t = self

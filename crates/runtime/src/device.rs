@@ -130,6 +130,13 @@ pub fn seed_all(seed: u64) {
     }
 }
 
+/// Waits for the device's queued work (a no-op on the CPU), so wall-clock timings are real.
+pub fn synchronize(device: tch::Device) {
+    if let tch::Device::Cuda(i) = device {
+        tch::Cuda::synchronize(i as i64);
+    }
+}
+
 /// The seed of training step `step` of a run seeded with `seed`: every random draw of a step is
 /// made after reseeding with it, so a resumed run draws exactly what an unbroken one would.
 /// (SplitMix64 finaliser; the result fits libtorch's non-negative i64 seeds.)
