@@ -1,13 +1,13 @@
 #!/usr/bin/env bash
 # The issue-6 benchmark on the synthetic world (small preset, 96×320): the day-trained baseline,
 # md4all-AD and md4all-DD with the world's oracle translations (night + day-rain, x = 0.66),
-# each evaluated per condition on the test split. About an hour on a 2-core CPU.
+# each evaluated per condition on the test split. About 20 minutes on a 2-core CPU with the defaults.
 #   benches/depth_synthetic.sh [OUT_DIR] [BASELINE_STEPS] [AD_STEPS] [DD_STEPS]
 set -euo pipefail
 out=${1:-runs/bench-depth}
-base_steps=${2:-1500}
-ad_steps=${3:-1500}
-dd_steps=${4:-1000}
+base_steps=${2:-800}
+ad_steps=${3:-800}
+dd_steps=${4:-500}
 bin=target/release/md4all-depth
 world=data/synth-small
 common=(--synth-preset small --preset demo --size 96x320)

@@ -85,14 +85,14 @@ pub fn bench(cfg: &DepthConfig, steps: usize, warmup: usize, device: Device) -> 
     let params_depth = count(crate::model::DEPTH_PREFIX);
     let params_pose = count(crate::model::POSE_PREFIX);
     let mut losses = Vec::new();
-    for _ in 0..warmup {
-        losses.push(trainer.step(&batch, cfg.train.lr)?.losses.total);
+    for step in 0..warmup as u64 {
+        losses.push(trainer.step(&batch, cfg.train.lr, step)?.losses.total);
     }
     synchronize(device);
     let mut times = Vec::new();
-    for _ in 0..steps.max(1) {
+    for step in warmup as u64..(warmup + steps.max(1)) as u64 {
         let t = std::time::Instant::now();
-        losses.push(trainer.step(&batch, cfg.train.lr)?.losses.total);
+        losses.push(trainer.step(&batch, cfg.train.lr, step)?.losses.total);
         synchronize(device);
         times.push(t.elapsed().as_secs_f64());
     }

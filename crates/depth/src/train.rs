@@ -294,12 +294,25 @@ impl DepthTrainer {
         Ok(StepOutput { loss, losses, depth: full_depth, teacher_depth: None })
     }
 
-    /// One training step at learning rate `lr`.
-    pub fn step(&mut self, batch: &Batch, lr: f64) -> anyhow::Result<StepOutput> {
+    /// One training step at learning rate `lr`. A loss or gradient that is not finite stops it
+    /// before the update, naming `step` (depth.md §11 decision 8): the weights stay as they were.
+    pub fn step(&mut self, batch: &Batch, lr: f64, step: u64) -> anyhow::Result<StepOutput> {
         let out = self.forward(batch)?;
+        if !out.losses.total.is_finite() {
+            bail!(
+                "step {step}: the loss is not finite ({:?}); the run stops before the update, the last good checkpoint is kept",
+                out.losses
+            );
+        }
         self.opt.set_lr(lr);
         self.opt.zero_grad();
         out.loss.backward();
+        let norm = self.opt.grad_norm();
+        if !norm.is_finite() {
+            bail!(
+                "step {step}: the gradient norm is not finite ({norm}); the run stops before the update, the last good checkpoint is kept"
+            );
+        }
         self.opt.step();
         Ok(out)
     }
@@ -467,14 +480,8 @@ pub fn train(config: Option<DepthConfig>, opts: &TrainOptions) -> anyhow::Result
         let t_step = std::time::Instant::now();
         data_s += (t_step - t_data).as_secs_f64();
         let lr = schedule.lr(cfg.train.lr, step / per_epoch);
-        let out = trainer.step(&batch, lr)?;
+        let out = trainer.step(&batch, lr, step)?;
         step_s += t_step.elapsed().as_secs_f64();
-        if !out.losses.total.is_finite() {
-            bail!(
-                "step {step}: the loss is not finite ({:?}); the run stops, the last good checkpoint is kept",
-                out.losses
-            );
-        }
         translated += batch.translated.iter().filter(|t| t.is_some()).count();
         seen += batch.len();
         step += 1;

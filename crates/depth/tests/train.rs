@@ -262,3 +262,19 @@ fn torchvision_weights_load_into_both_encoders_and_the_pose_conv1_is_halved() {
     let e = md4all_depth::train::DepthTrainer::new(&wide, Device::Cpu).err().unwrap().to_string();
     assert!(e.contains("resnet.safetensors") && e.contains("has shape [8]") && e.contains("width"), "{e}");
 }
+
+#[test]
+fn a_non_finite_loss_stops_the_run_naming_the_step_and_keeps_the_last_checkpoint() {
+    let _g = RNG.lock().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("nan");
+    // Adam's first update moves every weight by about lr: 1e38 overflows the next forward pass
+    // (f32 convolutions of ±1e38 weights give inf, batch norm of inf gives NaN).
+    let mut cfg = config(Method::Baseline);
+    cfg.train.lr = 1e38;
+    cfg.train.checkpoint_every = 1;
+    let e = train(Some(cfg), &opts(&run, false, 3)).unwrap_err().to_string();
+    assert!(e.contains("step 1:") && e.contains("not finite"), "{e}");
+    assert!(run.join("checkpoints/step-00000001.safetensors").exists(), "the step before is kept");
+    assert!(!run.join("checkpoints/step-00000002.safetensors").exists());
+}

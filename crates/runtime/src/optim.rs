@@ -144,6 +144,42 @@ impl Adam {
         }
     }
 
+    /// The global L2 norm of all gradients (`torch.nn.utils.clip_grad_norm_`'s total norm);
+    /// 0 when no parameter has a gradient. Not finite when any gradient is not.
+    pub fn grad_norm(&self) -> f64 {
+        let _guard = tch::no_grad_guard();
+        // One device sync: the per-parameter norms are stacked, as PyTorch does.
+        let norms: Vec<Tensor> = self
+            .groups
+            .iter()
+            .flat_map(|g| g.params.iter())
+            .map(|p| p.var.grad())
+            .filter(|g| g.defined())
+            .map(|g| g.to_kind(Kind::Float).norm())
+            .collect();
+        if norms.is_empty() {
+            return 0.0;
+        }
+        Tensor::stack(&norms, 0).norm().double_value(&[])
+    }
+
+    /// Scales every gradient by `max_norm / (norm + 1e-6)` when the global norm exceeds
+    /// `max_norm`, exactly as `clip_grad_norm_`; returns the norm before clipping.
+    pub fn clip_grad_norm(&mut self, max_norm: f64) -> f64 {
+        let norm = self.grad_norm();
+        let coef = max_norm / (norm + 1e-6);
+        if coef < 1.0 {
+            let _guard = tch::no_grad_guard();
+            for p in self.groups.iter_mut().flat_map(|g| g.params.iter_mut()) {
+                let mut grad = p.var.grad();
+                if grad.defined() {
+                    let _ = grad.g_mul_scalar_(coef);
+                }
+            }
+        }
+        norm
+    }
+
     /// Applies one update to every parameter that has a gradient.
     pub fn step(&mut self) {
         let AdamConfig { beta1, beta2, eps, weight_decay, decoupled, .. } = self.config;

@@ -211,3 +211,35 @@ fn optimizer_state_of_another_model_is_refused() {
         "{e}"
     );
 }
+
+#[test]
+fn gradient_norm_clipping_matches_hand_values() {
+    // Two parameters with gradients (3, 4) and (12): global norm √(9 + 16 + 144) = 13.
+    let a = Tensor::from_slice(&[1.0f32, 2.0]).set_requires_grad(true);
+    let b = Tensor::from_slice(&[5.0f32]).set_requires_grad(true);
+    let group = ParamGroup {
+        name: "all".into(),
+        lr_scale: 1.0,
+        params: vec![("a".into(), a.shallow_clone()), ("b".into(), b.shallow_clone())],
+    };
+    let mut opt = Adam::new(AdamConfig::adamw(1e-3, 0.0), vec![group]);
+    assert_eq!(opt.grad_norm(), 0.0, "no gradients yet");
+    let loss = (&a * Tensor::from_slice(&[3.0f32, 4.0])).sum(Kind::Float) + (&b * 12.0).sum(Kind::Float);
+    loss.backward();
+    assert!((opt.grad_norm() - 13.0).abs() < 1e-5);
+    // Below the threshold nothing changes; above it the gradients scale by max/(norm + 1e-6).
+    assert!((opt.clip_grad_norm(20.0) - 13.0).abs() < 1e-5);
+    assert_eq!(Vec::<f32>::try_from(a.grad()).unwrap(), vec![3.0, 4.0]);
+    let before = opt.clip_grad_norm(0.1);
+    assert!((before - 13.0).abs() < 1e-5);
+    let coef = 0.1 / (13.0 + 1e-6);
+    let ga = Vec::<f32>::try_from(a.grad()).unwrap();
+    let gb = Vec::<f32>::try_from(b.grad()).unwrap();
+    for (got, want) in ga.iter().chain(&gb).zip([3.0, 4.0, 12.0]) {
+        assert!((*got as f64 - want * coef).abs() < 1e-7, "{got} vs {}", want * coef);
+    }
+    assert!((opt.grad_norm() - 0.1).abs() < 1e-6);
+    // A non-finite gradient makes the norm non-finite (the trainers' guard relies on it).
+    let _ = a.grad().fill_(f64::NAN);
+    assert!(!opt.grad_norm().is_finite());
+}
