@@ -10,6 +10,7 @@
 //! - [`model`]: the depth and pose nets, checkpoints, torchvision weights;
 //! - [`train`]: the trainer of all three methods;
 //! - [`metrics`], [`eval`]: the evaluation protocol and its report.
+pub mod adabins;
 pub mod bench;
 pub mod config;
 pub mod decoder;

@@ -79,3 +79,67 @@ pub fn day_distillation(student: &[Tensor], teacher: &[Tensor]) -> Tensor {
         student.iter().zip(teacher).map(|(s, t)| ((s - t).abs() / s).mean(Kind::Float)).collect();
     Tensor::stack(&terms, 0).mean(Kind::Float)
 }
+
+/// AdaBins' scale-invariant log loss (§9.4, with decision 8's guards): the prediction
+/// [B, 1, h, w] is upsampled bilinearly (align corners) to the ground truth [B, 1, H, W]; over
+/// the pixels with g > `min_depth`, jointly over the batch, gₑ = ln max(p, min_depth) − ln g and
+/// L = α·√(Var(gₑ) + (1 − λ)·mean(gₑ)²) with the unbiased variance (α 10, λ 0.85).
+/// Fewer than two valid pixels give 0 (still attached to the graph): there is nothing to fit.
+pub fn silog(pred: &Tensor, gt: &Tensor, min_depth: f64, alpha: f64, lambda: f64) -> Tensor {
+    let (h, w) = (gt.size()[2], gt.size()[3]);
+    let up = pred.upsample_bilinear2d([h, w], true, None, None);
+    let mask = gt.gt(min_depth);
+    let n = mask.sum(Kind::Int64).int64_value(&[]);
+    if n < 2 {
+        return up.sum(Kind::Float) * 0.0;
+    }
+    let g = up.clamp_min(min_depth).masked_select(&mask).log() - gt.masked_select(&mask).log();
+    let var = g.var(true);
+    (var + g.mean(Kind::Float).square() * (1.0 - lambda)).sqrt() * alpha
+}
+
+/// Squared distance from each value of `x` [n] to its nearest value in `sorted` [m] (ascending,
+/// m ≥ 1), by binary search: O((n + m) log m) instead of the all-pairs n·m matrix.
+/// Differentiable in both inputs through the chosen neighbours.
+fn nearest_sq(x: &Tensor, sorted: &Tensor) -> Tensor {
+    let m = sorted.size()[0];
+    let idx = x.detach().contiguous().searchsorted(
+        &sorted.detach().contiguous(),
+        false,
+        false,
+        "left",
+        None::<Tensor>,
+    );
+    let hi = idx.clamp(0, m - 1);
+    let lo = (&idx - 1).clamp(0, m - 1);
+    let d_hi = (x - sorted.index_select(0, &hi)).square();
+    let d_lo = (x - sorted.index_select(0, &lo)).square();
+    d_hi.minimum(&d_lo)
+}
+
+/// AdaBins' bin-centre loss (§9.4): per image, the 1-D bidirectional chamfer distance with
+/// squared distances between the bin centres `centres` [B, n_bins] and the image's valid ground
+/// truth depths (g ≥ `threshold`, any count) of `gt` [B, 1, H, W]:
+/// mean_c min_g (c − g)² + mean_g min_c (c − g)², averaged over the images that have ground truth
+/// (0, attached to the graph, when none has).
+pub fn bin_chamfer(centres: &Tensor, gt: &Tensor, threshold: f64) -> Tensor {
+    let b = centres.size()[0];
+    let mut terms = Vec::new();
+    for i in 0..b {
+        let g = gt.get(i).flatten(0, -1);
+        let g = g.masked_select(&g.ge(threshold));
+        if g.numel() == 0 {
+            continue;
+        }
+        let (g_sorted, _) = g.sort(0, false);
+        let c = centres.get(i);
+        let (c_sorted, _) = c.sort(0, false);
+        let to_gt = nearest_sq(&c, &g_sorted).mean(Kind::Float);
+        let to_centres = nearest_sq(&g_sorted, &c_sorted).mean(Kind::Float);
+        terms.push(to_gt + to_centres);
+    }
+    if terms.is_empty() {
+        return centres.sum(Kind::Float) * 0.0;
+    }
+    Tensor::stack(&terms, 0).mean(Kind::Float)
+}
