@@ -53,6 +53,10 @@ impl DaytimeStats {
     }
 }
 
+/// ImageNet's per-channel RGB statistics (torchvision).
+pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
+
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "mode", rename_all = "snake_case", deny_unknown_fields)]
 pub enum Normalization {
@@ -62,6 +66,9 @@ pub enum Normalization {
     Daytime { stats: DaytimeStats },
     /// Per-image (x − mean)/std over all pixels and channels.
     Image,
+    /// ImageNet's per-channel mean (0.485, 0.456, 0.406) and std (0.229, 0.224, 0.225) on planar
+    /// RGB (AdaBins, depth.md §9.1).
+    Imagenet,
     /// No normalization.
     None,
 }
@@ -71,6 +78,17 @@ impl Normalization {
     pub fn apply(&self, pixels: &mut [f32], condition: Condition) {
         let (mean, std) = match self {
             Self::None => return,
+            Self::Imagenet => {
+                assert_eq!(pixels.len() % 3, 0, "ImageNet normalization needs planar RGB");
+                let plane = pixels.len() / 3;
+                for (c, chunk) in pixels.chunks_mut(plane).enumerate() {
+                    let (mean, inv) = (IMAGENET_MEAN[c], 1.0 / IMAGENET_STD[c]);
+                    for p in chunk {
+                        *p = (*p - mean) * inv;
+                    }
+                }
+                return;
+            }
             Self::Dataset => (0.45, 0.225),
             Self::Daytime { stats } => {
                 let s = stats.of(condition);
@@ -162,5 +180,11 @@ mod tests {
         let mut raw = two.clone();
         Normalization::None.apply(&mut raw, Condition::Night);
         assert_eq!(raw, two);
+        // Planar RGB, two pixels per plane: each plane by its own channel's statistics.
+        let mut rgb = vec![0.485f32, 0.485 + 0.229, 0.456, 0.456 - 0.224, 0.406, 0.406 + 2.0 * 0.225];
+        Normalization::Imagenet.apply(&mut rgb, Condition::Night);
+        for (got, want) in rgb.iter().zip([0.0f32, 1.0, 0.0, -1.0, 0.0, 2.0]) {
+            assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+        }
     }
 }

@@ -235,15 +235,16 @@ impl EncoderLayer {
 
     /// Shapes: [S, N, E] -> [S, N, E].
     fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
-        let (s, n, e) = x.size3().expect("tokens [S, N, E]");
+        // Shapes from sizes: the batch stays -1 so a traced module takes any batch.
+        let (s, _, e) = x.size3().expect("tokens [S, N, E]");
         let hd = e / self.heads;
         let qkv = x.matmul(&self.in_proj_weight.tr()) + &self.in_proj_bias;
-        let heads = |t: &Tensor| t.contiguous().view([s, n * self.heads, hd]).transpose(0, 1);
+        let heads = |t: &Tensor| t.contiguous().view([s, -1, hd]).transpose(0, 1);
         let parts = qkv.chunk(3, -1);
         let q = heads(&parts[0]) * (hd as f64).powf(-0.5);
         let (k, v) = (heads(&parts[1]), heads(&parts[2]));
         let attn = q.bmm(&k.transpose(1, 2)).softmax(-1, Kind::Float).dropout(self.dropout, train);
-        let out = attn.bmm(&v).transpose(0, 1).contiguous().view([s, n, e]).apply(&self.out_proj);
+        let out = attn.bmm(&v).transpose(0, 1).contiguous().view([s, -1, e]).apply(&self.out_proj);
         let x = (x + out.dropout(self.dropout, train)).apply(&self.norm1);
         let ff = x
             .apply(&self.linear1)
@@ -350,13 +351,13 @@ impl MiniVit {
         let xc = x.apply(&self.conv3x3);
         let head = tgt.get(0);
         let queries = tgt.narrow(0, 1, self.n_queries).permute([1, 0, 2]);
-        let (n, c, h, w) = xc.size4().expect("[N, E, h, w]");
+        let (_, _, h, w) = xc.size4().expect("[N, E, h, w]");
         let ram = xc
-            .view([n, c, h * w])
+            .flatten(2, -1)
             .permute([0, 2, 1])
             .bmm(&queries.permute([0, 2, 1]))
             .permute([0, 2, 1])
-            .view([n, self.n_queries, h, w]);
+            .view([-1, self.n_queries, h, w]);
         let y = head
             .apply(&self.regressor[0])
             .leaky_relu()
@@ -394,10 +395,9 @@ pub struct AdaBinsOutput {
 /// Edges and centres of the bins of normalized widths `widths` [N, n_bins] over [min, max]
 /// (§9.3): e₀ = min, eᵢ = min + Σ_{j≤i} (max − min)·bⱼ, cᵢ = (eᵢ₋₁ + eᵢ)/2.
 pub fn bins(widths: &Tensor, min_depth: f64, max_depth: f64) -> (Tensor, Tensor) {
-    let n = widths.size()[0];
     let nb = widths.size()[1];
     let w = widths * (max_depth - min_depth);
-    let first = Tensor::full([n, 1], min_depth, (widths.kind(), widths.device()));
+    let first = widths.narrow(1, 0, 1).ones_like() * min_depth;
     let edges = Tensor::cat(&[&first, &w], 1).cumsum(1, widths.kind());
     let centres = (edges.narrow(1, 0, nb) + edges.narrow(1, 1, nb)) * 0.5;
     (edges, centres)

@@ -49,7 +49,11 @@ pub fn random_batch(cfg: &DepthConfig) -> Batch {
         color,
         intrinsics: Tensor::from_slice(&k).view([b, 4]),
         translation: Tensor::rand([b, 2], (Kind::Float, Device::Cpu)) * 1.2 + 0.3,
-        depth: None,
+        // Supervised: LiDAR-like sparse ground truth, about 10 % of the pixels in 1–80 m.
+        depth: cfg.train.method.supervised().then(|| {
+            let keep = Tensor::rand([b, 1, h, w], (Kind::Float, Device::Cpu)).lt(0.1).to_kind(Kind::Float);
+            (Tensor::rand([b, 1, h, w], (Kind::Float, Device::Cpu)) * 79.0 + 1.0) * keep
+        }),
         condition: vec![Condition::DayClear; n],
         depth_condition: vec![Condition::DayClear; n],
         translated: vec![None; n],
@@ -82,7 +86,8 @@ pub fn bench(cfg: &DepthConfig, steps: usize, warmup: usize, device: Device) -> 
             .map(|(_, t)| t.numel() as i64)
             .sum()
     };
-    let params_depth = count(crate::model::DEPTH_PREFIX);
+    let supervised = cfg.train.method.supervised();
+    let params_depth = if supervised { count("") } else { count(crate::model::DEPTH_PREFIX) };
     let params_pose = count(crate::model::POSE_PREFIX);
     let mut losses = Vec::new();
     for step in 0..warmup as u64 {
@@ -107,8 +112,8 @@ pub fn bench(cfg: &DepthConfig, steps: usize, warmup: usize, device: Device) -> 
         height: cfg.train.height,
         width: cfg.train.width,
         batch: cfg.train.batch_size,
-        layers: cfg.model.encoder.layers,
-        width_mult: cfg.model.encoder.width,
+        layers: if supervised { cfg.model.adabins.encoder.layers } else { cfg.model.encoder.layers },
+        width_mult: if supervised { cfg.model.adabins.encoder.width } else { cfg.model.encoder.width },
         step_s_median: median,
         step_s_all: times,
         samples_per_s: cfg.train.batch_size as f64 / median,

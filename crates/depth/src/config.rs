@@ -3,6 +3,7 @@
 //! checkpoint. Presets: [`DepthConfig::md4all`] (the paper: ResNet-18 at 320×576, batch 16,
 //! 20 epochs — GPU work), [`DepthConfig::demo`] and [`DepthConfig::tiny`] (narrow CPU presets,
 //! compute-budget.md).
+use crate::adabins::AdaBinsConfig;
 use crate::decoder::DecoderChannels;
 use crate::geometry::{Padding, PoseParameterization};
 use crate::resnet::ResNetConfig;
@@ -24,6 +25,9 @@ pub enum Method {
     /// md4all-DD: a frozen day-trained teacher on the original image supervises the student on
     /// the mixed one; absRel between their depths is the only loss.
     Dd,
+    /// AdaBins on sparse ground truth (§9); with `--mix x` supervised md4all-AD (§10): the input
+    /// is the easy image or its translation, the target always the easy sample's ground truth.
+    Supervised,
 }
 
 impl Method {
@@ -32,11 +36,17 @@ impl Method {
             Self::Baseline => "baseline",
             Self::Ad => "md4all-AD",
             Self::Dd => "md4all-DD",
+            Self::Supervised => "supervised",
         }
     }
-    /// Whether the method mixes translations into the depth input.
+    /// Whether the method always mixes translations into the depth input (supervised mixes
+    /// when its mix probability is above 0: [`TrainConfig::mixes`]).
     pub fn mixes(&self) -> bool {
         matches!(self, Self::Ad | Self::Dd)
+    }
+    /// Whether the model is AdaBins (trained on ground truth) rather than the Monodepth2 pair.
+    pub fn supervised(&self) -> bool {
+        matches!(self, Self::Supervised)
     }
 }
 
@@ -76,6 +86,9 @@ pub struct ModelConfig {
     /// does not; the CPU presets start at 10 m.
     #[serde(default)]
     pub initial_depth: Option<f64>,
+    /// The supervised model (`--method supervised`).
+    #[serde(default)]
+    pub adabins: AdaBinsConfig,
 }
 
 impl Default for ModelConfig {
@@ -89,6 +102,7 @@ impl Default for ModelConfig {
             pose_parameterization: PoseParameterization::Euler,
             pose_key_first: true,
             initial_depth: None,
+            adabins: AdaBinsConfig::default(),
         }
     }
 }
@@ -110,6 +124,61 @@ pub struct LossConfig {
     pub padding: Padding,
     /// Epsilon added to the projected z. md4all: 0; Monodepth2: 1e-7.
     pub projection_eps: f64,
+    /// The supervised losses (§9.4).
+    #[serde(default)]
+    pub supervised: SupervisedLoss,
+}
+
+/// AdaBins' objective: L = SILog + w_chamfer·chamfer (§9.4).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SupervisedLoss {
+    /// α and λ of SILog: α·√(Var(gₑ) + (1 − λ)·mean(gₑ)²). 10, 0.85.
+    pub silog_alpha: f64,
+    pub silog_lambda: f64,
+    /// Weight of the bin-centre chamfer loss. 0.1.
+    pub chamfer_weight: f64,
+}
+
+impl Default for SupervisedLoss {
+    fn default() -> Self {
+        Self { silog_alpha: 10.0, silog_lambda: 0.85, chamfer_weight: 0.1 }
+    }
+}
+
+/// AdaBins' optimisation (§9.5, decision 4): AdamW, one-cycle per iteration with β₁ cycling,
+/// real encoder/decoder parameter groups, gradient-norm clipping.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SupervisedTraining {
+    /// AdamW's decoupled weight decay. 0.1.
+    pub weight_decay: f64,
+    /// The encoder's max lr = factor × `lr` (decision 4; 1.0 = what the reference ran). 0.1.
+    pub encoder_lr_factor: f64,
+    /// One-cycle: warm-up share, start = max/div_factor, end = start/final_div_factor. 0.3, 25, 100.
+    pub pct_start: f64,
+    pub div_factor: f64,
+    pub final_div_factor: f64,
+    /// β₁ cycles from `max_momentum` to `base_momentum` at peak lr and back. 0.85, 0.95.
+    pub base_momentum: f64,
+    pub max_momentum: f64,
+    /// Global gradient-norm clip. 0.1.
+    pub grad_clip: f64,
+}
+
+impl Default for SupervisedTraining {
+    fn default() -> Self {
+        Self {
+            weight_decay: 0.1,
+            encoder_lr_factor: 0.1,
+            pct_start: 0.3,
+            div_factor: 25.0,
+            final_div_factor: 100.0,
+            base_momentum: 0.85,
+            max_momentum: 0.95,
+            grad_clip: 0.1,
+        }
+    }
 }
 
 impl Default for LossConfig {
@@ -122,6 +191,7 @@ impl Default for LossConfig {
             disparity_upsampling: DisparityUpsampling::Nearest,
             padding: Padding::Zeros,
             projection_eps: 0.0,
+            supervised: SupervisedLoss::default(),
         }
     }
 }
@@ -135,6 +205,8 @@ pub enum NormalizationMode {
     Dataset,
     /// Day or night statistics by the (target) condition label (md4all-AD/-DD).
     Daytime,
+    /// ImageNet's per-channel statistics (AdaBins, §9.1).
+    Imagenet,
 }
 
 /// The training recipe (§3).
@@ -149,6 +221,10 @@ pub struct TrainConfig {
     pub batch_size: usize,
     /// md4all: 20.
     pub epochs: u64,
+    /// The conditions of the training manifest a run trains on (rows of other conditions are
+    /// left out). md4all: day-clear; supervised AdaBins on all weathers: e.g. day-clear, day-rain.
+    #[serde(default = "day_clear_only")]
+    pub conditions: Vec<Condition>,
     /// Each epoch lists the training set this many times (md4all `TRAINING.REPEAT` = 2).
     pub epoch_repeat: usize,
     /// Adam, both groups (depth, pose). md4all: 2e-4.
@@ -178,6 +254,13 @@ pub struct TrainConfig {
     /// (with its translations) when the run is created.
     #[serde(default)]
     pub daytime_stats: Option<DaytimeStats>,
+    /// The supervised recipe (`--method supervised`); `lr` is its max lr.
+    #[serde(default)]
+    pub supervised: SupervisedTraining,
+}
+
+fn day_clear_only() -> Vec<Condition> {
+    vec![Condition::DayClear]
 }
 
 impl Default for TrainConfig {
@@ -188,6 +271,7 @@ impl Default for TrainConfig {
             width: 576,
             batch_size: 16,
             epochs: 20,
+            conditions: day_clear_only(),
             epoch_repeat: 2,
             lr: 2e-4,
             lr_step_epochs: 5,
@@ -204,6 +288,7 @@ impl Default for TrainConfig {
             checkpoint_every: 2000,
             workers: 0,
             daytime_stats: None,
+            supervised: SupervisedTraining::default(),
         }
     }
 }
@@ -215,7 +300,14 @@ impl TrainConfig {
             (NormalizationMode::Daytime, Some(stats)) => Normalization::Daytime { stats },
             (NormalizationMode::Daytime, None) => Normalization::Daytime { stats: DaytimeStats::nuscenes() },
             (NormalizationMode::Dataset, _) => Normalization::Dataset,
+            (NormalizationMode::Imagenet, _) => Normalization::Imagenet,
         }
+    }
+
+    /// Whether the loader mixes translations into the depth input: always in AD and DD, in
+    /// supervised training when the mix probability is above 0 (supervised md4all-AD).
+    pub fn mixes(&self) -> bool {
+        self.method.mixes() || (self.method.supervised() && self.mix_probability > 0.0)
     }
 }
 
@@ -276,6 +368,19 @@ impl DepthConfig {
         c.train.sample_every = 100;
         c.train.checkpoint_every = 200;
         c.train.workers = 1;
+        c.model.adabins = AdaBinsConfig {
+            encoder: ResNetConfig { layers: 18, width: 16 },
+            decoder_features: None,
+            decoder_out: 32,
+            embedding_dim: 32,
+            n_queries: 32,
+            patch_size: 4,
+            num_heads: 4,
+            num_layers: 2,
+            dim_feedforward: 128,
+            n_bins: 64,
+            ..AdaBinsConfig::default()
+        };
         c
     }
 
@@ -292,6 +397,12 @@ impl DepthConfig {
         c.train.log_every = 1;
         c.train.sample_every = 2;
         c.train.checkpoint_every = 2;
+        c.model.adabins.encoder.width = 8;
+        c.model.adabins.decoder_out = 16;
+        c.model.adabins.embedding_dim = 16;
+        c.model.adabins.n_queries = 16;
+        c.model.adabins.dim_feedforward = 32;
+        c.model.adabins.n_bins = 32;
         c
     }
 
@@ -318,6 +429,15 @@ impl DepthConfig {
                 self.loss.velocity_weight = 0.0;
                 self.loss.distillation_weight = 1.0;
             }
+            Method::Supervised => {
+                // AdaBins (§9.5, §9.1; decision 2: no noise for supervised models); no mixing
+                // unless `--mix` asks for supervised md4all-AD, which translates to rain (§10).
+                self.train.normalization = NormalizationMode::Imagenet;
+                self.train.noise.probability = 0.0;
+                self.train.lr = 3.57e-4;
+                self.train.mix_probability = 0.0;
+                self.train.mix_conditions = vec![Condition::DayRain];
+            }
         }
         self
     }
@@ -335,6 +455,12 @@ impl DepthConfig {
         }
         if self.model.min_depth <= 0.0 || self.model.max_depth <= self.model.min_depth {
             return Err(format!("bad depth range {}–{} m", self.model.min_depth, self.model.max_depth));
+        }
+        if self.train.conditions.is_empty() {
+            return Err("train.conditions is empty: name the conditions to train on".into());
+        }
+        if self.train.method.supervised() {
+            self.model.adabins.validate(h as i64, w as i64)?;
         }
         Ok(())
     }

@@ -3,7 +3,6 @@
 //! off), optional flip post-processing on inverse depth, bilinear (align corners) upsampling of
 //! depth to the GT resolution, then [`crate::metrics`] per image and per condition bucket, for
 //! every mode (raw, pp, gt = median-scaled, pp_gt) and cap (40/50/60/80 m).
-use crate::geometry::flip_post_process;
 use crate::metrics::{cap_key, image_metrics, mode_name, Aggregator, EvalProtocol, EvalReport, CAPS};
 use crate::model::LoadedDepthNet;
 use crate::train::normalize_batch;
@@ -40,8 +39,8 @@ impl Predictor {
         (self.model.config.train.height, self.model.config.train.width)
     }
 
-    /// Scaled inverse depth d at scale 0, optionally flip post-processed.
-    /// Shapes: RGB in [0, 1] [B, 3, H, W] -> [B, 1, H, W].
+    /// Inverse depth at the model's finest output, optionally flip post-processed.
+    /// Shapes: RGB in [0, 1] [B, 3, H, W] -> [B, 1, H, W] (AdaBins: [B, 1, H/2, W/2]).
     pub fn disparity(&self, rgb: &Tensor, conditions: &[Condition], post_process: bool) -> Tensor {
         let (d, pp) = self.disparities(rgb, conditions, post_process);
         pp.unwrap_or(d)
@@ -58,11 +57,8 @@ impl Predictor {
         let x = normalize_batch(rgb, &self.normalization, conditions).to_device(self.device);
         tch::no_grad(|| {
             let net = &self.model.net;
-            let d = net.scaled_disparities(&net.forward_t(&x, false)).swap_remove(0);
-            let pp = post_process.then(|| {
-                let flipped = net.scaled_disparities(&net.forward_t(&x.flip([3]), false)).swap_remove(0);
-                flip_post_process(&d, &flipped.flip([3]))
-            });
+            let d = net.disparity(&x);
+            let pp = post_process.then(|| net.post_process(&d, &net.disparity(&x.flip([3])).flip([3])));
             (d, pp)
         })
     }

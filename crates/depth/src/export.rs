@@ -20,8 +20,9 @@ pub fn trace(model: &LoadedDepthNet) -> anyhow::Result<CModule> {
     let mut forward = |inputs: &[Tensor]| -> Vec<Tensor> {
         let b = inputs[0].size()[0] as usize;
         let x = normalize_batch(&inputs[0], &normalization, &vec![Condition::DayClear; b]);
-        let d = net.scaled_disparities(&net.forward_t(&x, false)).swap_remove(0);
-        vec![d.reciprocal()]
+        // AdaBins predicts at H/2: upsampled (bilinear, align corners) to the input size.
+        let depth = net.disparity(&x).reciprocal().upsample_bilinear2d([h, w], true, None, None);
+        vec![depth]
     };
     let module =
         tch::no_grad(|| CModule::create_by_tracing("Md4allDepth", "forward", &[example], &mut forward))?;

@@ -121,12 +121,23 @@ struct BenchArgs {
 
 #[derive(Debug, clap::Args)]
 struct TrainArgs {
-    /// baseline (day-clear, Monodepth2 + velocity), ad (md4all-AD) or dd (md4all-DD).
+    /// baseline (day-clear, Monodepth2 + velocity), ad (md4all-AD), dd (md4all-DD) or
+    /// supervised (AdaBins on ground truth; with --mix, supervised md4all-AD).
     #[arg(long, value_enum, default_value = "baseline")]
     method: Method,
-    /// Probability x that the depth input is a translation (AD, DD). md4all nuScenes: 0.66.
+    /// Probability x that the depth input is a translation (AD, DD; supervised md4all-AD).
+    /// md4all nuScenes: 0.66; supervised default 0 (plain AdaBins).
     #[arg(long)]
     mix: Option<f64>,
+    /// Conditions of the training manifest to train on, comma-separated (default day-clear),
+    /// e.g. day-clear,day-rain for AdaBins on all weathers (the synthetic world's
+    /// train-all.jsonl has every condition, with each condition's own LiDAR).
+    #[arg(long, value_delimiter = ',')]
+    conditions: Vec<md4all_dataset::Condition>,
+    /// Conditions the mixer may translate to, comma-separated (default: night,day-rain;
+    /// supervised: day-rain).
+    #[arg(long, value_delimiter = ',')]
+    mix_conditions: Vec<md4all_dataset::Condition>,
     /// The easy training manifest; without it the synthetic world's train.jsonl (rendered into
     /// data/synth-<synth-preset> on first use).
     #[arg(long)]
@@ -246,6 +257,12 @@ fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
         if let Some(x) = a.mix {
             cfg.train.mix_probability = x;
         }
+        if !a.conditions.is_empty() {
+            cfg.train.conditions = a.conditions.clone();
+        }
+        if !a.mix_conditions.is_empty() {
+            cfg.train.mix_conditions = a.mix_conditions.clone();
+        }
         if let Some(s) = &a.size {
             let (h, w) = cli::parse_hw(s)?;
             cfg.train.height = h;
@@ -343,10 +360,12 @@ fn bench_cmd(rt: &RuntimeArgs, a: &BenchArgs) -> anyhow::Result<()> {
     if let Some(l) = a.layers {
         cfg.model.encoder.layers = l;
         cfg.model.pose_encoder.layers = l;
+        cfg.model.adabins.encoder.layers = l;
     }
     if let Some(w) = a.width_mult {
         cfg.model.encoder.width = w;
         cfg.model.pose_encoder.width = w;
+        cfg.model.adabins.encoder.width = w;
     }
     cfg.validate().map_err(anyhow::Error::msg)?;
     let report = md4all_depth::bench::bench(&cfg, a.steps, a.warmup, device)?;

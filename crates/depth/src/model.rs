@@ -1,6 +1,9 @@
 //! The depth and pose networks and their checkpoints. Names follow md4all's Lightning
 //! checkpoints (depth.md §1.2): `depth_model.encoder.encoder.<torchvision name>`,
-//! `depth_model.decoder.decoder.<k>…`, `pose_model.encoder.encoder.…`, `pose_model.decoder.net.<k>…`.
+//! `depth_model.decoder.decoder.<k>…`, `pose_model.encoder.encoder.…`, `pose_model.decoder.net.<k>…`;
+//! the supervised AdaBins model keeps the reference's own layout at the root (`encoder.*`,
+//! `decoder.*`, `adaptive_bins_layer.*`, `conv_out.*`; see [`crate::adabins`]).
+use crate::adabins::AdaBins;
 use crate::config::{DepthConfig, ModelConfig};
 use crate::decoder::{DepthDecoder, PoseDecoder};
 use crate::geometry::{disp_to_depth, transformation_from_parameters};
@@ -91,10 +94,55 @@ impl PoseNet {
     }
 }
 
-/// Builds a depth net alone (teacher, evaluation) in a fresh VarStore.
-pub fn depth_net(cfg: &ModelConfig, device: Device) -> Result<(VarStore, DepthNet), String> {
+/// The network that maps an image to depth: the self-supervised Monodepth2 pair's depth net
+/// (under `depth_model.*`), or AdaBins (at the root, in the reference's own layout).
+#[derive(Debug)]
+pub enum DepthModel {
+    Monodepth(DepthNet),
+    AdaBins(AdaBins),
+}
+
+impl DepthModel {
+    /// The depth model of `cfg` (AdaBins for `--method supervised`) under `root`.
+    pub fn new(root: &nn::Path, cfg: &DepthConfig) -> Result<Self, String> {
+        Ok(if cfg.train.method.supervised() {
+            Self::AdaBins(AdaBins::new(root, &cfg.model.adabins)?)
+        } else {
+            Self::Monodepth(DepthNet::new(&(root / DEPTH_PREFIX), &cfg.model)?)
+        })
+    }
+
+    /// Inverse depth (1/m) of the finest output, eval mode: Monodepth2's scaled disparity of
+    /// scale 0 [B, 1, H, W]; AdaBins' 1/D [B, 1, H/2, W/2].
+    pub fn disparity(&self, x: &Tensor) -> Tensor {
+        match self {
+            Self::Monodepth(net) => net.scaled_disparities(&net.forward_t(x, false)).swap_remove(0),
+            Self::AdaBins(net) => net.forward_t(x, false).depth.reciprocal(),
+        }
+    }
+
+    /// Combines the disparity `d` of an image with `flipped`, the flipped-back disparity of its
+    /// mirror: md4all/Monodepth2's ramped blend, or AdaBins' plain average of the depths (§8.3).
+    pub fn post_process(&self, d: &Tensor, flipped: &Tensor) -> Tensor {
+        match self {
+            Self::Monodepth(_) => crate::geometry::flip_post_process(d, flipped),
+            Self::AdaBins(_) => ((d.reciprocal() + flipped.reciprocal()) * 0.5).reciprocal(),
+        }
+    }
+
+    /// The Monodepth2 depth net, if this is one (md4all-DD's teacher must be).
+    pub fn monodepth(&self) -> Option<&DepthNet> {
+        match self {
+            Self::Monodepth(net) => Some(net),
+            Self::AdaBins(_) => None,
+        }
+    }
+}
+
+/// Builds a depth model alone (teacher, evaluation) in a fresh VarStore.
+pub fn depth_model(cfg: &DepthConfig, device: Device) -> Result<(VarStore, DepthModel), String> {
     let vs = VarStore::new(device);
-    let net = DepthNet::new(&(vs.root() / DEPTH_PREFIX), cfg)?;
+    let net = DepthModel::new(&vs.root(), cfg)?;
     Ok((vs, net))
 }
 
@@ -106,7 +154,7 @@ pub fn checkpoint_config(ck: &Checkpoint) -> Result<DepthConfig, CheckpointError
 /// A trained depth net loaded for inference (frozen), with its config.
 pub struct LoadedDepthNet {
     pub vs: VarStore,
-    pub net: DepthNet,
+    pub net: DepthModel,
     pub config: DepthConfig,
     pub step: u64,
 }
@@ -115,7 +163,7 @@ impl LoadedDepthNet {
     pub fn load(path: &Path, device: Device) -> Result<Self, CheckpointError> {
         let ck = Checkpoint::load(path, Some(KIND))?;
         let config = checkpoint_config(&ck)?;
-        let (mut vs, net) = depth_net(&config.model, device).map_err(|cause| CheckpointError::Metadata {
+        let (mut vs, net) = depth_model(&config, device).map_err(|cause| CheckpointError::Metadata {
             path: path.into(),
             key: "config".into(),
             cause,

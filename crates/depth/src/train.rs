@@ -1,9 +1,14 @@
 //! `md4all-depth train`: one trainer for the baseline (Monodepth2 + weak velocity supervision),
-//! md4all-AD and md4all-DD (depth.md §2–§5): the loader with the mixer, the losses, Adam with a
-//! depth and a pose group, StepLR at epoch ends, logs, depth grids, checkpoints and exact resume.
+//! md4all-AD and md4all-DD (depth.md §2–§5) — Adam with a depth and a pose group, StepLR at epoch
+//! ends — and for supervised AdaBins and supervised md4all-AD (§9, §10) — AdamW with an encoder
+//! and a decoder group, one-cycle per iteration, gradient clipping. Both share the loader with
+//! the mixer, the loop, logs, depth grids, checkpoints and exact resume.
+use crate::adabins::AdaBins;
 use crate::config::{DepthConfig, DisparityUpsampling, Method};
 use crate::geometry::{disp_to_depth, intrinsics_matrix, warp};
-use crate::losses::{day_distillation, min_reprojection, photometric, smoothness, velocity};
+use crate::losses::{
+    bin_chamfer, day_distillation, min_reprojection, photometric, silog, smoothness, velocity,
+};
 use crate::model::{self, DepthNet, LoadedDepthNet, PoseNet, DEPTH_PREFIX, KIND, POSE_PREFIX};
 use anyhow::{bail, Context};
 use md4all_dataset::loader::{Batch, Loader, LoaderConfig};
@@ -27,6 +32,16 @@ pub fn training_manifest(cfg: &DepthConfig) -> anyhow::Result<Manifest> {
     let path = &cfg.data.train;
     let mut manifest =
         Manifest::read(path).with_context(|| format!("training manifest {}", path.display()))?;
+    let conditions = &cfg.train.conditions;
+    let before = manifest.samples.len();
+    manifest.samples.retain(|s| conditions.contains(&s.condition));
+    if manifest.samples.is_empty() {
+        bail!(
+            "{}: none of its {before} samples is of the conditions the run trains on ({:?})",
+            path.display(),
+            conditions.iter().map(|c| c.to_string()).collect::<Vec<_>>()
+        );
+    }
     let keep_embedded = cfg.data.translations.iter().any(|t| t == "oracle");
     if !keep_embedded {
         for s in &mut manifest.samples {
@@ -48,7 +63,7 @@ pub fn training_manifest(cfg: &DepthConfig) -> anyhow::Result<Manifest> {
     for s in &mut manifest.samples {
         s.translations.retain(|c, _| allowed.contains(c));
     }
-    if cfg.train.method.mixes() {
+    if cfg.train.mixes() {
         let with = manifest.samples.iter().filter(|s| !s.translations.is_empty()).count();
         if with == 0 {
             bail!(
@@ -59,7 +74,7 @@ pub fn training_manifest(cfg: &DepthConfig) -> anyhow::Result<Manifest> {
             );
         }
     }
-    if cfg.train.method == Method::Baseline {
+    if !cfg.train.mixes() {
         for s in &mut manifest.samples {
             s.translations.clear();
         }
@@ -74,12 +89,12 @@ pub fn loader_config(cfg: &DepthConfig) -> LoaderConfig {
         height: t.height,
         width: t.width,
         batch_size: t.batch_size,
-        neighbours: t.method != Method::Dd,
-        depth: false,
+        neighbours: !matches!(t.method, Method::Dd | Method::Supervised),
+        depth: t.method.supervised(),
         jitter: t.jitter,
         flip_probability: t.flip_probability,
         noise: t.noise,
-        mix: t.method.mixes().then_some(Mixer { probability: t.mix_probability }),
+        mix: t.mixes().then_some(Mixer { probability: t.mix_probability }),
         normalization: t.input_normalization(),
         shuffle: true,
         drop_last: true,
@@ -94,10 +109,28 @@ pub fn normalize_batch(x: &Tensor, normalization: &Normalization, conditions: &[
     match normalization {
         Normalization::None => x.shallow_clone(),
         Normalization::Dataset => (x - 0.45) / 0.225,
+        Normalization::Imagenet => {
+            // Scalar ops per channel: a traced module (export) records them as it should, where
+            // a tensor built from a slice would be captured as a bad constant.
+            use md4all_dataset::normalize::{IMAGENET_MEAN, IMAGENET_STD};
+            let planes: Vec<Tensor> = (0..3)
+                .map(|c| {
+                    (x.narrow(1, c, 1) - IMAGENET_MEAN[c as usize] as f64) / IMAGENET_STD[c as usize] as f64
+                })
+                .collect();
+            Tensor::cat(&planes, 1)
+        }
         Normalization::Image => {
             let mean = x.mean_dim([1i64, 2, 3].as_slice(), true, Kind::Float);
             let std = x.std_dim([1i64, 2, 3].as_slice(), false, true).clamp_min(1e-6);
             (x - mean) / std
+        }
+        Normalization::Daytime { stats }
+            if conditions.iter().all(|c| c.is_night() == conditions[0].is_night()) =>
+        {
+            // One statistic for the batch: scalar ops (also what a traced export needs).
+            let s = stats.of(conditions[0]);
+            (x - s.mean) / s.std
         }
         Normalization::Daytime { stats } => {
             let (mean, std): (Vec<f32>, Vec<f32>) = conditions
@@ -123,6 +156,9 @@ pub struct Losses {
     pub smoothness: f64,
     pub velocity: f64,
     pub distillation: f64,
+    /// Supervised: SILog and the bin-centre chamfer.
+    pub silog: f64,
+    pub chamfer: f64,
     /// Share of pixels whose minimum is an identity term (the automask).
     pub automask: f64,
     /// Mean predicted translation norm to the neighbours (m) and the target's.
@@ -138,6 +174,8 @@ impl Losses {
             ("loss/smoothness", self.smoothness),
             ("loss/velocity", self.velocity),
             ("loss/distillation", self.distillation),
+            ("loss/silog", self.silog),
+            ("loss/chamfer", self.chamfer),
             ("train/automask_share", self.automask),
             ("train/translation_norm", self.translation_norm),
             ("train/translation_target", self.translation_target),
@@ -149,19 +187,26 @@ impl Losses {
 pub struct StepOutput {
     pub loss: Tensor,
     pub losses: Losses,
-    /// Full-resolution depth of scale 0 [B, 1, H, W], and the teacher's (DD).
+    /// Full-resolution depth [B, 1, H, W], and what it is compared with: the teacher's depth
+    /// (DD) or the ground truth (supervised).
     pub depth: Tensor,
-    pub teacher_depth: Option<Tensor>,
+    pub reference_depth: Option<Tensor>,
+}
+
+/// The trained networks of a run.
+pub enum Networks {
+    /// Baseline, AD, DD. The pose net is None in DD, where no loss uses it (depth.md §11
+    /// proposal: skip it); the teacher is DD's.
+    SelfSupervised { depth: DepthNet, pose: Option<PoseNet>, teacher: Option<LoadedDepthNet> },
+    /// AdaBins (supervised, supervised md4all-AD).
+    Supervised(AdaBins),
 }
 
 /// The networks and the optimizer of a run.
 pub struct DepthTrainer {
     pub cfg: DepthConfig,
     pub vs: VarStore,
-    pub depth: DepthNet,
-    /// None in DD, where no loss uses the pose (depth.md §11 proposal: skip it).
-    pub pose: Option<PoseNet>,
-    pub teacher: Option<LoadedDepthNet>,
+    pub nets: Networks,
     pub opt: Adam,
     pub device: Device,
 }
@@ -169,6 +214,9 @@ pub struct DepthTrainer {
 impl DepthTrainer {
     pub fn new(cfg: &DepthConfig, device: Device) -> anyhow::Result<Self> {
         cfg.validate().map_err(anyhow::Error::msg)?;
+        if cfg.train.method.supervised() {
+            return Self::supervised(cfg, device);
+        }
         let vs = VarStore::new(device);
         let depth = DepthNet::new(&(vs.root() / DEPTH_PREFIX), &cfg.model).map_err(anyhow::Error::msg)?;
         let pose = (cfg.train.method != Method::Dd)
@@ -186,6 +234,13 @@ impl DepthTrainer {
             (Method::Dd, Some(p)) => {
                 let mut t =
                     LoadedDepthNet::load(p, device).with_context(|| format!("teacher {}", p.display()))?;
+                if t.net.monodepth().is_none() {
+                    bail!(
+                        "teacher {}: a {} model; md4all-DD distils a self-supervised baseline",
+                        p.display(),
+                        t.config.train.method.name()
+                    );
+                }
                 t.vs.freeze();
                 Some(t)
             }
@@ -199,25 +254,72 @@ impl DepthTrainer {
             ParamGroup::from_var_store("pose", &vs, 1.0, |n| n.starts_with(POSE_PREFIX)),
         ];
         let opt = Adam::new(AdamConfig::adam(cfg.train.lr, 0.9, 0.999), groups);
-        Ok(Self { cfg: cfg.clone(), vs, depth, pose, teacher, opt, device })
+        let nets = Networks::SelfSupervised { depth, pose, teacher };
+        Ok(Self { cfg: cfg.clone(), vs, nets, opt, device })
+    }
+
+    /// AdaBins with AdamW over an encoder group (lr × `encoder_lr_factor`, decision 4) and a
+    /// group of everything else.
+    fn supervised(cfg: &DepthConfig, device: Device) -> anyhow::Result<Self> {
+        let vs = VarStore::new(device);
+        let net = AdaBins::new(&vs.root(), &cfg.model.adabins).map_err(anyhow::Error::msg)?;
+        if let Some(w) = &cfg.data.encoder_weights {
+            let n = model::load_torchvision_encoder(w, &vs, "encoder")?;
+            tracing::info!("encoder initialised from {} ({n} tensors)", w.display());
+        }
+        let st = &cfg.train.supervised;
+        let groups = vec![
+            ParamGroup::from_var_store("encoder", &vs, st.encoder_lr_factor, |n| n.starts_with("encoder.")),
+            ParamGroup::from_var_store("decoder", &vs, 1.0, |n| !n.starts_with("encoder.")),
+        ];
+        let mut opt = Adam::new(AdamConfig::adamw(cfg.train.lr, st.weight_decay), groups);
+        opt.set_beta1(st.max_momentum);
+        Ok(Self { cfg: cfg.clone(), vs, nets: Networks::Supervised(net), opt, device })
+    }
+
+    /// AdaBins' forward pass and losses: L = SILog + w·chamfer against the batch's sparse ground
+    /// truth (always the easy sample's, also when the input is a translation).
+    fn supervised_forward(&self, net: &AdaBins, batch: &Batch) -> anyhow::Result<StepOutput> {
+        let dev = self.device;
+        let lc = &self.cfg.loss.supervised;
+        let min_depth = self.cfg.model.adabins.min_depth;
+        let gt = batch.depth.as_ref().context("supervised training needs the samples' depth ground truth")?;
+        let gt = gt.to_device(dev);
+        let o = net.forward_t(&batch.depth_input.to_device(dev), true);
+        let si = silog(&o.depth, &gt, min_depth, lc.silog_alpha, lc.silog_lambda);
+        let ch = bin_chamfer(&o.centres, &gt, min_depth);
+        let loss = &si + &ch * lc.chamfer_weight;
+        let (h, w) = (gt.size()[2], gt.size()[3]);
+        let losses = Losses {
+            total: loss.double_value(&[]),
+            silog: si.double_value(&[]),
+            chamfer: ch.double_value(&[]),
+            ..Default::default()
+        };
+        let depth = o.depth.detach().upsample_bilinear2d([h, w], true, None, None);
+        Ok(StepOutput { loss, losses, depth, reference_depth: Some(gt) })
     }
 
     /// Forward pass and losses of one batch (train mode), without the update.
     pub fn forward(&self, batch: &Batch) -> anyhow::Result<StepOutput> {
+        let (depth_net, pose, teacher) = match &self.nets {
+            Networks::SelfSupervised { depth, pose, teacher } => (depth, pose, teacher),
+            Networks::Supervised(net) => return self.supervised_forward(net, batch),
+        };
         let dev = self.device;
         let lc = &self.cfg.loss;
         let mc = &self.cfg.model;
-        let sigmas = self.depth.forward_t(&batch.depth_input.to_device(dev), true);
-        let disps = self.depth.scaled_disparities(&sigmas);
+        let sigmas = depth_net.forward_t(&batch.depth_input.to_device(dev), true);
+        let disps = depth_net.scaled_disparities(&sigmas);
         let (h, w) = (self.cfg.train.height as i64, self.cfg.train.width as i64);
         let full_depth = disps[0].reciprocal();
         let zero = || Tensor::zeros([], (Kind::Float, dev));
         if self.cfg.train.method == Method::Dd {
-            let teacher = self.teacher.as_ref().context("DD without a teacher")?;
+            let teacher = teacher.as_ref().context("DD without a teacher")?;
+            let tnet = teacher.net.monodepth().context("a self-supervised teacher")?;
             let norm = teacher.config.train.input_normalization();
             let input = normalize_batch(&batch.color[0], &norm, &batch.condition).to_device(dev);
-            let teacher_disps =
-                tch::no_grad(|| teacher.net.scaled_disparities(&teacher.net.forward_t(&input, false)));
+            let teacher_disps = tch::no_grad(|| tnet.scaled_disparities(&tnet.forward_t(&input, false)));
             let l = day_distillation(&disps, &teacher_disps);
             let loss = &l * lc.distillation_weight;
             let losses = Losses {
@@ -229,10 +331,10 @@ impl DepthTrainer {
                 loss,
                 losses,
                 depth: full_depth,
-                teacher_depth: Some(teacher_disps[0].reciprocal()),
+                reference_depth: Some(teacher_disps[0].reciprocal()),
             });
         }
-        let pose = self.pose.as_ref().context("a pose net")?;
+        let pose = pose.as_ref().context("a pose net")?;
         let color: Vec<Tensor> = batch.color.iter().map(|c| c.to_device(dev)).collect();
         let pose_in: Vec<Tensor> = batch.pose_inputs.iter().map(|c| c.to_device(dev)).collect();
         let k = intrinsics_matrix(&batch.intrinsics.to_device(dev));
@@ -286,17 +388,20 @@ impl DepthTrainer {
             photometric: photo.double_value(&[]),
             smoothness: smooth.double_value(&[]),
             velocity: vel.double_value(&[]),
-            distillation: 0.0,
             automask: automask / n_scales as f64,
             translation_norm: norms,
             translation_target: target_mean,
+            ..Default::default()
         };
-        Ok(StepOutput { loss, losses, depth: full_depth, teacher_depth: None })
+        Ok(StepOutput { loss, losses, depth: full_depth, reference_depth: None })
     }
 
     /// One training step at learning rate `lr`. A loss or gradient that is not finite stops it
     /// before the update, naming `step` (depth.md §11 decision 8): the weights stay as they were.
     pub fn step(&mut self, batch: &Batch, lr: f64, step: u64) -> anyhow::Result<StepOutput> {
+        // Every random draw of a step (AdaBins' dropout) follows from the step alone, so a
+        // resumed run draws what an unbroken one would.
+        tch::manual_seed(md4all_runtime::device::step_seed(self.cfg.train.seed, step) as i64);
         let out = self.forward(batch)?;
         if !out.losses.total.is_finite() {
             bail!(
@@ -307,7 +412,10 @@ impl DepthTrainer {
         self.opt.set_lr(lr);
         self.opt.zero_grad();
         out.loss.backward();
-        let norm = self.opt.grad_norm();
+        let norm = match self.nets {
+            Networks::Supervised(_) => self.opt.clip_grad_norm(self.cfg.train.supervised.grad_clip),
+            Networks::SelfSupervised { .. } => self.opt.grad_norm(),
+        };
         if !norm.is_finite() {
             bail!(
                 "step {step}: the gradient norm is not finite ({norm}); the run stops before the update, the last good checkpoint is kept"
@@ -376,7 +484,7 @@ fn depth_grid(batch: &Batch, out: &StepOutput) -> image::RgbImage {
         let (lo, hi) = (input.min(), input.max());
         let shown = tensor_to_rgb(&((&input - &lo) / (hi - &lo).clamp_min(1e-6)));
         let mut row = vec![key, shown];
-        for d in std::iter::once(&out.depth).chain(out.teacher_depth.as_ref()) {
+        for d in std::iter::once(&out.depth).chain(out.reference_depth.as_ref()) {
             let d = d.get(i).get(0).detach().to_device(Device::Cpu).contiguous();
             let (h, w) = (d.size()[0] as u32, d.size()[1] as u32);
             let v: Vec<f32> = Vec::try_from(d.flatten(0, -1)).expect("f32 depth");
@@ -453,7 +561,18 @@ pub fn train(config: Option<DepthConfig>, opts: &TrainOptions) -> anyhow::Result
     }
     let epoch_total = per_epoch * cfg.train.epochs;
     let total = opts.max_steps.map_or(epoch_total, |m| m.min(epoch_total));
-    let schedule = LrSchedule::Step { step_size: cfg.train.lr_step_epochs, gamma: cfg.train.lr_gamma };
+    let supervised = &cfg.train.supervised;
+    let schedule = if cfg.train.method.supervised() {
+        // Per iteration over the configured length (not --max-steps), so a resumed run keeps it.
+        LrSchedule::OneCycle {
+            total_steps: epoch_total,
+            pct_start: supervised.pct_start,
+            div_factor: supervised.div_factor,
+            final_div_factor: supervised.final_div_factor,
+        }
+    } else {
+        LrSchedule::Step { step_size: cfg.train.lr_step_epochs, gamma: cfg.train.lr_gamma }
+    };
     let bar = md4all_runtime::logging::progress(total, cfg.train.method.name());
     if !opts.progress {
         bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
@@ -479,7 +598,14 @@ pub fn train(config: Option<DepthConfig>, opts: &TrainOptions) -> anyhow::Result
         };
         let t_step = std::time::Instant::now();
         data_s += (t_step - t_data).as_secs_f64();
-        let lr = schedule.lr(cfg.train.lr, step / per_epoch);
+        let lr = if cfg.train.method.supervised() {
+            let (lr, beta1) =
+                schedule.one_cycle(cfg.train.lr, supervised.base_momentum, supervised.max_momentum, step);
+            trainer.opt.set_beta1(beta1);
+            lr
+        } else {
+            schedule.lr(cfg.train.lr, step / per_epoch)
+        };
         let out = trainer.step(&batch, lr, step)?;
         step_s += t_step.elapsed().as_secs_f64();
         translated += batch.translated.iter().filter(|t| t.is_some()).count();

@@ -228,7 +228,7 @@ fn chamfer_matches_the_reference_and_brute_force() {
         let centres = Tensor::rand([b, nb], (Kind::Float, Device::Cpu)) * 80.0;
         let gt = Tensor::rand([b, 1, h, w], (Kind::Float, Device::Cpu)) * 80.0;
         let keep = Tensor::rand([b, 1, h, w], (Kind::Float, Device::Cpu)).gt(0.6).to_kind(Kind::Float);
-        let mut gt = gt * keep;
+        let gt = gt * keep;
         let _ = gt.get(0).fill_(0.0); // image 0 has no ground truth: left out of the mean
         let l = losses::bin_chamfer(&centres, &gt, 1e-3).double_value(&[]);
         let bf = brute_force_chamfer(&centres, &gt, 1e-3);

@@ -1,60 +1,25 @@
 //! The depth trainer, evaluation, prediction, export and weights loading end to end on a tiny
 //! synthetic world.
-use md4all_dataset::synth::{self, SynthConfig};
 use md4all_depth::config::{DepthConfig, Method};
 use md4all_depth::eval::{evaluate, write_report, Predictor};
-use md4all_depth::model::{self, LoadedDepthNet};
+use md4all_depth::model::LoadedDepthNet;
 use md4all_depth::predict::{output_paths, predict, PredictOptions};
-use md4all_depth::train::{train, TrainOptions};
-use md4all_runtime::checkpoint::Checkpoint;
+use md4all_depth::train::train;
 use std::path::{Path, PathBuf};
-use std::sync::{Mutex, OnceLock};
+use std::sync::Mutex;
 use tch::{Device, Kind, Tensor};
+
+mod common;
+use common::{opts, tensors, world};
 
 /// Model construction draws from libtorch's global RNG: tests that build models take turns.
 static RNG: Mutex<()> = Mutex::new(());
-
-fn world() -> &'static Path {
-    static W: OnceLock<tempfile::TempDir> = OnceLock::new();
-    W.get_or_init(|| {
-        let dir = tempfile::tempdir().unwrap();
-        let cfg = SynthConfig {
-            height: 64,
-            width: 128,
-            hfov_deg: 64.6,
-            camera_height: 1.5,
-            frame_rate: 10.0,
-            train_sequences: 1,
-            train_frames: 8,
-            gan_sequences: 0,
-            gan_frames: 0,
-            val_sequences: 0,
-            val_frames: 0,
-            test_sequences: 1,
-            test_frames: 3,
-            oracle: true,
-            jpeg: false,
-            supersample: 2,
-        };
-        synth::generate(dir.path(), &cfg, 5, &|| {}).unwrap();
-        dir
-    })
-    .path()
-}
 
 fn config(method: Method) -> DepthConfig {
     let mut c = DepthConfig::tiny().with_method(method);
     c.data.train = world().join("train.jsonl");
     c.train.epochs = 50;
     c
-}
-
-fn opts(run: &Path, resume: bool, max: u64) -> TrainOptions {
-    TrainOptions { run: run.into(), resume, max_steps: Some(max), device: Device::Cpu, progress: false }
-}
-
-fn tensors(path: &Path) -> Vec<(String, Tensor)> {
-    Checkpoint::load(path, Some(model::KIND)).unwrap().tensors.into_iter().collect()
 }
 
 #[test]
@@ -277,4 +242,26 @@ fn a_non_finite_loss_stops_the_run_naming_the_step_and_keeps_the_last_checkpoint
     assert!(e.contains("step 1:") && e.contains("not finite"), "{e}");
     assert!(run.join("checkpoints/step-00000001.safetensors").exists(), "the step before is kept");
     assert!(!run.join("checkpoints/step-00000002.safetensors").exists());
+}
+
+#[test]
+fn export_of_a_daytime_normalized_model_reproduces_it() {
+    // md4all-AD normalizes by day/night statistics; the traced module must record them as
+    // operations (a tensor built from a slice became a NaN constant in the trace once).
+    let ck = {
+        let _g = RNG.lock().unwrap();
+        let dir = tempfile::tempdir().unwrap().keep();
+        let mut ad = config(Method::Ad);
+        ad.data.translations = vec!["oracle".into()];
+        train(Some(ad), &opts(&dir.join("ad"), false, 1)).unwrap();
+        dir.join("ad/checkpoints/step-00000001.safetensors")
+    };
+    let model = LoadedDepthNet::load(&ck, Device::Cpu).unwrap();
+    let module = md4all_depth::export::trace(&model).unwrap();
+    let predictor = Predictor::new(model, true, Device::Cpu);
+    let x = Tensor::rand([2, 3, 64, 96], (Kind::Float, Device::Cpu));
+    let ours = predictor.disparity(&x, &[md4all_dataset::Condition::DayClear; 2], false).reciprocal();
+    let traced = module.forward_ts(&[x]).unwrap();
+    let err = ((&traced - &ours).abs() / &ours).max().double_value(&[]);
+    assert!(err < 1e-5, "traced vs library depth, relative {err}");
 }

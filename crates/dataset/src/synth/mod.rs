@@ -82,6 +82,8 @@ pub enum SynthError {
         "{path} is not empty and holds no synthetic world (no world.toml); choose an empty or new --out"
     )]
     NotEmpty { path: PathBuf },
+    #[error("{path} holds a world rendered from another version of the '{preset}' preset (its world.toml differs from data_manifests/synth-{preset}.toml); delete the folder to render it again")]
+    StalePreset { path: PathBuf, preset: String },
     #[error("{path}: {source}")]
     Io { path: PathBuf, source: std::io::Error },
     #[error(transparent)]
@@ -264,7 +266,7 @@ impl Split {
             Split::Val | Split::Test => Condition::ALL.to_vec(),
         }
     }
-    fn seed(self, base: u64, sequence: u32) -> u64 {
+    pub(crate) fn seed(self, base: u64, sequence: u32) -> u64 {
         let tag = match self {
             Split::Train => 1,
             Split::Gan(c) => 10 + c as u64,
@@ -291,20 +293,24 @@ impl SynthConfig {
 }
 
 /// Relative paths of one frame's files.
-fn image_path(split: Split, condition: Condition, seq: &str, frame: usize, ext: &str) -> String {
+pub(crate) fn image_path(split: Split, condition: Condition, seq: &str, frame: usize, ext: &str) -> String {
     let file = format!("{frame:06}.{ext}");
     match split {
         Split::Train | Split::Gan(_) => format!("images/{}/{seq}/{file}", split.name()),
         _ => format!("images/{}/{condition}/{seq}/{file}", split.name()),
     }
 }
-fn lidar_path(split: Split, condition: Condition, seq: &str, frame: usize) -> String {
+pub(crate) fn lidar_path(split: Split, condition: Condition, seq: &str, frame: usize) -> String {
     match split {
+        // The train split's adverse LiDAR (of its oracle twins) sits beside the day-clear one.
+        Split::Train if condition != Condition::DayClear => {
+            format!("lidar/train/{condition}/{seq}/{}", frame_file(frame))
+        }
         Split::Train | Split::Gan(_) => format!("lidar/{}/{seq}/{}", split.name(), frame_file(frame)),
         _ => format!("lidar/{}/{condition}/{seq}/{}", split.name(), frame_file(frame)),
     }
 }
-fn dense_path(split: Split, seq: &str, frame: usize) -> String {
+pub(crate) fn dense_path(split: Split, seq: &str, frame: usize) -> String {
     format!("depth/{}/{seq}/{}", split.name(), frame_file(frame))
 }
 /// An oracle translation keeps its original's relative path under `oracle/<condition>/`.
@@ -359,6 +365,31 @@ fn samples(split: Split, seq: &Sequence, oracle: bool, ext: &str) -> Vec<Sample>
     out
 }
 
+/// `train-all.jsonl`: the train split in every condition, as a real dataset recorded in all
+/// weathers would give it — the day-clear rows of `train.jsonl` (with their oracle translations),
+/// then each oracle twin as a sample of its own condition, with its neighbours' twins and that
+/// condition's LiDAR (corrupted in rain, fog and snow), and no translations.
+fn all_conditions(day: &[Sample]) -> Vec<Sample> {
+    let mut out = day.to_vec();
+    for c in Condition::ADVERSE {
+        for s in day {
+            let seq = s.sequence.trim_start_matches("train/");
+            let twin = |p: &Option<String>| p.as_ref().map(|p| format!("oracle/{}", oracle_path(c, p)));
+            out.push(Sample {
+                id: format!("train/{c}/{seq}/{:06}", s.frame),
+                condition: c,
+                image: format!("oracle/{}", oracle_path(c, &s.image)),
+                prev: twin(&s.prev),
+                next: twin(&s.next),
+                depth: Some(lidar_path(Split::Train, c, seq, s.frame as usize)),
+                translations: BTreeMap::new(),
+                ..s.clone()
+            });
+        }
+    }
+    out
+}
+
 /// What one split took.
 #[derive(Debug, Clone, Serialize)]
 pub struct SplitReport {
@@ -380,7 +411,7 @@ pub struct WorldFile {
 }
 
 /// Encodes raw pixels as PNG (fast compression) or JPEG (quality 92) and writes them atomically.
-fn write_encoded(
+pub(crate) fn write_encoded(
     path: &Path,
     raw: &[u8],
     w: u32,
@@ -460,7 +491,8 @@ pub fn generate(
     on_frame: &(dyn Fn() + Sync),
 ) -> Result<Vec<SplitReport>, SynthError> {
     use rayon::prelude::*;
-    claim(out, &WorldFile { seed, config: cfg.clone() })?;
+    let world = WorldFile { seed, config: cfg.clone() };
+    claim(out, &world)?;
     let ext = cfg.image_ext();
     let mut splits: Vec<(Split, u32, u32)> = vec![(Split::Train, cfg.train_sequences, cfg.train_frames)];
     for c in Condition::ADVERSE {
@@ -475,15 +507,16 @@ pub fn generate(
             continue;
         }
         let start = std::time::Instant::now();
-        let sequences: Vec<Sequence> = (0..n_seq)
-            .into_par_iter()
-            .map(|j| Sequence::new(&format!("s{j:03}"), split.seed(seed, j), n_frames, cfg))
-            .collect();
+        let sequences = world.sequences(split);
         let conditions = split.conditions();
         let mut render_conditions = conditions.clone();
         if split == Split::Train && cfg.oracle {
             render_conditions.extend(Condition::ADVERSE);
         }
+        // The oracle twins get their own condition's LiDAR too (rain's false returns, fog's
+        // clutter): the supervised benchmark trains on it (`train-all.jsonl`).
+        let lidar_conditions =
+            if split == Split::Train && cfg.oracle { &render_conditions } else { &conditions };
         let jobs: Vec<(usize, usize)> =
             (0..sequences.len()).flat_map(|s| (0..n_frames as usize).map(move |f| (s, f))).collect();
         let rendered: Vec<Result<(bool, usize), SynthError>> = jobs
@@ -493,6 +526,8 @@ pub fn generate(
                 let mut files: Vec<String> = Vec::new();
                 for &c in &conditions {
                     files.push(image_path(split, c, &seq.name, f, ext));
+                }
+                for &c in lidar_conditions {
                     files.push(lidar_path(split, c, &seq.name, f));
                 }
                 files.push(dense_path(split, &seq.name, f));
@@ -509,7 +544,7 @@ pub fn generate(
                     on_frame();
                     return Ok((false, n_images));
                 }
-                let frame = render_frame(seq, f, &render_conditions, &conditions);
+                let frame = render_frame(seq, f, &render_conditions, lidar_conditions);
                 for (c, img) in &frame.images {
                     let rel = if conditions.contains(c) {
                         image_path(split, *c, &seq.name, f, ext)
@@ -555,6 +590,10 @@ pub fn generate(
                 }
             }
         }
+        if split == Split::Train && cfg.oracle {
+            Manifest { root: out.into(), samples: all_conditions(&manifest_samples) }
+                .write(&out.join("train-all.jsonl"))?;
+        }
         Manifest { root: out.into(), samples: manifest_samples }
             .write(&out.join(format!("{}.jsonl", split.name())))?;
         let seconds = start.elapsed().as_secs_f64();
@@ -571,6 +610,35 @@ pub fn generate(
         write_jsonl(&out.join("oracle/translations.jsonl"), &oracle_records)?;
     }
     Ok(reports)
+}
+
+impl WorldFile {
+    /// Reads `DIR/world.toml`, the record `generate` leaves of a world's config and seed.
+    pub fn read(dir: &Path) -> Result<Self, SynthError> {
+        let path = dir.join("world.toml");
+        let text =
+            std::fs::read_to_string(&path).map_err(|source| SynthError::Io { path: path.clone(), source })?;
+        toml::from_str(&text).map_err(|e| SynthError::Config { path, cause: e.to_string() })
+    }
+
+    /// The sequences (worlds, cameras, speeds) of `split`, exactly as `generate` rendered them.
+    pub fn sequences(&self, split: Split) -> Vec<Sequence> {
+        let cfg = &self.config;
+        let (n_seq, n_frames) = match split {
+            Split::Train => (cfg.train_sequences, cfg.train_frames),
+            Split::Gan(_) => (cfg.gan_sequences, cfg.gan_frames),
+            Split::Val => (cfg.val_sequences, cfg.val_frames),
+            Split::Test => (cfg.test_sequences, cfg.test_frames),
+        };
+        if n_frames == 0 {
+            return Vec::new();
+        }
+        use rayon::prelude::*;
+        (0..n_seq)
+            .into_par_iter()
+            .map(|j| Sequence::new(&format!("s{j:03}"), split.seed(self.seed, j), n_frames, cfg))
+            .collect()
+    }
 }
 
 /// Total frames `generate` renders for `cfg` (for a progress bar).
@@ -608,7 +676,12 @@ mod tests;
 pub fn default_world(preset: &str) -> Result<PathBuf, SynthError> {
     let dir = PathBuf::from(format!("data/synth-{preset}"));
     let cfg = SynthConfig::preset(preset)?;
-    if !dir.join("test.jsonl").exists() {
+    if dir.join("test.jsonl").exists() {
+        let found = WorldFile::read(&dir)?;
+        if found != (WorldFile { seed: 0, config: cfg.clone() }) {
+            return Err(SynthError::StalePreset { path: dir, preset: preset.into() });
+        }
+    } else {
         tracing::info!("rendering the synthetic world ({preset}) into {}", dir.display());
         let bar = md4all_runtime::logging::progress(frame_count(&cfg), "synth");
         generate(&dir, &cfg, 0, &|| bar.inc(1))?;

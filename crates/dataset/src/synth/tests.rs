@@ -290,9 +290,9 @@ fn same_seed_gives_identical_bytes_with_one_and_two_threads() {
         out
     };
     let (a, b, c) = (files(dirs[0].path()), files(dirs[1].path()), files(dirs[2].path()));
-    // 4 train frames × (1 + 5 oracle) images + lidar + depth, 5 gan sets × 2 × 3, val 2 × (6 + 6 + 1),
-    // 8 manifests, world.toml.
-    assert_eq!(a.len(), 4 * 8 + 5 * 2 * 3 + 2 * 13 + 9, "{:?}", a.keys().collect::<Vec<_>>());
+    // 4 train frames × ((1 + 5 oracle) images + 6 LiDAR + depth), 5 gan sets × 2 × 3,
+    // val 2 × (6 + 6 + 1), 9 manifests (train-all.jsonl too), world.toml.
+    assert_eq!(a.len(), 4 * 13 + 5 * 2 * 3 + 2 * 13 + 10, "{:?}", a.keys().collect::<Vec<_>>());
     assert!(a == b, "1 and 2 threads differ");
     assert!(a != c, "another seed must give another world");
     // The oracle translations are listed for every train sample and every adverse condition.
@@ -306,10 +306,29 @@ fn same_seed_gives_identical_bytes_with_one_and_two_threads() {
     let e = generate(dirs[0].path(), &cfg, 6, &|| {}).unwrap_err().to_string();
     assert!(e.contains("another config or seed"), "{e}");
     // The written manifests pass `check`.
-    for name in ["train.jsonl", "val.jsonl", "gan-night.jsonl"] {
+    for name in ["train.jsonl", "train-all.jsonl", "val.jsonl", "gan-night.jsonl"] {
         let report = crate::check::check(&dirs[0].path().join(name)).unwrap();
         assert!(report.is_ok(), "{name}: {:?}", report.problems);
     }
+    // train-all: the 2 day-clear train samples, then their twins in the 5 adverse conditions
+    // with that condition's LiDAR: clean at night, corrupted in rain.
+    let all = Manifest::read(&dirs[0].path().join("train-all.jsonl")).unwrap();
+    let day = Manifest::read(&dirs[0].path().join("train.jsonl")).unwrap();
+    assert_eq!(all.samples.len(), 6 * day.samples.len());
+    assert_eq!(all.samples[..day.samples.len()], day.samples[..]);
+    let lidar = |m: &Manifest, id: &str| {
+        let s = m.samples.iter().find(|s| s.id == id).unwrap();
+        crate::depth_png::read(&m.resolve(s.depth.as_ref().unwrap())).unwrap().2
+    };
+    let id = &day.samples[0].id;
+    let clean = lidar(&all, id);
+    let twin = |c: Condition| id.replacen("train/", &format!("train/{c}/"), 1);
+    assert_eq!(lidar(&all, &twin(Condition::Night)), clean, "night LiDAR is as clean as day");
+    assert_ne!(lidar(&all, &twin(Condition::DayRain)), clean, "rain LiDAR is corrupted");
+    let rain = all.samples.iter().find(|s| s.id == twin(Condition::DayRain)).unwrap();
+    assert_eq!(rain.condition, Condition::DayRain);
+    assert_eq!(Some(&rain.image), day.samples[0].translations.get(&Condition::DayRain));
+    assert!(rain.translations.is_empty());
 }
 
 /// The depth files on disk hold metres as PNG stores 16-bit samples (big-endian): the bottom

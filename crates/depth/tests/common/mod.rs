@@ -1,9 +1,15 @@
 //! Helpers shared by the fixture tests: JSON tensors, tolerances, the formula weights both the
 //! oracle scripts (`scripts/fixtures/*.py`) and these tests compute.
 #![allow(dead_code)]
+use md4all_dataset::synth::{self, SynthConfig};
+use md4all_depth::model;
+use md4all_depth::train::TrainOptions;
+use md4all_runtime::checkpoint::Checkpoint;
 use serde_json::Value;
+use std::path::Path;
+use std::sync::OnceLock;
 use tch::nn::VarStore;
-use tch::{Kind, Tensor};
+use tch::{Device, Kind, Tensor};
 
 /// A full tensor of a fixture: `{"shape", "data"}`.
 pub fn tensor(v: &Value) -> Tensor {
@@ -100,4 +106,42 @@ pub fn check_state_dict_names(vs: &VarStore, case: &Value, case_name: &str) {
     let mut got: Vec<(String, Vec<i64>)> = vs.variables().into_iter().map(|(n, t)| (n, t.size())).collect();
     got.sort();
     assert_eq!(got, want, "{case_name}: parameter names and shapes follow the reference");
+}
+
+/// The tiny synthetic world of the training tests (64×128, oracle translations), rendered once
+/// per test binary.
+pub fn world() -> &'static Path {
+    static W: OnceLock<tempfile::TempDir> = OnceLock::new();
+    W.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = SynthConfig {
+            height: 64,
+            width: 128,
+            hfov_deg: 64.6,
+            camera_height: 1.5,
+            frame_rate: 10.0,
+            train_sequences: 1,
+            train_frames: 8,
+            gan_sequences: 0,
+            gan_frames: 0,
+            val_sequences: 0,
+            val_frames: 0,
+            test_sequences: 1,
+            test_frames: 3,
+            oracle: true,
+            jpeg: false,
+            supersample: 2,
+        };
+        synth::generate(dir.path(), &cfg, 5, &|| {}).unwrap();
+        dir
+    })
+    .path()
+}
+
+pub fn opts(run: &Path, resume: bool, max: u64) -> TrainOptions {
+    TrainOptions { run: run.into(), resume, max_steps: Some(max), device: Device::Cpu, progress: false }
+}
+
+pub fn tensors(path: &Path) -> Vec<(String, Tensor)> {
+    Checkpoint::load(path, Some(model::KIND)).unwrap().tensors.into_iter().collect()
 }
