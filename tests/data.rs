@@ -159,3 +159,40 @@ fn stats_and_bench_run_and_a_corrupt_image_is_named_or_skipped() {
     let report: serde_json::Value = serde_json::from_slice(&skipped.stdout).unwrap();
     assert!(report["skipped"].as_u64().unwrap() >= 1, "{report}");
 }
+
+#[test]
+fn real_dataset_exports_read_back_through_the_binary() {
+    let dir = tempfile::tempdir().unwrap();
+    synth(dir.path());
+    let world = dir.path().join("world");
+    let p = |s: &str| dir.path().join(s).to_str().unwrap().to_string();
+    // nuScenes: export the world in the devkit's format, read the val split back.
+    run_ok("md4all-data", &["export", "nuscenes", "--world", world.to_str().unwrap(), "--out", &p("nus")]);
+    let report = run_ok(
+        "md4all-data",
+        &["manifest", "nuscenes", "--root", &p("nus"), "--split", "val", "--out", &p("nus-m")],
+    );
+    assert!(report.contains('{'), "a JSON report: {report}");
+    let val = std::fs::read_to_string(dir.path().join("nus-m/val.jsonl")).unwrap();
+    assert!(val.lines().count() > 0);
+    let out = run_ok("md4all-data", &["check", &p("nus-m/val.jsonl")]);
+    assert!(out.contains("0 problems"), "{out}");
+    // BDD100K: one manifest per domain.
+    run_ok("md4all-data", &["export", "bdd100k", "--world", world.to_str().unwrap(), "--out", &p("bdd")]);
+    run_ok("md4all-data", &["manifest", "bdd100k", "--root", &p("bdd"), "--out", &p("bdd-m")]);
+    for d in ["day", "night"] {
+        assert!(dir.path().join(format!("bdd-m/{d}.jsonl")).exists(), "{d}.jsonl");
+    }
+    // A missing table is an error naming the file, with a non-zero exit.
+    std::fs::remove_file(dir.path().join("nus/v1.0-trainval/sample_data.json")).unwrap();
+    let bad = run(
+        "md4all-data",
+        &["manifest", "nuscenes", "--root", &p("nus"), "--split", "val", "--out", &p("nus-x")],
+    );
+    assert_eq!(bad.status.code(), Some(1));
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("sample_data.json"),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
+}

@@ -119,15 +119,28 @@ pub fn load(path: &Path, crop: &Crop, width: u32, height: u32) -> Result<(Planar
     if rect == (0, 0, width, height) {
         return Ok((Planar::from_rgb8(width, height, img.as_raw()), (sw, sh)));
     }
-    let resize = |cause: String| LoadError::Resize { path: path.display().to_string(), cause };
+    let resized = crop_resize_rgb(img, rect, width, height)
+        .map_err(|cause| LoadError::Resize { path: path.display().to_string(), cause })?;
+    Ok((Planar::from_rgb8(width, height, resized.as_raw()), (sw, sh)))
+}
+
+/// Cuts `rect` (`left, top, width, height`) out of `img` and resizes it to `width`×`height`
+/// with a Lanczos-3 filter (the intrinsics follow [`crop_resize_intrinsics`]).
+pub fn crop_resize_rgb(
+    img: image::RgbImage,
+    rect: (u32, u32, u32, u32),
+    width: u32,
+    height: u32,
+) -> Result<image::RgbImage, String> {
+    let (sw, sh) = img.dimensions();
     let src = fr::images::Image::from_vec_u8(sw, sh, img.into_raw(), fr::PixelType::U8x3)
-        .map_err(|e| resize(e.to_string()))?;
+        .map_err(|e| e.to_string())?;
     let mut dst = fr::images::Image::new(width, height, fr::PixelType::U8x3);
     let options = fr::ResizeOptions::new()
         .resize_alg(fr::ResizeAlg::Convolution(fr::FilterType::Lanczos3))
         .crop(rect.0 as f64, rect.1 as f64, rect.2 as f64, rect.3 as f64);
-    fr::Resizer::new().resize(&src, &mut dst, &options).map_err(|e| resize(e.to_string()))?;
-    Ok((Planar::from_rgb8(width, height, dst.buffer()), (sw, sh)))
+    fr::Resizer::new().resize(&src, &mut dst, &options).map_err(|e| e.to_string())?;
+    Ok(image::RgbImage::from_raw(width, height, dst.into_vec()).expect("the resizer fills its buffer"))
 }
 
 /// Colour-jitter ranges (md4all: brightness, contrast, saturation ∈ [0.8, 1.2], hue ∈ ±0.05).

@@ -19,6 +19,8 @@ pub enum FolderError {
     Missing(PathBuf),
     #[error("image folder {0} holds no images (.png, .jpg, .jpeg, .bmp)")]
     Empty(PathBuf),
+    #[error("image {path} cannot be read: {cause}")]
+    Unreadable { path: PathBuf, cause: String },
     #[error("walking {path}: {cause}")]
     Walk { path: PathBuf, cause: String },
 }
@@ -41,8 +43,7 @@ pub fn images_below(root: &Path) -> Result<Vec<String>, FolderError> {
 }
 
 /// A manifest of the images below `root`, all labelled `condition`. Sizes are read from the
-/// image headers; intrinsics are unknown, so a 60°-wide pinhole at the centre stands in (a
-/// translation domain needs none).
+/// image headers (an unreadable one is an error naming it).
 pub fn manifest(root: &Path, condition: Condition) -> Result<Manifest, FolderError> {
     let files = images_below(root)?;
     if files.is_empty() {
@@ -52,31 +53,48 @@ pub fn manifest(root: &Path, condition: Condition) -> Result<Manifest, FolderErr
         .into_iter()
         .enumerate()
         .map(|(i, rel)| {
-            let (w, h) = image::image_dimensions(root.join(&rel)).unwrap_or((0, 0));
-            let f = w as f64 / 2.0 / (30f64).to_radians().tan();
-            Sample {
-                id: rel.clone(),
-                sequence: "folder".into(),
-                frame: i as u32,
-                timestamp: 0.0,
-                condition,
-                image: rel,
-                prev: None,
-                next: None,
-                width: w,
-                height: h,
-                intrinsics: [f, f, w as f64 / 2.0, h as f64 / 2.0],
-                translation_prev: None,
-                translation_next: None,
-                speed: None,
-                pose: None,
-                depth: None,
-                dense_depth: None,
-                translations: Default::default(),
-            }
+            let path = root.join(&rel);
+            let (w, h) = image::image_dimensions(&path)
+                .map_err(|e| FolderError::Unreadable { path, cause: e.to_string() })?;
+            Ok(unlabeled_sample(rel.clone(), "folder", i as u32, condition, rel, w, h))
         })
-        .collect();
+        .collect::<Result<Vec<_>, FolderError>>()?;
     Ok(Manifest { root: root.into(), samples })
+}
+
+/// A sample of an image without neighbours, poses or depth (a translation domain): its
+/// intrinsics are unknown, so a 60°-wide pinhole at the centre stands in (a translator needs
+/// none).
+pub fn unlabeled_sample(
+    id: String,
+    sequence: &str,
+    frame: u32,
+    condition: Condition,
+    image: String,
+    width: u32,
+    height: u32,
+) -> Sample {
+    let f = width as f64 / 2.0 / (30f64).to_radians().tan();
+    Sample {
+        id,
+        sequence: sequence.into(),
+        frame,
+        timestamp: 0.0,
+        condition,
+        image,
+        prev: None,
+        next: None,
+        width,
+        height,
+        intrinsics: [f, f, width as f64 / 2.0, height as f64 / 2.0],
+        translation_prev: None,
+        translation_next: None,
+        speed: None,
+        pose: None,
+        depth: None,
+        dense_depth: None,
+        translations: Default::default(),
+    }
 }
 
 /// One input of a batch job (translate, predict): its id, its path, the relative path its

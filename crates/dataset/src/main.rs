@@ -27,6 +27,212 @@ enum Command {
     Stats(StatsArgs),
     /// Loader throughput (samples/s) and peak memory, as JSON.
     Bench(BenchArgs),
+    /// Manifests of a real dataset: nuscenes, robotcar, bdd100k or folder.
+    #[command(subcommand)]
+    Manifest(ManifestCommand),
+    /// The synthetic world written in a real dataset's on-disk format (the readers' fixtures).
+    #[command(subcommand)]
+    Export(ExportCommand),
+}
+
+#[derive(Debug, Subcommand)]
+enum ManifestCommand {
+    /// nuScenes: CAM_FRONT keyframes of the official train or val scenes, LiDAR depth GT.
+    Nuscenes(NuscenesArgs),
+    /// BDD100K: one manifest per domain (day, night, rain, night-rain, snow, fog) from the labels.
+    Bdd100k(Bdd100kArgs),
+    /// Folders: ROOT/day/, ROOT/night/, … of images, one manifest per folder (no depth).
+    Folder(FolderArgs),
+    /// Oxford RobotCar: one traversal's stereo/left triplets, VO, LMS-front depth GT.
+    Robotcar(RobotcarArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct RobotcarArgs {
+    /// The traversal folder (e.g. …/2014-12-09-13-21-02): stereo/left/, stereo.timestamps, vo/, lms_front/.
+    #[arg(long)]
+    root: PathBuf,
+    /// The SDK's models/ folder; default ROOT/../models.
+    #[arg(long)]
+    models: Option<PathBuf>,
+    /// The SDK's extrinsics/ folder; default ROOT/../extrinsics.
+    #[arg(long)]
+    extrinsics: Option<PathBuf>,
+    /// Output folder: TRAVERSAL.jsonl, images/, depth/.
+    #[arg(long)]
+    out: PathBuf,
+    /// Training size HxW.
+    #[arg(long, default_value = "320x544")]
+    size: String,
+    /// The traversal's condition (known for md4all's day and night traversals).
+    #[arg(long)]
+    condition: Option<String>,
+    /// A WSGD-style split file naming the keyframes (one timestamp or image path a line).
+    #[arg(long)]
+    split_file: Option<PathBuf>,
+}
+
+#[derive(Debug, clap::Args)]
+struct Bdd100kArgs {
+    /// The bdd100k/ folder: holds images/100k/SPLIT/ and labels/.
+    #[arg(long)]
+    root: PathBuf,
+    /// train or val.
+    #[arg(long, default_value = "train")]
+    split: String,
+    /// The label JSON; default labels/bdd100k_labels_images_SPLIT.json or labels/det_20/det_SPLIT.json.
+    #[arg(long)]
+    labels: Option<PathBuf>,
+    /// Output folder: DOMAIN.jsonl.
+    #[arg(long)]
+    out: PathBuf,
+    /// Take every image as 1280x720 instead of reading its header.
+    #[arg(long)]
+    assume_size: bool,
+}
+
+#[derive(Debug, clap::Args)]
+struct FolderArgs {
+    /// Holds day/, night/, rain/, … folders of images.
+    #[arg(long)]
+    root: PathBuf,
+    /// Output folder: NAME.jsonl per domain folder.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Debug, Subcommand)]
+enum ExportCommand {
+    /// A nuScenes-format dataset (JSON tables, samples/, sweeps/, LIDAR_TOP .pcd.bin).
+    Nuscenes(ExportArgs),
+    /// A BDD100K-format folder (images/100k/SPLIT/*.jpg, labels with timeofday and weather).
+    Bdd100k(ExportArgs),
+    /// RobotCar-format traversals (Bayer GBRG PNGs, timestamps, VO csv, LMS-front scans, models).
+    Robotcar(ExportArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct NuscenesArgs {
+    /// The dataset root: holds VERSION/ (the JSON tables), samples/ and sweeps/.
+    #[arg(long)]
+    root: PathBuf,
+    /// v1.0-trainval or v1.0-mini.
+    #[arg(long, default_value = "v1.0-trainval")]
+    version: String,
+    /// train or val (the official scene split; mini_train / mini_val with v1.0-mini).
+    #[arg(long)]
+    split: String,
+    /// Output folder: SPLIT.jsonl, depth/, and images/ when resizing.
+    #[arg(long)]
+    out: PathBuf,
+    /// Resize images and depth to HxW (md4all trains at 320x576); default: native 900x1600.
+    #[arg(long)]
+    size: Option<String>,
+    /// Conditions to keep (comma-separated); default day-clear for train, all for val.
+    #[arg(long, value_delimiter = ',')]
+    conditions: Option<Vec<String>>,
+    /// Keep static train keyframes (mean speed < 0.5 m/s).
+    #[arg(long)]
+    keep_static: bool,
+}
+
+#[derive(Debug, clap::Args)]
+struct ExportArgs {
+    /// A synthetic world (`md4all-data synth --out DIR`).
+    #[arg(long)]
+    world: PathBuf,
+    /// A new or empty output folder.
+    #[arg(long)]
+    out: PathBuf,
+    /// nuScenes only: v1.0-trainval or v1.0-mini (ignored by the others).
+    #[arg(long, default_value = "v1.0-trainval")]
+    version: String,
+}
+
+fn parse_conditions(list: &Option<Vec<String>>) -> anyhow::Result<Option<Vec<md4all_dataset::Condition>>> {
+    list.as_ref()
+        .map(|l| l.iter().map(|c| c.parse().map_err(anyhow::Error::from)).collect::<anyhow::Result<Vec<_>>>())
+        .transpose()
+}
+
+fn manifest_cmd(c: &ManifestCommand) -> anyhow::Result<()> {
+    use md4all_dataset::real;
+    let report = match c {
+        ManifestCommand::Nuscenes(a) => {
+            let opts = real::nuscenes::Options {
+                root: a.root.clone(),
+                version: a.version.clone(),
+                split: a.split.clone(),
+                out: a.out.clone(),
+                size: a.size.as_deref().map(real::parse_size).transpose()?,
+                conditions: parse_conditions(&a.conditions)?,
+                static_filter: !a.keep_static,
+            };
+            serde_json::to_value(real::nuscenes::read(&opts)?.1)?
+        }
+        ManifestCommand::Bdd100k(a) => {
+            let opts = real::bdd100k::Options {
+                root: a.root.clone(),
+                split: a.split.clone(),
+                labels: a.labels.clone(),
+                out: a.out.clone(),
+                read_sizes: !a.assume_size,
+            };
+            serde_json::to_value(real::bdd100k::read(&opts)?.1)?
+        }
+        ManifestCommand::Folder(a) => serde_json::to_value(real::folder_domains::read(&a.root, &a.out)?.1)?,
+        ManifestCommand::Robotcar(a) => {
+            let parent = a.root.parent().map(|p| p.to_path_buf()).unwrap_or_default();
+            let opts = real::robotcar::Options {
+                root: a.root.clone(),
+                models: a.models.clone().unwrap_or_else(|| parent.join("models")),
+                extrinsics: a.extrinsics.clone().unwrap_or_else(|| parent.join("extrinsics")),
+                out: a.out.clone(),
+                size: real::parse_size(&a.size)?,
+                condition: a.condition.as_deref().map(str::parse).transpose()?,
+                split_file: a.split_file.clone(),
+            };
+            serde_json::to_value(real::robotcar::read(&opts)?.1)?
+        }
+    };
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}
+
+fn export_cmd(c: &ExportCommand) -> anyhow::Result<()> {
+    use md4all_dataset::export;
+    let summary = match c {
+        ExportCommand::Nuscenes(a) => {
+            let e = export::nuscenes::export(&a.world, &a.out, &a.version)?;
+            serde_json::json!({
+                "out": a.out.display().to_string(),
+                "version": e.version,
+                "scenes": e.scenes.len(),
+                "sample_data": e.sample_data,
+                "points": e.points,
+                "seconds": e.seconds,
+            })
+        }
+        ExportCommand::Bdd100k(a) => {
+            let e = export::bdd100k::export(&a.world, &a.out)?;
+            serde_json::json!({
+                "out": a.out.display().to_string(),
+                "images": e.images.len(),
+                "labels": e.labels,
+                "seconds": e.seconds,
+            })
+        }
+        ExportCommand::Robotcar(a) => {
+            let e = export::robotcar::export(&a.world, &a.out)?;
+            serde_json::json!({
+                "out": a.out.display().to_string(),
+                "traversals": e.traversals.iter().map(|t| &t.name).collect::<Vec<_>>(),
+                "seconds": e.seconds,
+            })
+        }
+    };
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    Ok(())
 }
 
 #[derive(Debug, clap::Args)]
@@ -250,6 +456,8 @@ fn main() {
             Command::Check(a) => check_cmd(a),
             Command::Stats(a) => stats_cmd(a),
             Command::Bench(a) => bench_cmd(a),
+            Command::Manifest(c) => manifest_cmd(c),
+            Command::Export(c) => export_cmd(c),
         }
     });
 }

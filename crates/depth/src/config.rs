@@ -447,8 +447,10 @@ impl DepthConfig {
         self.model.encoder.blocks()?;
         self.model.pose_encoder.blocks()?;
         let (h, w) = (self.train.height, self.train.width);
-        if h % 32 != 0 || w % 32 != 0 || h == 0 || w == 0 {
-            return Err(format!("the input size {h}×{w} must be a positive multiple of 32 in both sides"));
+        if h % 32 != 0 || w % 32 != 0 || h < 64 || w < 64 {
+            return Err(format!(
+                "the input size {h}×{w} must be a multiple of 32 and at least 64 in both sides                  (the decoder pads the 1/32 map by reflection, which needs 2 pixels)"
+            ));
         }
         if !(0.0..=1.0).contains(&self.train.mix_probability) {
             return Err(format!("mix probability {} is not in [0, 1]", self.train.mix_probability));

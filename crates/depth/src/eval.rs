@@ -76,13 +76,25 @@ pub struct EvalRun {
     pub images_per_second: f64,
 }
 
-/// Evaluates `predictor` on every sample of `manifest` that has ground truth.
+/// Which ground truth of a manifest's samples the metrics compare with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum GroundTruth {
+    /// `depth`: the sparse LiDAR-like map, as a real dataset gives it (in the synthetic world's
+    /// rain, fog and snow it carries that condition's artifacts).
+    #[default]
+    Lidar,
+    /// `dense_depth`: the exact dense depth (synthetic world only), the clean reference.
+    Dense,
+}
+
+/// Evaluates `predictor` on every sample of `manifest` that has the chosen ground truth.
 pub fn evaluate(
     predictor: &Predictor,
     manifest: Manifest,
     name: &str,
     batch: usize,
     progress: bool,
+    ground_truth: GroundTruth,
 ) -> anyhow::Result<EvalRun> {
     let (h, w) = predictor.size();
     let samples: BTreeMap<String, md4all_dataset::manifest::Sample> =
@@ -118,7 +130,11 @@ pub fn evaluate(
         for (i, id) in b.ids.iter().enumerate() {
             let s = &samples[id];
             let condition = s.condition.to_string();
-            let Some(rel) = &s.depth else { continue };
+            let gt_file = match ground_truth {
+                GroundTruth::Lidar => &s.depth,
+                GroundTruth::Dense => &s.dense_depth,
+            };
+            let Some(rel) = gt_file else { continue };
             let path = root.join(rel);
             let (gw, gh, gt) = md4all_dataset::depth_png::read(&path)
                 .map_err(|e| anyhow::anyhow!("sample '{id}': ground truth {}: {e}", path.display()))?;

@@ -223,6 +223,10 @@ struct EvalArgs {
     cap: String,
     #[arg(long, default_value_t = 8)]
     batch: usize,
+    /// lidar (the samples' `depth`, as a real dataset gives it) or dense (`dense_depth`, the
+    /// synthetic world's exact depth: clean in every condition).
+    #[arg(long, value_enum, default_value = "lidar")]
+    ground_truth: eval::GroundTruth,
 }
 
 fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
@@ -296,7 +300,7 @@ fn eval_cmd(rt: &RuntimeArgs, a: &EvalArgs) -> anyhow::Result<()> {
     let model = LoadedDepthNet::load(&ckpt, device)?;
     let name = format!("{} ({})", model.config.train.method.name(), ckpt.display());
     let predictor = Predictor::new(model, a.test_time_normalization == "on", device);
-    let run = eval::evaluate(&predictor, manifest, &name, a.batch, true)?;
+    let run = eval::evaluate(&predictor, manifest, &name, a.batch, true, a.ground_truth)?;
     let stem_name =
         manifest_path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or("eval".into());
     let out = match (&a.out, &a.run) {

@@ -97,6 +97,7 @@ impl PoseNet {
 /// The network that maps an image to depth: the self-supervised Monodepth2 pair's depth net
 /// (under `depth_model.*`), or AdaBins (at the root, in the reference's own layout).
 #[derive(Debug)]
+#[allow(clippy::large_enum_variant)] // one per process: the size does not matter
 pub enum DepthModel {
     Monodepth(DepthNet),
     AdaBins(AdaBins),

@@ -194,6 +194,7 @@ pub struct StepOutput {
 }
 
 /// The trained networks of a run.
+#[allow(clippy::large_enum_variant)] // one per run: the size does not matter
 pub enum Networks {
     /// Baseline, AD, DD. The pose net is None in DD, where no loss uses it (depth.md §11
     /// proposal: skip it); the teacher is DD's.

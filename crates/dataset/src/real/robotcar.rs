@@ -1,0 +1,681 @@
+//! Oxford RobotCar (datasets.md §4): one traversal's `stereo/left` images, VO and LMS-front
+//! scans → a manifest of triplets, following the RobotCar SDK's conventions.
+//!
+//! Layout (as downloaded, with the SDK's `models/` and `extrinsics/`):
+//! `TRAVERSAL/stereo/left/T.png` (8-bit Bayer GBRG, T in µs), `TRAVERSAL/stereo.timestamps`,
+//! `TRAVERSAL/vo/vo.csv`, `TRAVERSAL/lms_front/T.bin` (float64 x, y, reflectance in the laser
+//! frame), `TRAVERSAL/lms_front.timestamps`, `models/stereo_wide_left.txt` (fx fy cx cy, then
+//! the 4×4 G_camera_image) and `models/stereo_wide_left_distortion_lut.bin` (float64: the
+//! source x of every output pixel, then the source y), `extrinsics/stereo.txt` and
+//! `extrinsics/lms_front.txt` (x y z roll pitch yaw).
+//!
+//! - Images: bilinear demosaicing of the GBRG mosaic (the SDK's `colour_demosaicing` bilinear
+//!   kernels, reflected borders; values rounded, where the SDK truncates), the camera model's
+//!   undistortion LUT (bilinear, 0 outside, as `map_coordinates(order=1)`), the bottom 20 %
+//!   cut (1280×960 → the top 1280×768, dropping the bonnet), resized (Lanczos-3) to the
+//!   training size, 320×544 by default; intrinsics through `crop_resize_intrinsics`, so fy and
+//!   cy scale by 320/768 (the reference scales by 320/960).
+//! - Triplets: each image with the one before and after it in `stereo.timestamps` (or only the
+//!   keyframes a WSGD-style split file names).
+//! - Ego motion: VO poses accumulated along `vo.csv` (each row the source frame's pose in the
+//!   destination frame) and interpolated (linear translation, slerp rotation) at any time.
+//! - Ground truth: every LMS-front scan within ±4 s of the keyframe, through the VO poses into
+//!   the keyframe's camera, points nearer than 1 m dropped, nearest point per pixel
+//!   (`crate::real::project`).
+//! - Filters: triplets with a translation below 1e-3 m to either neighbour (static), with a
+//!   keyframe mean ≥ 0.9 or a neighbour mean differing from it by more than 0.05 (md4all).
+use crate::augment::{crop_resize_intrinsics, Crop};
+use crate::manifest::{Manifest, Sample};
+use crate::real::{project, write_resized, Rigid};
+use crate::Condition;
+use anyhow::{bail, Context};
+use rayon::prelude::*;
+use serde::Serialize;
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+/// The camera model of `stereo/left`.
+pub const CAMERA_MODEL: &str = "stereo_wide_left";
+/// LMS scans within this many µs of a keyframe make its ground truth.
+pub const SCAN_WINDOW_US: i64 = 4_000_000;
+/// Static triplets: a translation below this (m) to either neighbour.
+pub const STATIC_TRANSLATION: f64 = 1e-3;
+/// Overexposed keyframes: a mean intensity (0–1) at or above this.
+pub const MAX_MEAN: f64 = 0.9;
+/// Flickering triplets: a neighbour's mean differing from the keyframe's by more than this.
+pub const MAX_MEAN_DIFFERENCE: f64 = 0.05;
+/// The two md4all traversals and their conditions.
+pub const KNOWN_TRAVERSALS: [(&str, Condition); 2] =
+    [("2014-12-09-13-21-02", Condition::DayClear), ("2014-12-16-18-44-24", Condition::Night)];
+
+/// The SDK's `euler_to_so3`: R = Rz(yaw)·Ry(pitch)·Rx(roll).
+pub fn euler_to_so3([r, p, y]: [f64; 3]) -> [[f64; 3]; 3] {
+    let (sr, cr) = r.sin_cos();
+    let (sp, cp) = p.sin_cos();
+    let (sy, cy) = y.sin_cos();
+    [
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ]
+}
+
+/// The SDK's `so3_to_euler` (the solution with cos(pitch) ≥ 0): `[roll, pitch, yaw]`.
+pub fn so3_to_euler(m: &[[f64; 3]; 3]) -> [f64; 3] {
+    let roll = m[2][1].atan2(m[2][2]);
+    let yaw = m[1][0].atan2(m[0][0]);
+    let pitch = (-m[2][0]).atan2((m[0][0] * m[0][0] + m[1][0] * m[1][0]).sqrt());
+    [roll, pitch, yaw]
+}
+
+/// The SDK's `build_se3_transform([x, y, z, roll, pitch, yaw])`.
+pub fn se3(xyzrpy: [f64; 6]) -> Rigid {
+    Rigid { r: euler_to_so3([xyzrpy[3], xyzrpy[4], xyzrpy[5]]), t: [xyzrpy[0], xyzrpy[1], xyzrpy[2]] }
+}
+
+/// `[x, y, z, roll, pitch, yaw]` of a transform.
+pub fn xyzrpy(t: &Rigid) -> [f64; 6] {
+    let [r, p, y] = so3_to_euler(&t.r);
+    [t.t[0], t.t[1], t.t[2], r, p, y]
+}
+
+/// Bilinear demosaicing of an 8-bit GBRG mosaic (row 0: G B G B …, row 1: R G R G …) into
+/// linear RGB floats (0–255): `colour_demosaicing`'s bilinear kernels, reflected borders.
+pub fn demosaic_gbrg(raw: &[u8], width: u32, height: u32) -> Vec<[f32; 3]> {
+    let (w, h) = (width as i64, height as i64);
+    // Channel sampled at (x, y): 0 R, 1 G, 2 B.
+    let channel = |x: i64, y: i64| match (y & 1, x & 1) {
+        (0, 0) | (1, 1) => 1,
+        (0, _) => 2,
+        _ => 0,
+    };
+    let reflect = |i: i64, n: i64| {
+        if i < 0 {
+            -i - 1
+        } else if i >= n {
+            2 * n - i - 1
+        } else {
+            i
+        }
+    };
+    const G: [[f32; 3]; 3] = [[0.0, 0.25, 0.0], [0.25, 1.0, 0.25], [0.0, 0.25, 0.0]];
+    const RB: [[f32; 3]; 3] = [[0.25, 0.5, 0.25], [0.5, 1.0, 0.5], [0.25, 0.5, 0.25]];
+    let mut out = vec![[0.0f32; 3]; (width * height) as usize];
+    out.par_chunks_mut(width as usize).enumerate().for_each(|(y, row)| {
+        let y = y as i64;
+        for (x, px) in row.iter_mut().enumerate() {
+            let x = x as i64;
+            let mut acc = [0.0f32; 3];
+            for dy in -1..=1i64 {
+                for dx in -1..=1i64 {
+                    let (qx, qy) = (reflect(x + dx, w), reflect(y + dy, h));
+                    let c = channel(qx, qy);
+                    let k = if c == 1 { G } else { RB };
+                    acc[c] += k[(dy + 1) as usize][(dx + 1) as usize] * raw[(qy * w + qx) as usize] as f32;
+                }
+            }
+            *px = acc;
+        }
+    });
+    out
+}
+
+/// The camera model: intrinsics, G_camera_image and the undistortion LUT.
+#[derive(Debug, Clone)]
+pub struct CameraModel {
+    pub focal_length: [f64; 2],
+    pub principal_point: [f64; 2],
+    pub g_camera_image: Rigid,
+    /// Source (x, y) of every output pixel, row-major.
+    pub lut: Vec<[f64; 2]>,
+}
+
+impl CameraModel {
+    /// Reads `models/NAME.txt` and `models/NAME_distortion_lut.bin`.
+    pub fn read(models: &Path, name: &str) -> anyhow::Result<Self> {
+        let path = models.join(format!("{name}.txt"));
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("camera model {} is missing or unreadable", path.display()))?;
+        let rows: Vec<Vec<f64>> = text
+            .lines()
+            .filter(|l| !l.trim().is_empty())
+            .enumerate()
+            .map(|(i, l)| {
+                l.split_whitespace()
+                    .map(|v| v.parse::<f64>())
+                    .collect::<Result<Vec<_>, _>>()
+                    .with_context(|| format!("{}:{}: not a row of numbers", path.display(), i + 1))
+            })
+            .collect::<anyhow::Result<_>>()?;
+        if rows.len() != 5 || rows[0].len() != 4 || rows[1..].iter().any(|r| r.len() != 4) {
+            bail!("camera model {}: expected 'fx fy cx cy' and a 4×4 G_camera_image", path.display());
+        }
+        let g = Rigid {
+            r: [0, 1, 2].map(|i| [rows[i + 1][0], rows[i + 1][1], rows[i + 1][2]]),
+            t: [rows[1][3], rows[2][3], rows[3][3]],
+        };
+        let lut_path = models.join(format!("{name}_distortion_lut.bin"));
+        let bytes = std::fs::read(&lut_path)
+            .with_context(|| format!("camera model LUT {} is missing or unreadable", lut_path.display()))?;
+        if bytes.len() % 16 != 0 {
+            bail!(
+                "camera model LUT {}: {} bytes is not a whole number of float64 pairs",
+                lut_path.display(),
+                bytes.len()
+            );
+        }
+        let v: Vec<f64> = bytes.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect();
+        let n = v.len() / 2;
+        let lut = (0..n).map(|i| [v[i], v[n + i]]).collect();
+        Ok(Self {
+            focal_length: [rows[0][0], rows[0][1]],
+            principal_point: [rows[0][2], rows[0][3]],
+            g_camera_image: g,
+            lut,
+        })
+    }
+
+    /// `[fx, fy, cx, cy]`.
+    pub fn intrinsics(&self) -> [f64; 4] {
+        [self.focal_length[0], self.focal_length[1], self.principal_point[0], self.principal_point[1]]
+    }
+
+    /// Undistorts a demosaiced image through the LUT (bilinear; 0 outside the source).
+    pub fn undistort(&self, img: &[[f32; 3]], width: u32, height: u32) -> anyhow::Result<Vec<[f32; 3]>> {
+        if self.lut.len() != (width * height) as usize {
+            bail!("the camera model's LUT has {} pixels, the image {width}×{height}", self.lut.len());
+        }
+        let (w, h) = (width as i64, height as i64);
+        let at = |x: i64, y: i64| {
+            if x < 0 || y < 0 || x >= w || y >= h {
+                [0.0; 3]
+            } else {
+                img[(y * w + x) as usize]
+            }
+        };
+        Ok(self
+            .lut
+            .par_iter()
+            .map(|&[sx, sy]| {
+                let (x0, y0) = (sx.floor(), sy.floor());
+                let (fx, fy) = ((sx - x0) as f32, (sy - y0) as f32);
+                let (x0, y0) = (x0 as i64, y0 as i64);
+                let (a, b, c, d) = (at(x0, y0), at(x0 + 1, y0), at(x0, y0 + 1), at(x0 + 1, y0 + 1));
+                [0, 1, 2].map(|k| {
+                    (a[k] * (1.0 - fx) + b[k] * fx) * (1.0 - fy) + (c[k] * (1.0 - fx) + d[k] * fx) * fy
+                })
+            })
+            .collect())
+    }
+}
+
+/// The SDK's `load_image(path, model)`: a Bayer PNG, demosaiced and undistorted, as RGB8.
+pub fn load_image(path: &Path, model: &CameraModel) -> anyhow::Result<image::RgbImage> {
+    let img = image::open(path).with_context(|| format!("image {} cannot be read", path.display()))?;
+    if img.color() != image::ColorType::L8 {
+        bail!("image {} is {:?}; a RobotCar image is an 8-bit Bayer (grey) PNG", path.display(), img.color());
+    }
+    let grey = img.into_luma8();
+    let (w, h) = grey.dimensions();
+    let rgb = model
+        .undistort(&demosaic_gbrg(grey.as_raw(), w, h), w, h)
+        .with_context(|| format!("undistorting {}", path.display()))?;
+    let raw = rgb.iter().flat_map(|p| p.map(|v| v.round().clamp(0.0, 255.0) as u8)).collect();
+    Ok(image::RgbImage::from_raw(w, h, raw).expect("one pixel per LUT entry"))
+}
+
+/// Reads a `*.timestamps` file (`T CHUNK` a line): the timestamps, in order.
+pub fn read_timestamps(path: &Path) -> anyhow::Result<Vec<i64>> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("{} is missing or unreadable", path.display()))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| {
+            l.split_whitespace()
+                .next()
+                .and_then(|t| t.parse().ok())
+                .with_context(|| format!("{}:{}: not a timestamp line '{l}'", path.display(), i + 1))
+        })
+        .collect()
+}
+
+/// Reads an extrinsics file (`x y z roll pitch yaw`).
+pub fn read_extrinsics(path: &Path) -> anyhow::Result<Rigid> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("extrinsics {} are missing or unreadable", path.display()))?;
+    let v: Vec<f64> = text
+        .split_whitespace()
+        .map(|v| v.parse())
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("extrinsics {}: not numbers", path.display()))?;
+    let v: [f64; 6] = v
+        .try_into()
+        .map_err(|_| anyhow::anyhow!("extrinsics {}: expected x y z roll pitch yaw", path.display()))?;
+    Ok(se3(v))
+}
+
+/// The VO trajectory: absolute poses (the first row's destination frame is the origin).
+#[derive(Debug, Clone)]
+pub struct Trajectory {
+    pub timestamps: Vec<i64>,
+    pub poses: Vec<Rigid>,
+}
+
+impl Trajectory {
+    /// Reads `vo.csv`: `source_timestamp,destination_timestamp,x,y,z,roll,pitch,yaw`, each row
+    /// the source frame's pose in the destination frame, the destination the previous source.
+    pub fn read(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("VO {} is missing or unreadable", path.display()))?;
+        let mut timestamps = Vec::new();
+        let mut poses = Vec::new();
+        for (i, line) in text.lines().enumerate().skip(1) {
+            if line.trim().is_empty() {
+                continue;
+            }
+            let at = || format!("{}:{}", path.display(), i + 1);
+            let f: Vec<&str> = line.split(',').map(str::trim).collect();
+            if f.len() != 8 {
+                bail!(
+                    "{}: expected 8 fields (source, destination, x, y, z, roll, pitch, yaw), found {}",
+                    at(),
+                    f.len()
+                );
+            }
+            let (src, dst): (i64, i64) = (
+                f[0].parse().with_context(|| format!("{}: source timestamp '{}'", at(), f[0]))?,
+                f[1].parse().with_context(|| format!("{}: destination timestamp '{}'", at(), f[1]))?,
+            );
+            let mut v = [0.0; 6];
+            for (k, s) in f[2..].iter().enumerate() {
+                v[k] =
+                    s.parse().with_context(|| format!("{}: field {} '{s}' is not a number", at(), k + 3))?;
+            }
+            if timestamps.is_empty() {
+                timestamps.push(dst);
+                poses.push(Rigid::IDENTITY);
+            }
+            if *timestamps.last().unwrap() != dst {
+                bail!(
+                    "{}: destination {dst} is not the previous row's source {} (rows must chain)",
+                    at(),
+                    timestamps.last().unwrap()
+                );
+            }
+            let abs = poses.last().unwrap().compose(&se3(v));
+            timestamps.push(src);
+            poses.push(abs);
+        }
+        if timestamps.len() < 2 {
+            bail!("VO {} holds no rows", path.display());
+        }
+        Ok(Self { timestamps, poses })
+    }
+
+    /// The pose at `t` (linear in translation, slerp in rotation); `None` outside the trajectory.
+    pub fn at(&self, t: i64) -> Option<Rigid> {
+        let k = self.timestamps.partition_point(|&s| s < t);
+        if k < self.timestamps.len() && self.timestamps[k] == t {
+            return Some(self.poses[k]);
+        }
+        if k == 0 || k == self.timestamps.len() {
+            return None;
+        }
+        let (t0, t1) = (self.timestamps[k - 1], self.timestamps[k]);
+        let a = (t - t0) as f64 / (t1 - t0) as f64;
+        let (p, q) = (&self.poses[k - 1], &self.poses[k]);
+        let tr = [0, 1, 2].map(|i| p.t[i] + a * (q.t[i] - p.t[i]));
+        Some(Rigid::from_quaternion(slerp(p.quaternion(), q.quaternion(), a), tr))
+    }
+}
+
+/// Spherical linear interpolation of unit quaternions.
+pub fn slerp(a: [f64; 4], mut b: [f64; 4], t: f64) -> [f64; 4] {
+    let mut dot: f64 = (0..4).map(|i| a[i] * b[i]).sum();
+    if dot < 0.0 {
+        b = b.map(|v| -v);
+        dot = -dot;
+    }
+    if dot > 0.9995 {
+        return [0, 1, 2, 3].map(|i| a[i] + t * (b[i] - a[i]));
+    }
+    let th = dot.acos();
+    let (wa, wb) = (((1.0 - t) * th).sin() / th.sin(), (t * th).sin() / th.sin());
+    [0, 1, 2, 3].map(|i| wa * a[i] + wb * b[i])
+}
+
+/// Reads an LMS scan (`float64 x, y, reflectance` per point, laser frame).
+pub fn read_scan(path: &Path) -> anyhow::Result<Vec<[f64; 3]>> {
+    let bytes = std::fs::read(path)
+        .with_context(|| format!("LMS scan {} is missing or unreadable", path.display()))?;
+    if bytes.len() % 24 != 0 {
+        bail!(
+            "LMS scan {} is truncated: {} bytes is not a whole number of 3-float64 points",
+            path.display(),
+            bytes.len()
+        );
+    }
+    let f = |c: &[u8]| f64::from_le_bytes(c.try_into().unwrap());
+    Ok(bytes.chunks_exact(24).map(|p| [f(&p[0..8]), f(&p[8..16]), f(&p[16..24])]).collect())
+}
+
+/// Keyframe timestamps named by a WSGD-style split file: one keyframe a line, its 16-digit
+/// timestamp as a field or in a path (`2014-12-09-13-21-02/stereo/left/1418132504537582.png`);
+/// lines naming another traversal are skipped.
+pub fn read_split_file(path: &Path, traversal: &str) -> anyhow::Result<Vec<i64>> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("split file {} is missing or unreadable", path.display()))?;
+    let mut out = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        if line.trim().is_empty() || line.trim_start().starts_with('#') {
+            continue;
+        }
+        let tokens: Vec<&str> =
+            line.split(|c: char| c.is_whitespace() || c == '/' || c == ',' || c == '.').collect();
+        let dated = |t: &&&str| t.len() == 19 && t.chars().filter(|c| *c == '-').count() == 5;
+        if let Some(other) = tokens.iter().find(dated) {
+            if *other != traversal {
+                continue;
+            }
+        }
+        let ts = tokens
+            .iter()
+            .find(|t| t.len() == 16 && t.chars().all(|c| c.is_ascii_digit()))
+            .with_context(|| format!("{}:{}: no 16-digit timestamp in '{line}'", path.display(), i + 1))?;
+        out.push(ts.parse().expect("16 digits parse"));
+    }
+    Ok(out)
+}
+
+#[derive(Debug, Clone)]
+pub struct Options {
+    /// The traversal folder (e.g. `…/2014-12-09-13-21-02`).
+    pub root: PathBuf,
+    /// The SDK's `models/` and `extrinsics/`.
+    pub models: PathBuf,
+    pub extrinsics: PathBuf,
+    pub out: PathBuf,
+    /// `(height, width)`; md4all: 320×544.
+    pub size: (u32, u32),
+    /// The traversal's condition; `None`: known for md4all's two traversals.
+    pub condition: Option<Condition>,
+    pub split_file: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Report {
+    pub manifest: String,
+    pub candidates: usize,
+    pub samples: usize,
+    pub dropped_static: usize,
+    pub dropped_illumination: usize,
+    pub scans_used: usize,
+    pub seconds: f64,
+}
+
+/// One processed image: its manifest path and mean intensity (0–1).
+struct Processed {
+    rel: String,
+    mean: f64,
+}
+
+/// Reads the traversal and writes images, depth and `out/TRAVERSAL.jsonl`.
+pub fn read(opts: &Options) -> anyhow::Result<(Manifest, Report)> {
+    let start = std::time::Instant::now();
+    if !opts.root.is_dir() {
+        bail!(
+            "{} is not a folder: --root must be a traversal (stereo/left/, vo/, lms_front/)",
+            opts.root.display()
+        );
+    }
+    let traversal = opts
+        .root
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .with_context(|| format!("{}: the traversal folder needs a name", opts.root.display()))?;
+    let condition = match opts.condition {
+        Some(c) => c,
+        None => KNOWN_TRAVERSALS.iter().find(|(n, _)| *n == traversal).map(|k| k.1).with_context(|| {
+            format!("traversal {traversal} is not one of md4all's two; say its condition with --condition")
+        })?,
+    };
+    let model = CameraModel::read(&opts.models, CAMERA_MODEL)?;
+    let g_camera_vehicle = read_extrinsics(&opts.extrinsics.join("stereo.txt"))?;
+    let g_vehicle_laser = read_extrinsics(&opts.extrinsics.join("lms_front.txt"))?;
+    let stamps = read_timestamps(&opts.root.join("stereo.timestamps"))?;
+    let scans = read_timestamps(&opts.root.join("lms_front.timestamps"))?;
+    let vo = Trajectory::read(&opts.root.join("vo/vo.csv"))?;
+    let keyframes: Vec<usize> = match &opts.split_file {
+        None => (1..stamps.len().saturating_sub(1)).collect(),
+        Some(f) => read_split_file(f, &traversal)?
+            .into_iter()
+            .map(|t| {
+                let i = stamps.binary_search(&t).map_err(|_| {
+                    anyhow::anyhow!(
+                        "split file {}: timestamp {t} is not in {}",
+                        f.display(),
+                        opts.root.join("stereo.timestamps").display()
+                    )
+                })?;
+                if i == 0 || i + 1 == stamps.len() {
+                    bail!("split file {}: keyframe {t} has no neighbour on both sides", f.display());
+                }
+                Ok(i)
+            })
+            .collect::<anyhow::Result<_>>()?,
+    };
+    let image_path = |t: i64| opts.root.join(format!("stereo/left/{t}.png"));
+    let pose = |t: i64| {
+        vo.at(t).with_context(|| {
+            format!("{}: timestamp {t} lies outside the VO trajectory", opts.root.join("vo/vo.csv").display())
+        })
+    };
+    // Static filter first (it needs no pixels).
+    let mut report = Report { candidates: keyframes.len(), ..Report::default() };
+    let mut triplets = Vec::new();
+    for &i in &keyframes {
+        let tk = pose(stamps[i])?;
+        let dist = |j: usize| -> anyhow::Result<f64> {
+            let rel = tk.inverse().compose(&pose(stamps[j])?);
+            Ok(rel.t.iter().map(|v| v * v).sum::<f64>().sqrt())
+        };
+        let (dp, dn) = (dist(i - 1)?, dist(i + 1)?);
+        if dp < STATIC_TRANSLATION || dn < STATIC_TRANSLATION {
+            report.dropped_static += 1;
+            continue;
+        }
+        triplets.push((i, dp, dn));
+    }
+    // Every image a triplet needs, processed once.
+    let needed: BTreeSet<usize> = triplets.iter().flat_map(|&(i, _, _)| [i - 1, i, i + 1]).collect();
+    let (h, w) = opts.size;
+    let processed: BTreeMap<usize, Processed> = needed
+        .par_iter()
+        .map(|&j| -> anyhow::Result<(usize, Processed)> {
+            let src = image_path(stamps[j]);
+            if !src.is_file() {
+                bail!(
+                    "image {} (timestamp {} of stereo.timestamps) does not exist",
+                    src.display(),
+                    stamps[j]
+                );
+            }
+            let img = load_image(&src, &model)?;
+            let rect = Crop { bottom: 0.2, ..Crop::default() }.rect(img.width(), img.height());
+            let rel = format!("images/{traversal}/{}.png", stamps[j]);
+            let dst = opts.out.join(&rel);
+            write_resized(img, rect, w, h, &dst)?;
+            let out = crate::real::read_rgb(&dst)?;
+            let mean =
+                out.as_raw().iter().map(|&v| v as f64).sum::<f64>() / out.as_raw().len() as f64 / 255.0;
+            Ok((j, Processed { rel, mean }))
+        })
+        .collect::<anyhow::Result<_>>()?;
+    let native = image::image_dimensions(image_path(stamps[keyframes.first().copied().unwrap_or(0)]))
+        .with_context(|| {
+            format!("reading the size of the images in {}", opts.root.join("stereo/left").display())
+        })?;
+    let rect = Crop { bottom: 0.2, ..Crop::default() }.rect(native.0, native.1);
+    let k = crop_resize_intrinsics(model.intrinsics(), rect, w, h);
+    let image_of_camera = model.g_camera_image.inverse();
+    let kept: Vec<&(usize, f64, f64)> = triplets
+        .iter()
+        .filter(|(i, _, _)| {
+            let m = processed[i].mean;
+            let ok = m < MAX_MEAN
+                && (processed[&(i - 1)].mean - m).abs() <= MAX_MEAN_DIFFERENCE
+                && (processed[&(i + 1)].mean - m).abs() <= MAX_MEAN_DIFFERENCE;
+            if !ok {
+                report.dropped_illumination += 1;
+            }
+            ok
+        })
+        .collect();
+    let results: Vec<anyhow::Result<(Sample, usize)>> = kept
+        .par_iter()
+        .map(|&&(i, dp, dn)| {
+            let t = stamps[i];
+            let to_key = pose(t)?.inverse();
+            let lo = scans.partition_point(|&s| s < t - SCAN_WINDOW_US);
+            let hi = scans.partition_point(|&s| s <= t + SCAN_WINDOW_US);
+            let mut points = Vec::new();
+            let mut used = 0;
+            for &s in &scans[lo..hi] {
+                let Some(ps) = vo.at(s) else { continue };
+                used += 1;
+                let scan = read_scan(&opts.root.join(format!("lms_front/{s}.bin")))?;
+                let laser_to_image = image_of_camera
+                    .compose(&g_camera_vehicle)
+                    .compose(&to_key.compose(&ps))
+                    .compose(&g_vehicle_laser);
+                points.extend(scan.iter().map(|p| laser_to_image.apply([p[0], p[1], 0.0])));
+            }
+            let depth = project(&points, k, w, h);
+            let rel = format!("depth/{traversal}/{t}.png");
+            let path = opts.out.join(&rel);
+            if let Some(d) = path.parent() {
+                std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+            }
+            crate::depth_png::write(&path, w, h, &depth)
+                .with_context(|| format!("writing {}", path.display()))?;
+            let dt = |j: usize| (stamps[j] - t).abs() as f64 * 1e-6;
+            Ok((
+                Sample {
+                    id: format!("{traversal}/{t}"),
+                    sequence: traversal.clone(),
+                    frame: i as u32,
+                    timestamp: t as f64 * 1e-6,
+                    condition,
+                    image: processed[&i].rel.clone(),
+                    prev: Some(processed[&(i - 1)].rel.clone()),
+                    next: Some(processed[&(i + 1)].rel.clone()),
+                    width: w,
+                    height: h,
+                    intrinsics: k,
+                    translation_prev: Some(dp),
+                    translation_next: Some(dn),
+                    speed: Some(0.5 * (dp / dt(i - 1) + dn / dt(i + 1))),
+                    pose: Some(pose(t)?.matrix()),
+                    depth: Some(rel),
+                    dense_depth: None,
+                    translations: BTreeMap::new(),
+                },
+                used,
+            ))
+        })
+        .collect();
+    let mut samples = Vec::new();
+    for r in results {
+        let (s, used) = r?;
+        report.scans_used += used;
+        samples.push(s);
+    }
+    report.samples = samples.len();
+    let manifest = Manifest { root: opts.out.clone(), samples };
+    let path = opts.out.join(format!("{traversal}.jsonl"));
+    manifest.write(&path)?;
+    report.manifest = path.display().to_string();
+    report.seconds = start.elapsed().as_secs_f64();
+    Ok((manifest, report))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn euler_angles_round_trip() {
+        let rpy = [0.1, -0.2, 2.5];
+        let back = so3_to_euler(&euler_to_so3(rpy));
+        assert!((0..3).all(|i| (back[i] - rpy[i]).abs() < 1e-12), "{back:?}");
+    }
+
+    #[test]
+    fn bilinear_demosaicing_is_exact_on_linear_ramps_inside() {
+        // A colour ramp linear in x and y: bilinear interpolation reproduces it away from borders.
+        let (w, h) = (10u32, 8u32);
+        let rgb =
+            |x: u32, y: u32| [(3 * x + 2 * y) as f32, (5 * x + y + 20) as f32, (2 * x + 7 * y + 9) as f32];
+        let channel = |x: u32, y: u32| match (y % 2, x % 2) {
+            (0, 0) | (1, 1) => 1,
+            (0, _) => 2,
+            _ => 0,
+        };
+        let raw: Vec<u8> = (0..h).flat_map(|y| (0..w).map(move |x| rgb(x, y)[channel(x, y)] as u8)).collect();
+        let out = demosaic_gbrg(&raw, w, h);
+        for y in 1..h - 1 {
+            for x in 1..w - 1 {
+                assert_eq!(out[(y * w + x) as usize], rgb(x, y), "({x}, {y})");
+            }
+        }
+    }
+
+    #[test]
+    fn the_lut_moves_pixels_bilinearly() {
+        let img: Vec<[f32; 3]> = (0..6).map(|i| [i as f32 * 10.0; 3]).collect();
+        let lut = (0..6).map(|i| [(i % 3) as f64 + 0.5, (i / 3) as f64]).collect();
+        let m = CameraModel {
+            focal_length: [1.0; 2],
+            principal_point: [0.0; 2],
+            g_camera_image: Rigid::IDENTITY,
+            lut,
+        };
+        let u = m.undistort(&img, 3, 2).unwrap();
+        assert_eq!(u[0][0], 5.0);
+        assert_eq!(u[2][0], 10.0, "half of pixel 2, half of the zero outside");
+    }
+
+    #[test]
+    fn split_files_name_keyframes_by_timestamp() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("split.txt");
+        std::fs::write(
+            &p,
+            "2014-12-09-13-21-02/stereo/left/1418132504537582.png\n2014-12-16-18-44-24 1418756721422679\n1418132504600000\n",
+        )
+        .unwrap();
+        assert_eq!(read_split_file(&p, "2014-12-09-13-21-02").unwrap(), [1418132504537582, 1418132504600000]);
+        std::fs::write(&p, "no timestamp here\n").unwrap();
+        assert!(read_split_file(&p, "x").unwrap_err().to_string().contains("split.txt:1"));
+    }
+
+    #[test]
+    fn vo_interpolates_between_rows() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("vo.csv");
+        std::fs::write(
+            &p,
+            "source_timestamp,destination_timestamp,x,y,z,roll,pitch,yaw\n200,100,1.0,0,0,0,0,0.2\n300,200,1.0,0,0,0,0,0\n",
+        )
+        .unwrap();
+        let vo = Trajectory::read(&p).unwrap();
+        assert_eq!(vo.timestamps, [100, 200, 300]);
+        let mid = vo.at(150).unwrap();
+        assert!((mid.t[0] - 0.5).abs() < 1e-12);
+        assert!((so3_to_euler(&mid.r)[2] - 0.1).abs() < 1e-12);
+        assert!(vo.at(99).is_none() && vo.at(301).is_none());
+        std::fs::write(&p, "h\n200,100,1,0,0,0,0,0\n300,250,1,0,0,0,0,0\n").unwrap();
+        assert!(Trajectory::read(&p).unwrap_err().to_string().contains("vo.csv:3"));
+    }
+}
