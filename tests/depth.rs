@@ -84,3 +84,48 @@ fn bad_inputs_name_the_file() {
     );
     assert!(stderr(&o).contains("multiple of 32"), "{}", stderr(&o));
 }
+
+#[test]
+fn a_pipeline_file_runs_every_stage_and_a_second_run_skips_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |p: &str| dir.path().join(p).display().to_string();
+    let world = "height = 64\nwidth = 128\nhfov_deg = 64.6\ncamera_height = 1.5\nframe_rate = 30.0\n\
+        train_sequences = 1\ntrain_frames = 6\ngan_sequences = 1\ngan_frames = 4\nval_sequences = 0\n\
+        val_frames = 0\ntest_sequences = 1\ntest_frames = 2\noracle = true\nsupersample = 1\n";
+    std::fs::write(dir.path().join("world.toml"), world).unwrap();
+    let pipeline = format!(
+        "out = \"{out}\"\n[world]\nconfig = \"{cfg}\"\n\
+         [forkgan]\ndomains = [\"night\"]\npreset = \"tiny\"\nsteps = 2\n\
+         [[depth]]\nname = \"baseline\"\nmethod = \"baseline\"\npreset = \"tiny\"\nsteps = 2\n\
+         [[depth]]\nname = \"md4all-DD\"\nmethod = \"dd\"\npreset = \"tiny\"\ntranslations = \"forkgan\"\nteacher = \"baseline\"\nsteps = 2\n\
+         [[depth]]\nname = \"AdaBins\"\nmethod = \"supervised\"\npreset = \"tiny\"\ndata = \"all\"\nsteps = 2\nargs = [\"--conditions\", \"day-clear,day-rain\"]\n\
+         [report]\nground_truth = [\"lidar\", \"dense\"]\n",
+        out = d("out"),
+        cfg = d("world.toml")
+    );
+    std::fs::write(dir.path().join("p.toml"), pipeline).unwrap();
+    let t0 = std::time::Instant::now();
+    let tables = run_ok("md4all-depth", &["pipeline", &d("p.toml")]);
+    let first = t0.elapsed().as_secs_f64();
+    for row in ["| baseline |", "| md4all-DD |", "| AdaBins |", "lidar ground truth", "dense ground truth"] {
+        assert!(tables.contains(row), "{row} missing:\n{tables}");
+    }
+    assert_eq!(std::fs::read_to_string(dir.path().join("out/results.md")).unwrap().trim(), tables.trim());
+    let png = image::open(dir.path().join("out/comparison.png")).unwrap();
+    assert!(png.height() > 6 * 64 && png.width() > 4 * 128, "6 rows × (input, 2 models, GT)");
+    assert!(dir.path().join("out/translated/night/translations.jsonl").exists());
+    // A second run redoes nothing: the runs resume finished, the evaluations are current.
+    let eval = dir.path().join("out/eval/baseline-lidar.json");
+    let stamp = std::fs::metadata(&eval).unwrap().modified().unwrap();
+    let t1 = std::time::Instant::now();
+    let again = run_ok("md4all-depth", &["pipeline", &d("p.toml")]);
+    assert_eq!(again, tables);
+    assert_eq!(std::fs::metadata(&eval).unwrap().modified().unwrap(), stamp, "no evaluation was redone");
+    assert!(t1.elapsed().as_secs_f64() < first, "the second run is faster");
+    // A teacher that comes later is refused before anything runs.
+    let bad = "out = \"x\"\n[world]\n[[depth]]\nname = \"dd\"\nmethod = \"dd\"\nteacher = \"later\"\n";
+    std::fs::write(dir.path().join("bad.toml"), bad).unwrap();
+    let o = run("md4all-depth", &["pipeline", &d("bad.toml")]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("bad.toml") && stderr(&o).contains("earlier run"), "{}", stderr(&o));
+}

@@ -20,6 +20,8 @@ pub mod geometry;
 pub mod losses;
 pub mod metrics;
 pub mod model;
+pub mod picture;
+pub mod pipeline;
 pub mod predict;
 pub mod resnet;
 pub mod train;

@@ -36,6 +36,35 @@ enum Command {
     Bench(BenchArgs),
     /// Compare eval reports in the paper's table shape (absRel, RMSE, δ1 per condition).
     Table(TableArgs),
+    /// One row per condition: input | each model's depth | ground truth, as a PNG.
+    Picture(PictureArgs),
+    /// Run a whole pipeline file (data, ForkGAN, translation, depth runs, eval, tables, picture).
+    Pipeline(PipelineArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct PictureArgs {
+    /// A run folder or checkpoint per depth column (repeatable, in column order).
+    #[arg(long, required = true)]
+    run: Vec<PathBuf>,
+    /// A manifest with ground truth (default: the synthetic world's test.jsonl).
+    #[arg(long)]
+    manifest: Option<PathBuf>,
+    #[arg(long, default_value = "tiny")]
+    synth_preset: String,
+    /// Conditions, one row each, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "day-clear,night,day-rain,night-rain,fog,snow")]
+    conditions: Vec<md4all_dataset::Condition>,
+    #[arg(long, value_enum, default_value = "lidar")]
+    ground_truth: eval::GroundTruth,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Debug, clap::Args)]
+struct PipelineArgs {
+    /// The pipeline file (pipelines/demo.toml is `make demo`).
+    file: PathBuf,
 }
 
 #[derive(Debug, clap::Args)]
@@ -377,6 +406,31 @@ fn bench_cmd(rt: &RuntimeArgs, a: &BenchArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn picture_cmd(rt: &RuntimeArgs, a: &PictureArgs) -> anyhow::Result<()> {
+    let device = rt.device()?;
+    let manifest_path = match &a.manifest {
+        Some(m) => m.clone(),
+        None => synth::default_world(&a.synth_preset)?.join("test.jsonl"),
+    };
+    let manifest = Manifest::read(&manifest_path)?;
+    let predictors = a
+        .run
+        .iter()
+        .map(|r| {
+            let ck = resolve_checkpoint(&Some(r.clone()), &None)?;
+            Ok(Predictor::new(LoadedDepthNet::load(&ck, device)?, true, device))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let img = md4all_depth::picture::comparison(&predictors, &manifest, &a.conditions, a.ground_truth)?;
+    if let Some(d) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+    }
+    md4all_runtime::fsutil::write_atomic(&a.out, &md4all_runtime::images::png_bytes(&img))
+        .with_context(|| format!("writing {}", a.out.display()))?;
+    eprintln!("wrote {} ({}×{})", a.out.display(), img.width(), img.height());
+    Ok(())
+}
+
 fn table_cmd(a: &TableArgs) -> anyhow::Result<()> {
     let mut rows = Vec::new();
     for spec in &a.reports {
@@ -412,6 +466,13 @@ fn main() {
             Command::Export(a) => export_cmd(&args.runtime, a),
             Command::Bench(a) => bench_cmd(&args.runtime, a),
             Command::Table(a) => table_cmd(a),
+            Command::Picture(a) => picture_cmd(&args.runtime, a),
+            Command::Pipeline(a) => {
+                let p = md4all_depth::pipeline::Pipeline::read(&a.file)?;
+                let tables = md4all_depth::pipeline::execute(&p)?;
+                println!("{tables}");
+                Ok(())
+            }
         }
     });
 }

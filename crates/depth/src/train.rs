@@ -167,19 +167,23 @@ pub struct Losses {
 }
 
 impl Losses {
-    pub fn named(&self) -> Vec<(&'static str, f64)> {
-        vec![
-            ("loss/total", self.total),
-            ("loss/photometric", self.photometric),
-            ("loss/smoothness", self.smoothness),
-            ("loss/velocity", self.velocity),
-            ("loss/distillation", self.distillation),
-            ("loss/silog", self.silog),
-            ("loss/chamfer", self.chamfer),
-            ("train/automask_share", self.automask),
-            ("train/translation_norm", self.translation_norm),
-            ("train/translation_target", self.translation_target),
-        ]
+    /// The scalars a run of `method` logs (the terms it has).
+    pub fn named(&self, method: Method) -> Vec<(&'static str, f64)> {
+        match method {
+            Method::Supervised => {
+                vec![("loss/total", self.total), ("loss/silog", self.silog), ("loss/chamfer", self.chamfer)]
+            }
+            Method::Dd => vec![("loss/total", self.total), ("loss/distillation", self.distillation)],
+            Method::Baseline | Method::Ad => vec![
+                ("loss/total", self.total),
+                ("loss/photometric", self.photometric),
+                ("loss/smoothness", self.smoothness),
+                ("loss/velocity", self.velocity),
+                ("train/automask_share", self.automask),
+                ("train/translation_norm", self.translation_norm),
+                ("train/translation_target", self.translation_target),
+            ],
+        }
     }
 }
 
@@ -618,7 +622,7 @@ pub fn train(config: Option<DepthConfig>, opts: &TrainOptions) -> anyhow::Result
             first = Some(out.losses.clone());
         }
         if step % cfg.train.log_every == 0 || step == total {
-            let mut values = out.losses.named();
+            let mut values = out.losses.named(cfg.train.method);
             values.push(("lr", lr));
             values.push(("epoch", (step / per_epoch) as f64));
             run.log(step, &values)?;

@@ -136,14 +136,21 @@ pub fn colorize_depth(depth: &[f32], width: u32, height: u32, dilate: u32) -> Rg
 /// [`colorize_depth`], also returning the inverse depth (1/m) that maps to the top of the map
 /// (0 when nothing is valid), for a [`colour_bar`].
 pub fn colorize_depth_scaled(depth: &[f32], width: u32, height: u32, dilate: u32) -> (RgbImage, f32) {
-    let mut img = RgbImage::new(width, height);
     let mut inv: Vec<f32> = depth.iter().filter(|d| **d > 0.0 && d.is_finite()).map(|d| 1.0 / d).collect();
     if inv.is_empty() {
-        return (img, 0.0);
+        return (RgbImage::new(width, height), 0.0);
     }
     let k = ((inv.len() - 1) as f32 * 0.95) as usize;
     let (_, p95, _) = inv.select_nth_unstable_by(k, f32::total_cmp);
     let vmax = p95.max(1e-6);
+    (colorize_depth_vmax(depth, width, height, dilate, vmax), vmax)
+}
+
+/// [`colorize_depth`] on a given scale: inverse depth `vmax` (1/m) is the top of the map, so
+/// several maps (a prediction and its ground truth) share one colour scale.
+pub fn colorize_depth_vmax(depth: &[f32], width: u32, height: u32, dilate: u32, vmax: f32) -> RgbImage {
+    let mut img = RgbImage::new(width, height);
+    let vmax = vmax.max(1e-6);
     let r = dilate as i64;
     for v in 0..height as i64 {
         for u in 0..width as i64 {
@@ -162,7 +169,7 @@ pub fn colorize_depth_scaled(depth: &[f32], width: u32, height: u32, dilate: u32
             }
         }
     }
-    (img, vmax)
+    img
 }
 
 /// 3×5 glyphs of the digits, '.', 'm' and '∞' (as '~'), one row per 3 bits (MSB left).

@@ -1,0 +1,78 @@
+//! `md4all-depth picture`: the comparison picture of the README — one row per condition, the
+//! columns the input, each model's depth and the ground truth, every depth of a row coloured on
+//! the ground truth's scale (inverse depth, near = bright).
+//!
+//! The rows show the same place where the manifest has it in every condition (the synthetic
+//! world: the same `sequence` and `frame`), otherwise the middle sample of each condition.
+use crate::eval::{upsample_depth, GroundTruth, Predictor};
+use anyhow::Context;
+use md4all_dataset::augment::{self, Crop};
+use md4all_dataset::manifest::{Manifest, Sample};
+use md4all_dataset::Condition;
+use md4all_runtime::images::{colorize_depth_scaled, colorize_depth_vmax, grid};
+use tch::{Device, Tensor};
+
+/// The sample of each condition a picture shows (conditions the manifest lacks are left out).
+pub fn pick<'a>(manifest: &'a Manifest, conditions: &[Condition]) -> Vec<&'a Sample> {
+    let of = |c: Condition| manifest.samples.iter().filter(move |s| s.condition == c);
+    let Some(anchor) = conditions.iter().find_map(|c| {
+        let all: Vec<&Sample> = of(*c).collect();
+        all.get(all.len() / 2).copied()
+    }) else {
+        return Vec::new();
+    };
+    conditions
+        .iter()
+        .filter_map(|c| {
+            of(*c).find(|s| s.sequence == anchor.sequence && s.frame == anchor.frame).or_else(|| {
+                let all: Vec<&Sample> = of(*c).collect();
+                all.get(all.len() / 2).copied()
+            })
+        })
+        .collect()
+}
+
+/// The picture: rows = the picked samples, columns = input | each predictor's depth | ground
+/// truth, at the ground truth's resolution.
+pub fn comparison(
+    predictors: &[Predictor],
+    manifest: &Manifest,
+    conditions: &[Condition],
+    ground_truth: GroundTruth,
+) -> anyhow::Result<image::RgbImage> {
+    let mut rows = Vec::new();
+    for s in pick(manifest, conditions) {
+        let gt_rel = match ground_truth {
+            GroundTruth::Lidar => &s.depth,
+            GroundTruth::Dense => &s.dense_depth,
+        };
+        let gt_rel = gt_rel
+            .as_ref()
+            .with_context(|| format!("sample '{}' has no {ground_truth:?} ground truth", s.id))?;
+        let gt_path = manifest.resolve(gt_rel);
+        let (gw, gh, gt) = md4all_dataset::depth_png::read(&gt_path)
+            .map_err(|e| anyhow::anyhow!("sample '{}': {}: {e}", s.id, gt_path.display()))?;
+        let input_path = manifest.resolve(&s.image);
+        let input = image::open(&input_path)
+            .with_context(|| format!("sample '{}': {}", s.id, input_path.display()))?
+            .resize_exact(gw, gh, image::imageops::FilterType::Triangle)
+            .into_rgb8();
+        // Sparse ground truth grows to 2×2+ squares to be visible; the scale is the GT's.
+        let dilate = if gt.iter().filter(|d| **d > 0.0).count() * 4 < gt.len() { 1 } else { 0 };
+        let (gt_img, vmax) = colorize_depth_scaled(&gt, gw, gh, dilate);
+        let mut row = vec![input];
+        for p in predictors {
+            let (h, w) = p.size();
+            let (planar, _) = augment::load(&input_path, &Crop::default(), w, h)?;
+            let x = Tensor::from_slice(&planar.data).view([1, 3, h as i64, w as i64]);
+            let disp = p.disparity(&x, &[s.condition], false).to_device(Device::Cpu);
+            let depth = upsample_depth(&disp.reciprocal(), gh as i64, gw as i64);
+            let values: Vec<f32> = Vec::try_from(depth.flatten(0, -1))?;
+            row.push(colorize_depth_vmax(&values, gw, gh, 0, vmax));
+        }
+        row.push(gt_img);
+        rows.push(row);
+    }
+    anyhow::ensure!(!rows.is_empty(), "the manifest has no sample of {conditions:?}");
+    Ok(grid(&rows, 2))
+}
