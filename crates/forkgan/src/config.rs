@@ -3,48 +3,232 @@
 //! `translate` and `--resume` read it back, so a checkpoint never runs with another architecture.
 use serde::{Deserialize, Serialize};
 
+/// How the residual blocks pad before their two 3×3 convs (forkgan.md §1.1). With dilation d:
+/// `reflect` pads d + 1 before the first conv and d − 1 before the second (the port, d = 2: 3
+/// and 1; the map grows by 2 and shrinks back); `zeros` pads d and d inside the convs (TF SAME,
+/// d = 1: 1 and 1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ResPadding {
+    Reflect,
+    Zeros,
+}
+
+/// The decoders' ×2 up-sampling stages.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Upsample {
+    /// Bilinear ×2 (align_corners false), reflect-pad 1, 3×3 conv (the port).
+    Bilinear,
+    /// 3×3 transposed conv, stride 2, padding 1, output padding 1 (TF "SAME" `deconv2d`).
+    Transposed,
+}
+
+/// Normalization of the generator's or the discriminators' convs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Norm {
+    /// No norm layer. In the generator every conv is then demodulated (§1.3), as the port's
+    /// `--norm none`.
+    None,
+    /// Instance norm with a learnable scale (init N(1, 0.02)) and offset (init 0), ε 1e-5, after
+    /// every conv but a network's last (TF `instance_norm`); convs have no bias.
+    Instance,
+}
+
+/// Initialization of conv and transposed-conv weights (biases start at 0).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WeightInit {
+    /// N(0, 0.02) (the port's `init_weights('normal')`).
+    Normal,
+    /// N(0, 0.02) truncated at 2σ (TF `truncated_normal_initializer`).
+    TruncatedNormal,
+}
+
+/// The image discriminators' architecture (§2.2).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DiscArch {
+    /// The port's `msN`: `disc_scales` PatchGANs (n_layers 3) on an average-pooled pyramid.
+    PatchGan,
+    /// TF's crossing discriminator over `disc_scales` bicubic scales, width ndf/n_d.
+    Crossing,
+}
+
+/// How per-scale (or per-domain) terms are combined.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Reduction {
+    Sum,
+    Mean,
+}
+
+/// The domain classifier on latent codes (§2.4): its layers, reduction and label sets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ClassifierForm {
+    /// The port's `DomainClassifier`: 1 logit, mean over channel and height (one logit per
+    /// column), appearance labels (which encoder made the latent), ¼ Σ over four latents for G.
+    Port,
+    /// TF's `domain_agnostic_classifier`: 2 logits, mean over batch and space, one-hot content
+    /// labels; the generator term ½[BCE(C(z̃_y), X) + BCE(C(z̃_x), Y)].
+    Tf,
+}
+
+/// The learning-rate schedule over `n_epochs` + `n_epochs_decay` epochs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LrScheduleKind {
+    /// The port's rule: constant for `n_epochs`, then 1 − max(0, e + 1 − n_epochs)/(n_epochs_decay + 1).
+    Linear,
+    /// TF's rule with epoch_step = `n_epochs` and E = `n_epochs + n_epochs_decay`: constant while
+    /// e < epoch_step, then lr·(E − e)/(E − epoch_step).
+    TfLinear,
+}
+
+/// What one epoch is, in steps of one batch from each domain (§4 "epoch").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EpochLength {
+    /// max(|X|, |Y|)/batch (CycleGAN's unaligned loader, the port).
+    Longer,
+    /// min(|X|, |Y|)/batch (TF).
+    Shorter,
+}
+
+/// Defaults of the fields added after the first md4all checkpoints were written: the md4all
+/// preset's values, so those checkpoints' configs still read back (and compare) unchanged.
+mod md4all_default {
+    use super::*;
+    pub fn res_dilation() -> i64 {
+        2
+    }
+    pub fn res_padding() -> ResPadding {
+        ResPadding::Reflect
+    }
+    pub fn upsample() -> Upsample {
+        Upsample::Bilinear
+    }
+    pub fn norm() -> Norm {
+        Norm::None
+    }
+    pub fn init() -> WeightInit {
+        WeightInit::Normal
+    }
+    pub fn n_d() -> i64 {
+        1
+    }
+    pub fn disc_arch() -> DiscArch {
+        DiscArch::PatchGan
+    }
+    pub fn disc_norm() -> Norm {
+        Norm::None
+    }
+    pub fn sum() -> Reduction {
+        Reduction::Sum
+    }
+    pub fn classifier() -> ClassifierForm {
+        ClassifierForm::Port
+    }
+    pub fn lr_schedule() -> LrScheduleKind {
+        LrScheduleKind::Linear
+    }
+    pub fn epoch_length() -> EpochLength {
+        EpochLength::Longer
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ForkGanConfig {
-    /// The preset these values started from (`md4all`, or a narrow CPU preset).
+    /// The preset these values started from (`md4all`, `official`, or a narrow CPU preset).
     pub preset: String,
-    /// Generator base width. md4all: 64.
+    /// Generator base width. 64.
     pub ngf: i64,
-    /// Discriminator base width. md4all: 64.
+    /// Discriminator base width. 64 (under `official` split over the n_d copies: 32 each).
     pub ndf: i64,
     /// Residual blocks of a resnet_9blocks generator: ⌈n/2⌉ in the encoder, ⌊n/2⌋ per decoder. 9.
     pub n_blocks: i64,
+    /// Dilation of both residual-block convs. md4all: 2, official: 1.
+    #[serde(default = "md4all_default::res_dilation")]
+    pub res_dilation: i64,
+    /// Residual-block padding. md4all: reflect (3, 1), official: zeros (1, 1).
+    #[serde(default = "md4all_default::res_padding")]
+    pub res_padding: ResPadding,
+    /// Decoder up-sampling. md4all: bilinear, official: transposed.
+    #[serde(default = "md4all_default::upsample")]
+    pub upsample: Upsample,
+    /// Generator norm. md4all: none (demodulated convs), official: instance (affine). Conv
+    /// biases follow from it: none anywhere, except (norm none, the port's layout) the
+    /// reconstruction decoder's final 7×7.
+    #[serde(default = "md4all_default::norm")]
+    pub norm: Norm,
+    /// Weight init of every network. md4all: normal, official: truncated_normal.
+    #[serde(default = "md4all_default::init")]
+    pub init: WeightInit,
     /// Latent noise σ before and after the reconstruction decoder's first block (training only). 0.02.
     pub noise_std: f64,
-    /// Discriminator scales (PatchGAN copies on an average-pooled pyramid). 3.
+    /// Whether the perceptual loss and the classifier see the noisy latent z ⊕ ν (TF) instead of
+    /// the clean one (the port), decision (b). md4all: false, official: true.
+    #[serde(default)]
+    pub losses_on_noisy_latent: bool,
+    /// Discriminator scales. md4all: 3 (PatchGAN pyramid), official: 2 (crossing).
     pub disc_scales: i64,
+    /// Independent copies of each of the 6 image discriminators, each ndf/n_d wide, all fed
+    /// from the kind's one pool. md4all: 1, official: 2 (12 networks).
+    #[serde(default = "md4all_default::n_d")]
+    pub n_d: i64,
+    /// md4all: patch_gan, official: crossing.
+    #[serde(default = "md4all_default::disc_arch")]
+    pub disc_arch: DiscArch,
+    /// Discriminator norm. md4all: none, official: instance (every layer but the heads).
+    #[serde(default = "md4all_default::disc_norm")]
+    pub disc_norm: Norm,
+    /// The LSGAN terms over a discriminator's scales. md4all: sum (port), official: mean (TF).
+    #[serde(default = "md4all_default::sum")]
+    pub disc_scale_reduction: Reduction,
+    /// The generator's adversarial terms over the two domains of a kind. md4all: sum (the port's
+    /// plain sum of 6), official: mean (TF's ½ per kind).
+    #[serde(default = "md4all_default::sum")]
+    pub adv_domain_reduction: Reduction,
+    /// md4all: port, official: tf.
+    #[serde(default = "md4all_default::classifier")]
+    pub classifier: ClassifierForm,
     /// λ of the cycle L1. 10.
     pub lambda_cycle: f64,
     /// λ of the reconstruction L1. 10.
     pub lambda_rec: f64,
-    /// λ of the channel-mean perceptual L1 on latents. md4all (port): 20.
+    /// λ of the channel-mean perceptual L1 on latents. md4all (port): 20, official: 1.
     pub lambda_perc: f64,
     /// λ of the domain-classifier adversarial term. 1.
     pub lambda_cls: f64,
     /// λ of the identity L1 (CycleGAN form, × λ_cycle). 0 (off).
     pub lambda_identity: f64,
-    /// Adam learning rate. md4all (port README with --norm none): 1e-4.
+    /// Adam learning rate. md4all (port README with --norm none): 1e-4, official: 2e-4.
     pub lr: f64,
     pub beta1: f64,
     pub beta2: f64,
-    /// Adam ε. The port: 1e-4.
+    /// Adam ε. md4all (the port): 1e-4, official: 1e-8.
     pub adam_eps: f64,
-    /// Epochs at the constant rate, then epochs of linear decay to 0. 10 + 10.
+    /// md4all: linear, official: tf_linear.
+    #[serde(default = "md4all_default::lr_schedule")]
+    pub lr_schedule: LrScheduleKind,
+    /// Epochs at the constant rate, then epochs of decay. 10 + 10 (official: epoch_step 10, E 20).
     pub n_epochs: u64,
     pub n_epochs_decay: u64,
-    /// History pool per image kind and domain. 50.
+    /// md4all: longer, official: shorter.
+    #[serde(default = "md4all_default::epoch_length")]
+    pub epoch_length: EpochLength,
+    /// History pool per image kind and domain (6 pools; the n_d copies of a kind share its
+    /// pool; TF's one pool for all kinds is not reproduced). 50.
     pub pool_size: usize,
     pub batch_size: usize,
     pub flip_probability: f64,
     /// Images are resized to `load_*`, then randomly cropped to the training size.
     pub load_height: u32,
     pub load_width: u32,
-    /// Training (crop) size. md4all: 320×576 (nuScenes), no crop.
+    /// Training (crop) size. md4all: 320×576 (nuScenes), no crop; official: 256×512 from 286×572.
     pub height: u32,
     pub width: u32,
     /// Steps between logged scalars, sample grids and checkpoints.
@@ -63,8 +247,20 @@ impl ForkGanConfig {
             ngf: 64,
             ndf: 64,
             n_blocks: 9,
+            res_dilation: 2,
+            res_padding: ResPadding::Reflect,
+            upsample: Upsample::Bilinear,
+            norm: Norm::None,
+            init: WeightInit::Normal,
             noise_std: 0.02,
+            losses_on_noisy_latent: false,
             disc_scales: 3,
+            n_d: 1,
+            disc_arch: DiscArch::PatchGan,
+            disc_norm: Norm::None,
+            disc_scale_reduction: Reduction::Sum,
+            adv_domain_reduction: Reduction::Sum,
+            classifier: ClassifierForm::Port,
             lambda_cycle: 10.0,
             lambda_rec: 10.0,
             lambda_perc: 20.0,
@@ -74,8 +270,10 @@ impl ForkGanConfig {
             beta1: 0.5,
             beta2: 0.999,
             adam_eps: 1e-4,
+            lr_schedule: LrScheduleKind::Linear,
             n_epochs: 10,
             n_epochs_decay: 10,
+            epoch_length: EpochLength::Longer,
             pool_size: 50,
             batch_size: 1,
             flip_probability: 0.5,
@@ -87,6 +285,71 @@ impl ForkGanConfig {
             sample_every: 500,
             checkpoint_every: 2000,
             seed: 0,
+        }
+    }
+
+    /// The TF original (forkgan.md §9 (a), `official` column): instance norm with affine, plain
+    /// dilation-1 zero-padded residual blocks, transposed-conv up-sampling, truncated-normal
+    /// init, 2-scale crossing discriminators × n_d = 2 copies (width 32), scale and domain means,
+    /// the TF classifier with content labels on noisy latents, λ 10/10/1/1, Adam 2e-4 with ε
+    /// 1e-8, TF's schedule (epoch_step 10, E 20), epochs of min(|X|, |Y|), 286 → 256×512 crops.
+    ///
+    /// Not reproduced (decisions in §9 or no effect on the architecture): TF's asymmetric SAME
+    /// padding of the stride-2 generator convs (symmetric 1), its one pool shared by all kinds,
+    /// its legacy resize sampling for the ½ discriminator scale (libtorch's half-pixel bicubic
+    /// here), N(0, 0.02) instead of the truncated init for its atrous convs (the decision says
+    /// truncated for every conv), and one crop offset and flip shared by the X/Y pair (the two
+    /// domains are loaded independently).
+    pub fn official() -> Self {
+        Self {
+            preset: "official".into(),
+            res_dilation: 1,
+            res_padding: ResPadding::Zeros,
+            upsample: Upsample::Transposed,
+            norm: Norm::Instance,
+            init: WeightInit::TruncatedNormal,
+            losses_on_noisy_latent: true,
+            disc_scales: 2,
+            n_d: 2,
+            disc_arch: DiscArch::Crossing,
+            disc_norm: Norm::Instance,
+            disc_scale_reduction: Reduction::Mean,
+            adv_domain_reduction: Reduction::Mean,
+            classifier: ClassifierForm::Tf,
+            lambda_perc: 1.0,
+            lr: 2e-4,
+            adam_eps: 1e-8,
+            lr_schedule: LrScheduleKind::TfLinear,
+            n_epochs: 10,
+            n_epochs_decay: 10,
+            epoch_length: EpochLength::Shorter,
+            load_height: 286,
+            load_width: 572,
+            height: 256,
+            width: 512,
+            ..Self::md4all()
+        }
+    }
+
+    /// The official architecture at test size: ngf 4, ndf 8 (4 per copy), 3 residual blocks,
+    /// 64×128 (the crossing discriminator and the TF classifier pad "SAME", so any size works).
+    pub fn official_tiny() -> Self {
+        Self {
+            preset: "official-tiny".into(),
+            ngf: 4,
+            ndf: 8,
+            n_blocks: 3,
+            load_height: 64,
+            load_width: 128,
+            height: 64,
+            width: 128,
+            pool_size: 4,
+            n_epochs: 1,
+            n_epochs_decay: 1,
+            log_every: 1,
+            sample_every: 5,
+            checkpoint_every: 5,
+            ..Self::official()
         }
     }
 
@@ -141,8 +404,40 @@ impl ForkGanConfig {
             "md4all" => Some(Self::md4all()),
             "demo" => Some(Self::demo()),
             "tiny" => Some(Self::tiny()),
+            "official" => Some(Self::official()),
+            "official-tiny" => Some(Self::official_tiny()),
             _ => None,
         }
+    }
+
+    /// The preset names [`Self::preset`] knows.
+    pub const PRESETS: [&'static str; 5] = ["md4all", "demo", "tiny", "official", "official-tiny"];
+
+    /// Refuses combinations no reference defines (and this crate does not build).
+    pub fn validate(&self) -> Result<(), String> {
+        if self.norm == Norm::None && self.upsample == Upsample::Transposed {
+            return Err("upsample = \"transposed\" needs norm = \"instance\" (there is no demodulated \
+                        transposed conv)"
+                .into());
+        }
+        if self.disc_arch == DiscArch::PatchGan && self.disc_norm != Norm::None {
+            return Err("disc_norm = \"instance\" is built for disc_arch = \"crossing\" only".into());
+        }
+        if self.res_dilation < 1 {
+            return Err(format!("res_dilation = {}: must be at least 1", self.res_dilation));
+        }
+        if self.n_d < 1 || self.ndf % self.n_d != 0 {
+            return Err(format!("n_d = {} must be at least 1 and divide ndf = {}", self.n_d, self.ndf));
+        }
+        if self.disc_scales < 1 {
+            return Err(format!("disc_scales = {}: must be at least 1", self.disc_scales));
+        }
+        Ok(())
+    }
+
+    /// The base width of one discriminator copy: ndf/n_d.
+    pub fn disc_width(&self) -> i64 {
+        self.ndf / self.n_d
     }
 
     pub fn encoder_blocks(&self) -> i64 {
@@ -150,5 +445,71 @@ impl ForkGanConfig {
     }
     pub fn decoder_blocks(&self) -> i64 {
         self.n_blocks / 2
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The fields the official preset added; configs written before them lack them.
+    const ADDED: [&str; 14] = [
+        "res_dilation",
+        "res_padding",
+        "upsample",
+        "norm",
+        "init",
+        "losses_on_noisy_latent",
+        "n_d",
+        "disc_arch",
+        "disc_norm",
+        "disc_scale_reduction",
+        "adv_domain_reduction",
+        "classifier",
+        "lr_schedule",
+        "epoch_length",
+    ];
+
+    #[test]
+    fn configs_written_before_the_official_preset_read_back_as_md4all() {
+        for cfg in [ForkGanConfig::md4all(), ForkGanConfig::demo(), ForkGanConfig::tiny()] {
+            let mut table = toml::Table::try_from(&cfg).unwrap();
+            for k in ADDED {
+                assert!(table.remove(k).is_some(), "{k}");
+            }
+            let old: ForkGanConfig = toml::from_str(&toml::to_string(&table).unwrap()).unwrap();
+            assert_eq!(old, cfg);
+        }
+        // Every preset round-trips through TOML and is valid; official differs in every added field.
+        for name in ForkGanConfig::PRESETS {
+            let cfg = ForkGanConfig::preset(name).unwrap();
+            cfg.validate().unwrap();
+            assert_eq!(toml::from_str::<ForkGanConfig>(&toml::to_string(&cfg).unwrap()).unwrap(), cfg);
+        }
+        let (m, o) = (
+            toml::Table::try_from(ForkGanConfig::md4all()).unwrap(),
+            toml::Table::try_from(ForkGanConfig::official()).unwrap(),
+        );
+        for k in ADDED {
+            assert_ne!(m[k], o[k], "{k}");
+        }
+        let text = toml::to_string(&ForkGanConfig::official()).unwrap();
+        assert!(
+            text.contains("upsample = \"transposed\"") && text.contains("lr_schedule = \"tf_linear\""),
+            "{text}"
+        );
+    }
+
+    #[test]
+    fn impossible_combinations_are_refused() {
+        let md = ForkGanConfig::md4all();
+        let e = ForkGanConfig { upsample: Upsample::Transposed, ..md.clone() }.validate().unwrap_err();
+        assert!(e.contains("transposed"), "{e}");
+        let e = ForkGanConfig { disc_norm: Norm::Instance, ..md.clone() }.validate().unwrap_err();
+        assert!(e.contains("crossing"), "{e}");
+        let e = ForkGanConfig { n_d: 3, ..ForkGanConfig::official() }.validate().unwrap_err();
+        assert!(e.contains("divide ndf"), "{e}");
+        // The other axes combine freely, e.g. the md4all generator with TF discriminators.
+        ForkGanConfig { disc_arch: DiscArch::Crossing, n_d: 2, ..md }.validate().unwrap();
     }
 }

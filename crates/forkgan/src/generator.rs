@@ -1,17 +1,24 @@
-//! The ForkGAN generator (md4all preset = the PyTorch port with `--norm none`, forkgan.md §1):
-//! one encoder and two decoders, a translation decoder and a reconstruction decoder, with the
-//! port's parameter names (`model_enc`, `model_rec` = the translation decoder, `model_dec` = the
-//! reconstruction decoder; Sequential indices as in §1.5), so weights convert both ways.
+//! The ForkGAN generator (forkgan.md §1): one encoder and two decoders, a translation decoder
+//! and a reconstruction decoder, with the port's parameter names (`model_enc`, `model_rec` = the
+//! translation decoder, `model_dec` = the reconstruction decoder; Sequential indices as in §1.5),
+//! so weights convert both ways.
 //!
-//! Every conv is a demodulated convolution without bias (weights stored `[1, Cout, Cin, k, k]`)
-//! except the reconstruction decoder's final 7×7, a plain conv with bias. Residual blocks use
-//! dilation 2 (reflect-pad 3, conv, ReLU, reflect-pad 1, conv, add). Up-sampling is bilinear ×2
-//! then reflect-pad 1 and a 3×3 conv.
-use crate::config::ForkGanConfig;
+//! md4all preset (the PyTorch port with `--norm none`): every conv is a demodulated convolution
+//! without bias (weights stored `[1, Cout, Cin, k, k]`) except the reconstruction decoder's
+//! final 7×7, a plain conv with bias. Residual blocks use dilation 2 (reflect-pad 3, conv, ReLU,
+//! reflect-pad 1, conv, add). Up-sampling is bilinear ×2 then reflect-pad 1 and a 3×3 conv.
+//!
+//! official preset (the TF original): plain convs without bias, each but the final one followed
+//! by an affine instance norm at the next Sequential index (the layout CycleGAN's
+//! conv–norm–ReLU Sequentials give: stem 1/2, down 4/5 and 7/8, blocks `conv_block.1/.2` and
+//! `.5/.6`, up convs at the bilinear layout's conv index, norm one after); zero-padded
+//! dilation-1 residual blocks; 3×3 stride-2 transposed convs for up-sampling.
+use crate::config::{ForkGanConfig, Norm, ResPadding, Upsample, WeightInit};
+use crate::layers::{self, Conv, ConvTranspose, InstanceNorm, Padding, INIT_STD};
 use tch::nn::{self, Init, Module};
 use tch::{Kind, Tensor};
 
-const INIT: Init = Init::Randn { mean: 0.0, stdev: 0.02 };
+const INIT: Init = Init::Randn { mean: 0.0, stdev: INIT_STD };
 
 /// StyleGAN2-style weight demodulation without a style (§1.3): each output filter is scaled to
 /// unit L2 norm, w′ₒ = wₒ/√(Σ wₒ² + 1e-8), at every forward.
@@ -24,6 +31,7 @@ pub struct DemodConv {
 }
 
 impl DemodConv {
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
         p: &nn::Path,
         c_in: i64,
@@ -32,8 +40,9 @@ impl DemodConv {
         stride: i64,
         padding: i64,
         dilation: i64,
+        init: WeightInit,
     ) -> Self {
-        let weight = p.var("weight", &[1, c_out, c_in, k, k], INIT);
+        let weight = layers::weight(p, &[1, c_out, c_in, k, k], init);
         Self { weight, stride, padding, dilation }
     }
 
@@ -52,28 +61,151 @@ impl Module for DemodConv {
     }
 }
 
-/// Dilated residual block: `conv_block.1` and `conv_block.5` are its convs.
+/// One conv stage of the generator: the conv (demodulated under norm none, else plain without
+/// bias) and, under norm instance, its affine instance norm at the next Sequential index.
 #[derive(Debug)]
-pub struct ResBlock {
-    conv1: DemodConv,
-    conv2: DemodConv,
+struct Stage {
+    conv: StageConv,
+    norm: Option<InstanceNorm>,
 }
 
-impl ResBlock {
-    pub fn new(p: &nn::Path, dim: i64) -> Self {
-        let b = p / "conv_block";
-        Self {
-            conv1: DemodConv::new(&(&b / 1), dim, dim, 3, 1, 0, 2),
-            conv2: DemodConv::new(&(&b / 5), dim, dim, 3, 1, 0, 2),
+#[derive(Debug)]
+enum StageConv {
+    Demod(DemodConv),
+    Plain(Conv),
+    /// The port's plain final conv with bias (reconstruction decoder, norm none).
+    PlainBias(nn::Conv2D),
+    Transposed(ConvTranspose),
+}
+
+impl Stage {
+    /// The conv at `p / index` (and its norm at `p / (index + 1)`): k×k, `stride`, `dilation`,
+    /// zero padding `padding` inside the conv.
+    #[allow(clippy::too_many_arguments)]
+    fn conv(
+        p: &nn::Path,
+        index: i64,
+        cfg: &ForkGanConfig,
+        c_in: i64,
+        c_out: i64,
+        k: i64,
+        stride: i64,
+        padding: i64,
+        dilation: i64,
+    ) -> Self {
+        let at = p / index;
+        match cfg.norm {
+            Norm::None => Self {
+                conv: StageConv::Demod(DemodConv::new(
+                    &at, c_in, c_out, k, stride, padding, dilation, cfg.init,
+                )),
+                norm: None,
+            },
+            Norm::Instance => Self {
+                conv: StageConv::Plain(Conv::new(
+                    &at,
+                    c_in,
+                    c_out,
+                    k,
+                    stride,
+                    dilation,
+                    Padding::Zeros(padding),
+                    cfg.init,
+                )),
+                norm: Some(InstanceNorm::new(&(p / (index + 1)), c_out)),
+            },
+        }
+    }
+
+    /// A decoder's ×2 up-sampling conv at `p / index`: 3×3 after bilinear + reflect-pad 1, or
+    /// the transposed conv.
+    fn up(p: &nn::Path, index: i64, cfg: &ForkGanConfig, c_in: i64, c_out: i64) -> Self {
+        match cfg.upsample {
+            Upsample::Bilinear => Self::conv(p, index, cfg, c_in, c_out, 3, 1, 0, 1),
+            Upsample::Transposed => Self {
+                conv: StageConv::Transposed(ConvTranspose::new(&(p / index), c_in, c_out, cfg.init)),
+                norm: match cfg.norm {
+                    Norm::Instance => Some(InstanceNorm::new(&(p / (index + 1)), c_out)),
+                    Norm::None => None,
+                },
+            },
+        }
+    }
+
+    /// A decoder's final 7×7 conv to RGB (no norm): demodulated, or plain (with the port's bias
+    /// when `port_bias` and norm none).
+    fn head(p: &nn::Path, index: i64, cfg: &ForkGanConfig, c_in: i64, port_bias: bool) -> Self {
+        let conv = match (cfg.norm, port_bias) {
+            (Norm::None, false) => {
+                StageConv::Demod(DemodConv::new(&(p / index), c_in, 3, 7, 1, 0, 1, cfg.init))
+            }
+            (Norm::None, true) => {
+                let conv = nn::ConvConfig { ws_init: INIT, bs_init: Init::Const(0.0), ..Default::default() };
+                let conv = nn::conv2d(p / index, c_in, 3, 7, conv);
+                layers::reinit(&conv.ws, cfg.init);
+                StageConv::PlainBias(conv)
+            }
+            (Norm::Instance, _) => {
+                StageConv::Plain(Conv::new(&(p / index), c_in, 3, 7, 1, 1, Padding::Valid, cfg.init))
+            }
+        };
+        Self { conv, norm: None }
+    }
+
+    fn forward(&self, x: &Tensor) -> Tensor {
+        let y = match &self.conv {
+            StageConv::Demod(c) => c.forward(x),
+            StageConv::Plain(c) => c.forward(x),
+            StageConv::PlainBias(c) => c.forward(x),
+            StageConv::Transposed(c) => c.forward(x),
+        };
+        match &self.norm {
+            Some(n) => n.forward(&y),
+            None => y,
         }
     }
 }
 
+/// Residual block: `conv_block.1` and `conv_block.5` are its convs (norms at `.2` and `.6`).
+/// md4all: dilation 2, reflect-pad 3 and 1; official: dilation 1, zero padding 1 and 1.
+#[derive(Debug)]
+pub struct ResBlock {
+    conv1: Stage,
+    conv2: Stage,
+    /// Reflect padding before each conv (`res_padding = reflect`), else none.
+    reflect: Option<(i64, i64)>,
+}
+
+impl ResBlock {
+    pub fn new(p: &nn::Path, dim: i64, cfg: &ForkGanConfig) -> Self {
+        let b = p / "conv_block";
+        let d = cfg.res_dilation;
+        let (zeros, reflect) = match cfg.res_padding {
+            ResPadding::Reflect => (0, Some((d + 1, d - 1))),
+            ResPadding::Zeros => (d, None),
+        };
+        Self {
+            conv1: Stage::conv(&b, 1, cfg, dim, dim, 3, 1, zeros, d),
+            conv2: Stage::conv(&b, 5, cfg, dim, dim, 3, 1, zeros, d),
+            reflect,
+        }
+    }
+}
+
+fn reflect(x: &Tensor, p: i64) -> Tensor {
+    if p == 0 {
+        x.shallow_clone()
+    } else {
+        x.reflection_pad2d([p, p, p, p])
+    }
+}
+
 impl Module for ResBlock {
-    /// Shapes: [B, C, H, W] -> [B, C, H, W] (pad 3 grows by 2, pad 1 shrinks back).
+    /// Shapes: [B, C, H, W] -> [B, C, H, W] (reflect: pad d + 1 grows by 2, pad d − 1 shrinks back).
     fn forward(&self, x: &Tensor) -> Tensor {
-        let h = self.conv1.forward(&x.reflection_pad2d([3, 3, 3, 3])).relu();
-        let h = self.conv2.forward(&h.reflection_pad2d([1, 1, 1, 1]));
+        let (p1, p2) = self.reflect.unwrap_or((0, 0));
+        let h = self.conv1.forward(&reflect(x, p1)).relu();
+        let h = self.conv2.forward(&reflect(&h, p2));
         x + h
     }
 }
@@ -81,20 +213,20 @@ impl Module for ResBlock {
 /// The encoder `model_enc`: stem, two stride-2 convs, ⌈n/2⌉ residual blocks.
 #[derive(Debug)]
 pub struct Encoder {
-    stem: DemodConv,
-    down1: DemodConv,
-    down2: DemodConv,
+    stem: Stage,
+    down1: Stage,
+    down2: Stage,
     blocks: Vec<ResBlock>,
 }
 
 impl Encoder {
     pub fn new(p: &nn::Path, cfg: &ForkGanConfig) -> Self {
         let g = cfg.ngf;
-        let blocks = (0..cfg.encoder_blocks()).map(|i| ResBlock::new(&(p / (10 + i)), 4 * g)).collect();
+        let blocks = (0..cfg.encoder_blocks()).map(|i| ResBlock::new(&(p / (10 + i)), 4 * g, cfg)).collect();
         Self {
-            stem: DemodConv::new(&(p / 1), 3, g, 7, 1, 0, 1),
-            down1: DemodConv::new(&(p / 4), g, 2 * g, 3, 2, 1, 1),
-            down2: DemodConv::new(&(p / 7), 2 * g, 4 * g, 3, 2, 1, 1),
+            stem: Stage::conv(p, 1, cfg, 3, g, 7, 1, 0, 1),
+            down1: Stage::conv(p, 4, cfg, g, 2 * g, 3, 2, 1, 1),
+            down2: Stage::conv(p, 7, cfg, 2 * g, 4 * g, 3, 2, 1, 1),
             blocks,
         }
     }
@@ -113,77 +245,90 @@ impl Module for Encoder {
     }
 }
 
-/// A decoder: ⌊n/2⌋ residual blocks, two bilinear up-sampling stages, a 7×7 conv and tanh.
+/// A decoder: ⌊n/2⌋ residual blocks, two ×2 up-sampling stages, a 7×7 conv and tanh.
 #[derive(Debug)]
 pub struct Decoder {
     blocks: Vec<ResBlock>,
-    up1: DemodConv,
-    up2: DemodConv,
-    final_demod: Option<DemodConv>,
-    final_plain: Option<nn::Conv2D>,
+    up1: Stage,
+    up2: Stage,
+    head: Stage,
+    upsample: Upsample,
     /// σ of the latent noise before and after the first block, in training (reconstruction only).
     noise_std: f64,
 }
 
 impl Decoder {
     /// The translation decoder, port layout `model_rec`: noise slots at 0 and 2, blocks at 1 and
-    /// 3…, then the up-sampling stages; a demodulated final conv without bias.
+    /// 3…, then the up-sampling stages; a final conv without bias.
     pub fn translation(p: &nn::Path, cfg: &ForkGanConfig) -> Self {
         let k = cfg.decoder_blocks();
         let g = cfg.ngf;
-        let mut blocks = vec![ResBlock::new(&(p / 1), 4 * g)];
-        blocks.extend((1..k).map(|i| ResBlock::new(&(p / (2 + i)), 4 * g)));
+        let mut blocks = vec![ResBlock::new(&(p / 1), 4 * g, cfg)];
+        blocks.extend((1..k).map(|i| ResBlock::new(&(p / (2 + i)), 4 * g, cfg)));
         let base = 2 + k;
         Self {
             blocks,
-            up1: DemodConv::new(&(p / (base + 2)), 4 * g, 2 * g, 3, 1, 0, 1),
-            up2: DemodConv::new(&(p / (base + 7)), 2 * g, g, 3, 1, 0, 1),
-            final_demod: Some(DemodConv::new(&(p / (base + 11)), g, 3, 7, 1, 0, 1)),
-            final_plain: None,
+            up1: Stage::up(p, base + 2, cfg, 4 * g, 2 * g),
+            up2: Stage::up(p, base + 7, cfg, 2 * g, g),
+            head: Stage::head(p, base + 11, cfg, g, false),
+            upsample: cfg.upsample,
             noise_std: 0.0,
         }
     }
 
     /// The reconstruction decoder, port layout `model_dec`: blocks at 0…, the up-sampling
-    /// stages, a plain final conv with bias; latent noise in training (our decision (b)).
+    /// stages, a final conv (the port's: plain with bias); latent noise in training (decision (b)).
     pub fn reconstruction(p: &nn::Path, cfg: &ForkGanConfig) -> Self {
         let k = cfg.decoder_blocks();
         let g = cfg.ngf;
-        let blocks = (0..k).map(|i| ResBlock::new(&(p / i), 4 * g)).collect();
-        let conv = nn::ConvConfig { ws_init: INIT, bs_init: Init::Const(0.0), ..Default::default() };
+        let blocks = (0..k).map(|i| ResBlock::new(&(p / i), 4 * g, cfg)).collect();
         Self {
             blocks,
-            up1: DemodConv::new(&(p / (k + 2)), 4 * g, 2 * g, 3, 1, 0, 1),
-            up2: DemodConv::new(&(p / (k + 7)), 2 * g, g, 3, 1, 0, 1),
-            final_demod: None,
-            final_plain: Some(nn::conv2d(p / (k + 11), g, 3, 7, conv)),
+            up1: Stage::up(p, k + 2, cfg, 4 * g, 2 * g),
+            up2: Stage::up(p, k + 7, cfg, 2 * g, g),
+            head: Stage::head(p, k + 11, cfg, g, true),
+            upsample: cfg.upsample,
             noise_std: cfg.noise_std,
+        }
+    }
+
+    fn noise(&self, t: Tensor, train: bool) -> Tensor {
+        if train && self.noise_std > 0.0 {
+            &t + t.randn_like() * self.noise_std
+        } else {
+            t
         }
     }
 
     /// Shapes: [B, 4·ngf, H/4, W/4] -> [B, 3, H, W] in [−1, 1].
     pub fn forward_t(&self, z: &Tensor, train: bool) -> Tensor {
-        let noisy = train && self.noise_std > 0.0;
-        let noise = |t: Tensor| if noisy { &t + t.randn_like() * self.noise_std } else { t };
-        let mut h = noise(z.shallow_clone());
+        self.forward_noisy(z, train).1
+    }
+
+    /// The decoder's input latent z ⊕ ν (z itself outside training or without noise) and its
+    /// output. TF's losses read this noisy latent (`losses_on_noisy_latent`).
+    /// Shapes: [B, 4·ngf, h, w] -> ([B, 4·ngf, h, w], [B, 3, 4h, 4w]).
+    pub fn forward_noisy(&self, z: &Tensor, train: bool) -> (Tensor, Tensor) {
+        let input = self.noise(z.shallow_clone(), train);
+        let mut h = input.shallow_clone();
         for (i, b) in self.blocks.iter().enumerate() {
             h = b.forward(&h);
             if i == 0 {
-                h = noise(h);
+                h = self.noise(h, train);
             }
         }
         for up in [&self.up1, &self.up2] {
-            let (hh, ww) = (h.size()[2], h.size()[3]);
-            h = h.upsample_bilinear2d([2 * hh, 2 * ww], false, 2.0, 2.0);
-            h = up.forward(&h.reflection_pad2d([1, 1, 1, 1])).relu();
+            h = match self.upsample {
+                Upsample::Bilinear => {
+                    let (hh, ww) = (h.size()[2], h.size()[3]);
+                    let h = h.upsample_bilinear2d([2 * hh, 2 * ww], false, 2.0, 2.0);
+                    up.forward(&h.reflection_pad2d([1, 1, 1, 1])).relu()
+                }
+                Upsample::Transposed => up.forward(&h).relu(),
+            };
         }
-        let h = h.reflection_pad2d([3, 3, 3, 3]);
-        let out = match (&self.final_demod, &self.final_plain) {
-            (Some(c), _) => c.forward(&h),
-            (None, Some(c)) => c.forward(&h),
-            _ => unreachable!("a decoder has one final conv"),
-        };
-        out.tanh()
+        let out = self.head.forward(&h.reflection_pad2d([3, 3, 3, 3])).tanh();
+        (input, out)
     }
 }
 

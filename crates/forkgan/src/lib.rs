@@ -1,12 +1,14 @@
 //! ForkGAN (Zheng et al., "ForkGAN: Seeing into the Rainy Night", ECCV 2020) for md4all: the
 //! day→adverse translators whose outputs md4all-AD and md4all-DD train on. See
-//! `../shared/spec/forkgan.md`; this crate implements its md4all preset (the PyTorch port's
-//! architecture and losses, with our decisions).
+//! `../shared/spec/forkgan.md`; this crate implements its two presets, `md4all` (the PyTorch
+//! port's architecture and losses, with our decisions) and `official` (the TF original), chosen
+//! field by field in [`ForkGanConfig`].
 pub mod bench;
 pub mod config;
 pub mod discriminator;
 pub mod eval;
 pub mod generator;
+pub mod layers;
 pub mod losses;
 pub mod model;
 pub mod pool;

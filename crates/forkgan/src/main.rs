@@ -114,8 +114,10 @@ struct TrainArgs {
     /// The synthetic world's preset when no --data is given.
     #[arg(long, default_value = "tiny")]
     synth_preset: String,
-    /// md4all (paper: ngf 64 at 320×576; the default with --data), demo (narrow, 64×192; the
-    /// default on the synthetic world) or tiny (tests).
+    /// md4all (the port md4all used: ngf 64 at 320×576; the default with --data), official (the
+    /// TF original: instance norm, transposed convs, 12 crossing discriminators, 256×512 crops),
+    /// demo (md4all narrow, 64×192; the default on the synthetic world), tiny or official-tiny
+    /// (tests).
     #[arg(long)]
     preset: Option<String>,
     /// A TOML file of ForkGanConfig fields overriding the preset.
@@ -124,7 +126,8 @@ struct TrainArgs {
     /// Training size HxW (also the load size: no random crop).
     #[arg(long)]
     size: Option<String>,
-    /// Total epochs, half at the constant rate and half decaying.
+    /// Total epochs, half at the constant rate and half decaying (official: E, with the decay
+    /// starting at epoch_step = ⌈E/2⌉).
     #[arg(long)]
     epochs: Option<u64>,
     /// Stop after this many steps in total.
@@ -210,8 +213,7 @@ fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
             }
         };
         let preset = a.preset.as_deref().unwrap_or(default_preset);
-        let mut model = ForkGanConfig::preset(preset)
-            .with_context(|| format!("unknown preset '{preset}': use md4all, demo or tiny"))?;
+        let mut model = preset_config(preset)?;
         if let Some(p) = &a.config {
             let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
             let mut table: toml::Table = toml::Table::try_from(&model)?;
@@ -267,10 +269,15 @@ fn translate_cmd(rt: &RuntimeArgs, a: &TranslateArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn preset_config(name: &str) -> anyhow::Result<ForkGanConfig> {
+    ForkGanConfig::preset(name)
+        .with_context(|| format!("unknown preset '{name}': use one of {}", ForkGanConfig::PRESETS.join(", ")))
+}
+
 fn info_cmd(rt: &RuntimeArgs, args: &InfoArgs, model: bool, preset: &str) -> anyhow::Result<()> {
     cli::info(rt, "forkgan", args)?;
     if model {
-        let cfg = ForkGanConfig::preset(preset).with_context(|| format!("unknown preset '{preset}'"))?;
+        let cfg = preset_config(preset)?;
         let m = ForkGan::new(&cfg, tch::Device::Cpu);
         let counts = m.parameter_counts();
         if args.json {
@@ -286,8 +293,7 @@ fn info_cmd(rt: &RuntimeArgs, args: &InfoArgs, model: bool, preset: &str) -> any
 }
 
 fn bench_cmd(rt: &RuntimeArgs, a: &BenchArgs) -> anyhow::Result<()> {
-    let mut cfg =
-        ForkGanConfig::preset(&a.preset).with_context(|| format!("unknown preset '{}'", a.preset))?;
+    let mut cfg = preset_config(&a.preset)?;
     if let Some(s) = &a.size {
         let (h, w) = cli::parse_hw(s)?;
         (cfg.height, cfg.width, cfg.load_height, cfg.load_width) = (h, w, h, w);

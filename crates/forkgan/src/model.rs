@@ -1,13 +1,14 @@
 //! The whole ForkGAN: two fork generators, six discriminators (translation, reconstruction and
-//! refinement, for each domain), the domain classifier, their optimizers and history pools, and
-//! one training step in the spec's order (forkgan.md §9 "step order"): one forward; the
-//! generator step with discriminators and classifier frozen; each discriminator kind on pooled,
-//! detached fakes; the classifier on detached latents.
+//! refinement, for each domain; n_d independent copies of each under `official`), the domain
+//! classifier, their optimizers and history pools, and one training step in the spec's order
+//! (forkgan.md §9 "step order"): one forward; the generator step with discriminators and
+//! classifier frozen; each discriminator kind on pooled, detached fakes; the classifier on
+//! detached latents.
 //!
 //! X is the easy (day-clear) domain, Y the adverse one. Names follow the port: `netG_A` =
 //! G_{X→Y} (day→adverse, the translator `translate` uses), `netG_B` = G_{Y→X}.
-use crate::config::ForkGanConfig;
-use crate::discriminator::{DomainClassifier, MultiScale};
+use crate::config::{ClassifierForm, ForkGanConfig, Reduction};
+use crate::discriminator::{Discriminator, DomainClassifier};
 use crate::generator::Generator;
 use crate::losses::{self, CLASSIFIER_LABELS, GENERATOR_LABELS};
 use crate::pool::ImagePool;
@@ -26,6 +27,16 @@ pub const KIND: &str = "forkgan";
 pub const DISCRIMINATORS: [&str; 6] =
     ["netD_A", "netD_B", "netD_rec_B", "netD_rec_A", "netD_rec_fake_B", "netD_rec_fake_A"];
 const D_KINDS: [&str; 3] = ["D", "D_rec", "D_rec_fake"];
+
+/// The variable prefix of copy `c` of discriminator `i`: the port's name when there is one copy,
+/// else `{name}_{c}` (TF's `{c}_discriminatorA` scopes).
+pub fn discriminator_name(i: usize, c: i64, n_d: i64) -> String {
+    if n_d == 1 {
+        DISCRIMINATORS[i].to_string()
+    } else {
+        format!("{}_{c}", DISCRIMINATORS[i])
+    }
+}
 
 /// The losses of one step (weighted, as they enter the totals).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -74,7 +85,8 @@ pub struct ForkGan {
     pub vs_c: VarStore,
     pub g_xy: Generator,
     pub g_yx: Generator,
-    pub d: Vec<MultiScale>,
+    /// d[i]: the n_d copies of discriminator i (of [`DISCRIMINATORS`]).
+    pub d: Vec<Vec<Discriminator>>,
     pub c: DomainClassifier,
     opt_g: Adam,
     opt_d: Vec<Adam>,
@@ -83,18 +95,22 @@ pub struct ForkGan {
 }
 
 impl ForkGan {
-    /// A fresh model (weights drawn from libtorch's generator: seed it first).
+    /// A fresh model (weights drawn from libtorch's generator: seed it first). `cfg` must pass
+    /// [`ForkGanConfig::validate`].
     pub fn new(cfg: &ForkGanConfig, device: Device) -> Self {
         let vs_g = VarStore::new(device);
         let vs_d = VarStore::new(device);
         let vs_c = VarStore::new(device);
         let g_xy = Generator::new(&(vs_g.root() / "netG_A"), cfg);
         let g_yx = Generator::new(&(vs_g.root() / "netG_B"), cfg);
-        let d = DISCRIMINATORS
-            .iter()
-            .map(|n| MultiScale::new(&(vs_d.root() / *n), cfg.ndf, cfg.disc_scales))
+        let d = (0..DISCRIMINATORS.len())
+            .map(|i| {
+                (0..cfg.n_d)
+                    .map(|c| Discriminator::new(&(vs_d.root() / discriminator_name(i, c, cfg.n_d)), cfg))
+                    .collect()
+            })
             .collect();
-        let c = DomainClassifier::new(&(vs_c.root() / "netDC"), 4 * cfg.ngf, cfg.ngf);
+        let c = DomainClassifier::new(&(vs_c.root() / "netDC"), cfg);
         let adam = AdamConfig {
             lr: cfg.lr,
             beta1: cfg.beta1,
@@ -106,9 +122,16 @@ impl ForkGan {
         let opt_g = Adam::for_var_store(adam, &vs_g);
         let opt_d = (0..3)
             .map(|k| {
-                let (a, b) = (DISCRIMINATORS[2 * k], DISCRIMINATORS[2 * k + 1]);
+                // Both domains and every copy of kind k (Adam is per parameter, so one optimizer
+                // per kind and copy, as TF has, updates the same way).
+                let prefixes: Vec<String> = [2 * k, 2 * k + 1]
+                    .iter()
+                    .flat_map(|&i| {
+                        (0..cfg.n_d).map(move |c| format!("{}.", discriminator_name(i, c, cfg.n_d)))
+                    })
+                    .collect();
                 let group = ParamGroup::from_var_store(D_KINDS[k], &vs_d, 1.0, |n| {
-                    n.starts_with(&format!("{a}.")) || n.starts_with(&format!("{b}."))
+                    prefixes.iter().any(|p| n.starts_with(p.as_str()))
                 });
                 Adam::new(adam, vec![group])
             })
@@ -150,33 +173,56 @@ impl ForkGan {
         let cfg = self.cfg.clone();
         tch::manual_seed(step_seed(cfg.seed, step) as i64);
         self.set_lr(lr);
-        // Forward, both directions.
+        // Forward, both directions. The reconstruction decoders also return their noisy input.
         let z_x = self.g_xy.encoder.forward(x);
         let fake_y = self.g_xy.translation.forward_t(&z_x, true);
-        let rec_x = self.g_xy.reconstruction.forward_t(&z_x, true);
+        let (zn_x, rec_x) = self.g_xy.reconstruction.forward_noisy(&z_x, true);
         let z_y = self.g_yx.encoder.forward(y);
         let fake_x = self.g_yx.translation.forward_t(&z_y, true);
-        let rec_y = self.g_yx.reconstruction.forward_t(&z_y, true);
+        let (zn_y, rec_y) = self.g_yx.reconstruction.forward_noisy(&z_y, true);
         let zt_x = self.g_yx.encoder.forward(&fake_y);
         let cyc_x = self.g_yx.translation.forward_t(&zt_x, true);
-        let refine_y = self.g_yx.reconstruction.forward_t(&zt_x, true);
+        let (ztn_x, refine_y) = self.g_yx.reconstruction.forward_noisy(&zt_x, true);
         let zt_y = self.g_xy.encoder.forward(&fake_x);
         let cyc_y = self.g_xy.translation.forward_t(&zt_y, true);
-        let refine_x = self.g_xy.reconstruction.forward_t(&zt_y, true);
+        let (ztn_y, refine_x) = self.g_xy.reconstruction.forward_noisy(&zt_y, true);
+        // The latents the perceptual loss and the classifier see: clean (port) or z ⊕ ν (TF).
+        let [l_x, l_y, lt_x, lt_y] =
+            if cfg.losses_on_noisy_latent { [zn_x, zn_y, ztn_x, ztn_y] } else { [z_x, z_y, zt_x, zt_y] };
 
         // Generator step, discriminators and classifier frozen.
         self.vs_d.freeze();
         self.vs_c.freeze();
         let fakes = [&fake_y, &fake_x, &rec_y, &rec_x, &refine_y, &refine_x];
-        let g_adv: Tensor = fakes.iter().zip(&self.d).map(|(f, d)| losses::lsgan_real(&d.forward(f))).sum();
+        // Each kind's two domains summed (port) or averaged (TF), summed over copies and kinds.
+        let (scales, domain_half) = (cfg.disc_scale_reduction, cfg.adv_domain_reduction == Reduction::Mean);
+        let g_adv: Tensor = fakes
+            .iter()
+            .zip(&self.d)
+            .flat_map(|(f, copies)| {
+                copies.iter().map(move |d| {
+                    let t = losses::lsgan_real_over(&d.forward(f), scales);
+                    if domain_half {
+                        t * 0.5
+                    } else {
+                        t
+                    }
+                })
+            })
+            .sum();
         let cycle = (losses::l1(&cyc_x, x) + losses::l1(&cyc_y, y)) * cfg.lambda_cycle;
         let reconstruction = (losses::l1(&rec_x, x) + losses::l1(&rec_y, y)) * cfg.lambda_rec;
         let perceptual =
-            (losses::perceptual_loss(&z_x, &zt_x) + losses::perceptual_loss(&z_y, &zt_y)) * cfg.lambda_perc;
-        let logits = [&z_x, &z_y, &zt_x, &zt_y].map(|z| self.c.forward(z));
-        let classifier_adv =
-            losses::domain_loss([&logits[0], &logits[1], &logits[2], &logits[3]], GENERATOR_LABELS)
-                * cfg.lambda_cls;
+            (losses::perceptual_loss(&l_x, &lt_x) + losses::perceptual_loss(&l_y, &lt_y)) * cfg.lambda_perc;
+        let classifier_adv = match cfg.classifier {
+            ClassifierForm::Port => {
+                let logits = [&l_x, &l_y, &lt_x, &lt_y].map(|z| self.c.forward(z));
+                losses::domain_loss([&logits[0], &logits[1], &logits[2], &logits[3]], GENERATOR_LABELS)
+            }
+            ClassifierForm::Tf => {
+                losses::tf_generator_classifier_loss(&self.c.forward(&lt_x), &self.c.forward(&lt_y))
+            }
+        } * cfg.lambda_cls;
         let identity = if cfg.lambda_identity > 0.0 {
             (losses::l1(&self.g_xy.translation.forward_t(&self.g_xy.encoder.forward(y), true), y)
                 + losses::l1(&self.g_yx.translation.forward_t(&self.g_yx.encoder.forward(x), true), x))
@@ -197,8 +243,12 @@ impl ForkGan {
         for (k, d_loss) in d_losses.iter_mut().enumerate() {
             let mut loss = Tensor::zeros([], (tch::Kind::Float, self.device));
             for i in [2 * k, 2 * k + 1] {
+                // One pool per kind and domain, shared by the kind's copies (one draw feeds all).
                 let pooled = self.pools[i].query(&fakes[i].detach(), cfg.seed, step, i as u64 + 1);
-                loss += losses::discriminator_loss(&self.d[i].forward(reals[i]), &self.d[i].forward(&pooled));
+                for d in &self.d[i] {
+                    loss +=
+                        losses::discriminator_loss_over(&d.forward(reals[i]), &d.forward(&pooled), scales);
+                }
             }
             self.opt_d[k].zero_grad();
             loss.backward();
@@ -207,9 +257,12 @@ impl ForkGan {
         }
 
         // Classifier step on detached latents.
-        let logits = [&z_x, &z_y, &zt_x, &zt_y].map(|z| self.c.forward(&z.detach()));
-        let classifier =
-            losses::domain_loss([&logits[0], &logits[1], &logits[2], &logits[3]], CLASSIFIER_LABELS);
+        let logits = [&l_x, &l_y, &lt_x, &lt_y].map(|z| self.c.forward(&z.detach()));
+        let logits = [&logits[0], &logits[1], &logits[2], &logits[3]];
+        let classifier = match cfg.classifier {
+            ClassifierForm::Port => losses::domain_loss(logits, CLASSIFIER_LABELS),
+            ClassifierForm::Tf => losses::tf_classifier_loss(logits),
+        };
         self.opt_c.zero_grad();
         classifier.backward();
         self.opt_c.step();
@@ -314,6 +367,11 @@ impl Translator {
     pub fn load(path: &Path, device: Device) -> Result<Self, CheckpointError> {
         let ck = Checkpoint::load(path, Some(KIND))?;
         let cfg = checkpoint_config(&ck)?;
+        cfg.validate().map_err(|cause| CheckpointError::Metadata {
+            path: path.to_path_buf(),
+            key: "config".into(),
+            cause,
+        })?;
         let vs = VarStore::new(device);
         let generator = Generator::new(&(vs.root() / "netG_A"), &cfg);
         ck.load_into(&vs)?;

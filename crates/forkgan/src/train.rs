@@ -1,6 +1,6 @@
 //! `forkgan train`: the training loop around [`ForkGan::train_step`] — unpaired day and adverse
-//! loaders, the constant-then-linear learning rate, logs, sample grids, checkpoints, exact resume.
-use crate::config::ForkGanConfig;
+//! loaders, the learning-rate schedule (the port's or TF's), logs, sample grids, checkpoints, exact resume.
+use crate::config::{EpochLength, ForkGanConfig, LrScheduleKind};
 use crate::model::{checkpoint_config, ForkGan, Visuals, KIND};
 use anyhow::{bail, Context};
 use md4all_dataset::loader::{BatchIter, Loader, LoaderConfig};
@@ -125,6 +125,18 @@ pub struct TrainReport {
     pub last_losses: BTreeMap<String, f64>,
 }
 
+/// The configured schedule over `n_epochs` + `n_epochs_decay` epochs (TF: epoch_step = n_epochs).
+pub fn lr_schedule(cfg: &ForkGanConfig) -> LrSchedule {
+    match cfg.lr_schedule {
+        LrScheduleKind::Linear => {
+            LrSchedule::Linear { n_epochs: cfg.n_epochs, n_epochs_decay: cfg.n_epochs_decay }
+        }
+        LrScheduleKind::TfLinear => {
+            LrSchedule::TfLinear { epoch_step: cfg.n_epochs, epochs: cfg.n_epochs + cfg.n_epochs_decay }
+        }
+    }
+}
+
 fn visuals_grid(v: &Visuals) -> image::RgbImage {
     let rows: Vec<Vec<image::RgbImage>> =
         v.rows.iter().map(|r| r.iter().map(|t| tensor_to_rgb(&((t + 1.0) / 2.0))).collect()).collect();
@@ -150,6 +162,7 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
         (rc.clone(), RunDir::create(&opts.run, &text)?, None)
     };
     let cfg = rc.model.clone();
+    cfg.validate().map_err(|e| anyhow::anyhow!("{}: {e}", opts.run.join("config.toml").display()))?;
     md4all_runtime::device::seed_all(cfg.seed);
     let mut model = ForkGan::new(&cfg, opts.device);
     let start = match &start_ck {
@@ -174,7 +187,11 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
     let day = read_domain(&rc.data.day, Condition::DayClear)?;
     let adverse = read_domain(&rc.data.adverse, rc.data.domain)?;
     let batches = |n: usize| (n / cfg.batch_size.max(1)) as u64;
-    let steps_per_epoch = batches(day.samples.len()).max(batches(adverse.samples.len()));
+    let (n_day, n_adverse) = (batches(day.samples.len()), batches(adverse.samples.len()));
+    let steps_per_epoch = match cfg.epoch_length {
+        EpochLength::Longer => n_day.max(n_adverse),
+        EpochLength::Shorter => n_day.min(n_adverse),
+    };
     if steps_per_epoch == 0 {
         bail!("the day and adverse sets hold fewer images than one batch");
     }
@@ -182,7 +199,7 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
     let total = opts.max_steps.map_or(epoch_total, |m| m.min(epoch_total));
     let mut xs = Stream::new(day, &cfg, cfg.seed ^ 0xD4, start)?;
     let mut ys = Stream::new(adverse, &cfg, cfg.seed ^ 0xAD, start)?;
-    let schedule = LrSchedule::Linear { n_epochs: cfg.n_epochs, n_epochs_decay: cfg.n_epochs_decay };
+    let schedule = lr_schedule(&cfg);
     let bar = md4all_runtime::logging::progress(total, "forkgan");
     if !opts.progress {
         bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());

@@ -1,26 +1,17 @@
 //! ForkGAN's networks and training step: parameter counts of the md4all preset against the
 //! port's (forkgan.md §1.2, §2.2, §2.4), any-size deterministic translation, exact resume.
-use md4all_forkgan::generator::{translate_any_size, Generator};
+mod common;
+
+use common::rng_lock;
+use md4all_forkgan::generator::Generator;
 use md4all_forkgan::model::{ForkGan, Translator};
 use md4all_forkgan::ForkGanConfig;
-use std::collections::BTreeMap;
-use std::sync::Mutex;
 use tch::{nn::VarStore, Device, Kind, Tensor};
-
-/// libtorch's generator is process-global; tests that seed it take turns.
-static RNG: Mutex<()> = Mutex::new(());
-
-fn images(seed: i64, b: i64, h: i64, w: i64) -> (Tensor, Tensor) {
-    tch::manual_seed(seed);
-    let x = Tensor::rand([b, 3, h, w], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
-    let y = (Tensor::rand([b, 3, h, w], (Kind::Float, Device::Cpu)) * 0.5 - 1.0).clamp(-1.0, 1.0);
-    (x, y)
-}
 
 #[test]
 fn md4all_preset_parameter_counts_match_the_port() {
     let cfg = ForkGanConfig::md4all();
-    let _g = RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let _g = rng_lock();
     let model = ForkGan::new(&cfg, Device::Cpu);
     let c = model.parameter_counts();
     assert_eq!(c["netG_A.model_enc"], 6_276_288);
@@ -49,7 +40,7 @@ fn md4all_preset_parameter_counts_match_the_port() {
     assert_eq!(vars.keys().filter(|k| k.starts_with("netG_A.")).count(), 36, "36 tensors per generator");
     // ms3 output sizes at 320×576: 38×70, 18×34, 8×16.
     let x = Tensor::zeros([1, 3, 320, 576], (Kind::Float, Device::Cpu));
-    let maps: Vec<Vec<i64>> = tch::no_grad(|| model.d[0].forward(&x)).iter().map(|t| t.size()).collect();
+    let maps: Vec<Vec<i64>> = tch::no_grad(|| model.d[0][0].forward(&x)).iter().map(|t| t.size()).collect();
     assert_eq!(maps, [vec![1, 1, 38, 70], vec![1, 1, 18, 34], vec![1, 1, 8, 16]]);
     // The classifier keeps one logit per column: [B, 17] at 320×576 (latent 80×144).
     let z = Tensor::zeros([1, 256, 80, 144], (Kind::Float, Device::Cpu));
@@ -59,62 +50,21 @@ fn md4all_preset_parameter_counts_match_the_port() {
 #[test]
 fn translation_works_at_odd_sizes_and_is_deterministic() {
     let cfg = ForkGanConfig::tiny();
-    let _g = RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let _g = rng_lock();
     tch::manual_seed(1);
     let vs = VarStore::new(Device::Cpu);
     let g = Generator::new(&(vs.root() / "netG_A"), &cfg);
-    for (h, w) in [(32, 64), (33, 61), (30, 47), (17, 21)] {
-        let x = Tensor::rand([2, 3, h, w], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
-        let a = tch::no_grad(|| translate_any_size(&g, &x));
-        assert_eq!(a.size(), [2, 3, h, w]);
-        assert!(a.abs().max().double_value(&[]) <= 1.0);
-        tch::manual_seed(99); // inference draws no random numbers
-        let b = tch::no_grad(|| translate_any_size(&g, &x));
-        assert!(a.equal(&b), "{h}×{w}: translation must be deterministic");
-    }
+    common::assert_translation_handles_odd_sizes(&g);
 }
 
 #[test]
 fn stopped_and_resumed_training_is_bit_identical() {
     let cfg = ForkGanConfig { pool_size: 2, ..ForkGanConfig::tiny() };
-    let _g = RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let _g = rng_lock();
     let dir = tempfile::tempdir().unwrap();
-    let batches: Vec<(Tensor, Tensor)> = (0..6).map(|i| images(100 + i, 1, 64, 128)).collect();
-
-    tch::manual_seed(7);
-    let mut full = ForkGan::new(&cfg, Device::Cpu);
-    let mut last = Default::default();
-    for (s, (x, y)) in batches.iter().enumerate() {
-        last = full.train_step(x, y, s as u64, 1e-3).0;
-    }
-
-    tch::manual_seed(7);
-    let mut a = ForkGan::new(&cfg, Device::Cpu);
-    for (s, (x, y)) in batches.iter().take(3).enumerate() {
-        a.train_step(x, y, s as u64, 1e-3);
-    }
-    let path = dir.path().join("step-00000003.safetensors");
-    a.save(&path, 3, &BTreeMap::new()).unwrap();
-    drop(a);
-
-    tch::manual_seed(12345);
-    let mut b = ForkGan::new(&cfg, Device::Cpu);
-    let ck = md4all_runtime::Checkpoint::load(&path, Some("forkgan")).unwrap();
-    assert_eq!(ck.step, 3);
-    assert_eq!(md4all_forkgan::model::checkpoint_config(&ck).unwrap(), cfg);
-    b.load(&ck).unwrap();
-    let mut resumed = Default::default();
-    for (s, (x, y)) in batches.iter().enumerate().skip(3) {
-        resumed = b.train_step(x, y, s as u64, 1e-3).0;
-    }
-    assert_eq!(resumed, last, "losses after resume");
-    for vs in [(&full.vs_g, &b.vs_g), (&full.vs_d, &b.vs_d), (&full.vs_c, &b.vs_c)] {
-        let other = vs.1.variables();
-        for (n, t) in vs.0.variables() {
-            assert!(t.equal(&other[&n]), "{n} differs after resume");
-        }
-    }
+    let (path, _) = common::assert_stop_and_resume_is_bit_identical(&cfg, dir.path());
     // The translator loads from the same checkpoint; a checkpoint of another width is refused.
+    let ck = md4all_runtime::Checkpoint::load(&path, Some("forkgan")).unwrap();
     let tr = Translator::load(&path, Device::Cpu).unwrap();
     assert_eq!(tr.cfg.ngf, 4);
     let wide = ForkGanConfig { ngf: 8, ..cfg.clone() };

@@ -1,6 +1,7 @@
 //! ForkGAN end to end at tiny sizes: a short training run whose cycle and reconstruction losses
 //! fall, resume from the run folder, and `translate` on folders with bad and finished files.
-use md4all_dataset::synth::{self, SynthConfig};
+mod common;
+
 use md4all_dataset::Condition;
 use md4all_forkgan::model::{ForkGan, Translator};
 use md4all_forkgan::train::{train, DataConfig, RunConfig, TrainOptions};
@@ -11,25 +12,7 @@ use std::path::Path;
 use tch::Device;
 
 fn world(dir: &Path) {
-    let cfg = SynthConfig {
-        height: 64,
-        width: 128,
-        hfov_deg: 64.6,
-        camera_height: 1.5,
-        frame_rate: 10.0,
-        train_sequences: 1,
-        train_frames: 10,
-        gan_sequences: 1,
-        gan_frames: 8,
-        val_sequences: 0,
-        val_frames: 0,
-        test_sequences: 0,
-        test_frames: 0,
-        oracle: false,
-        jpeg: false,
-        supersample: 2,
-    };
-    synth::generate(dir, &cfg, 2, &|| {}).unwrap();
+    common::world(dir, 10, 8);
 }
 
 fn metric(run: &Path, key: &str) -> Vec<f64> {
@@ -42,6 +25,7 @@ fn metric(run: &Path, key: &str) -> Vec<f64> {
 
 #[test]
 fn a_short_run_learns_and_resumes_from_its_folder() {
+    let _g = common::rng_lock();
     let dir = tempfile::tempdir().unwrap();
     world(dir.path());
     let model = ForkGanConfig {
@@ -93,6 +77,7 @@ fn a_short_run_learns_and_resumes_from_its_folder() {
 
 #[test]
 fn translate_skips_finished_outputs_names_bad_inputs_and_shards() {
+    let _g = common::rng_lock();
     let dir = tempfile::tempdir().unwrap();
     world(dir.path());
     // A translator straight from a fresh tiny model: what it outputs does not matter here.
