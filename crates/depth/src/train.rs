@@ -415,8 +415,7 @@ impl DepthTrainer {
             );
         }
         self.opt.set_lr(lr);
-        self.opt.zero_grad();
-        out.loss.backward();
+        self.opt.backward(&out.loss);
         let norm = match self.nets {
             Networks::Supervised(_) => self.opt.clip_grad_norm(self.cfg.train.supervised.grad_clip),
             Networks::SelfSupervised { .. } => self.opt.grad_norm(),

@@ -82,6 +82,9 @@ struct Group {
 pub struct Adam {
     config: AdamConfig,
     groups: Vec<Group>,
+    /// Gradients of the last [`Adam::backward`], one per parameter in group order (undefined
+    /// where the loss does not reach); None = the parameters' accumulated `.grad`.
+    fresh: Option<Vec<Tensor>>,
 }
 
 impl Adam {
@@ -105,7 +108,24 @@ impl Adam {
                     .collect(),
             })
             .collect();
-        Self { config, groups }
+        Self { config, groups, fresh: None }
+    }
+
+    /// Backpropagates `loss` into fresh gradients for this optimizer's parameters, the way
+    /// PyTorch's `zero_grad(set_to_none=True)` + `backward()` does: nothing is zeroed and nothing
+    /// accumulated into `.grad` (two passes over every gradient saved). The next
+    /// [`Adam::grad_norm`], [`Adam::clip_grad_norm`] and [`Adam::step`] use them.
+    pub fn backward(&mut self, loss: &Tensor) {
+        let params: Vec<&Tensor> = self.groups.iter().flat_map(|g| g.params.iter().map(|p| &p.var)).collect();
+        self.fresh = Some(Tensor::run_backward(&[loss], &params, false, false));
+    }
+
+    /// The gradient of parameter `i` (group order): the fresh one, or the accumulated `.grad`.
+    fn grad(fresh: &Option<Vec<Tensor>>, i: usize, var: &Tensor) -> Tensor {
+        match fresh {
+            Some(g) => g[i].shallow_clone(),
+            None => var.grad(),
+        }
     }
 
     /// One group holding every trainable variable of `vs`.
@@ -135,6 +155,7 @@ impl Adam {
     }
 
     pub fn zero_grad(&mut self) {
+        self.fresh = None;
         for p in self.groups.iter_mut().flat_map(|g| g.params.iter_mut()) {
             let mut grad = p.var.grad();
             if grad.defined() {
@@ -153,7 +174,8 @@ impl Adam {
             .groups
             .iter()
             .flat_map(|g| g.params.iter())
-            .map(|p| p.var.grad())
+            .enumerate()
+            .map(|(i, p)| Self::grad(&self.fresh, i, &p.var))
             .filter(|g| g.defined())
             .map(|g| g.to_kind(Kind::Float).norm())
             .collect();
@@ -170,8 +192,8 @@ impl Adam {
         let coef = max_norm / (norm + 1e-6);
         if coef < 1.0 {
             let _guard = tch::no_grad_guard();
-            for p in self.groups.iter_mut().flat_map(|g| g.params.iter_mut()) {
-                let mut grad = p.var.grad();
+            for (i, p) in self.groups.iter().flat_map(|g| g.params.iter()).enumerate() {
+                let mut grad = Self::grad(&self.fresh, i, &p.var);
                 if grad.defined() {
                     let _ = grad.g_mul_scalar_(coef);
                 }
@@ -184,10 +206,13 @@ impl Adam {
     pub fn step(&mut self) {
         let AdamConfig { beta1, beta2, eps, weight_decay, decoupled, .. } = self.config;
         let _guard = tch::no_grad_guard();
+        let fresh = self.fresh.take();
+        let mut i = 0;
         for g in &mut self.groups {
             let lr = g.lr;
             for p in &mut g.params {
-                let grad = p.var.grad();
+                let grad = Self::grad(&fresh, i, &p.var);
+                i += 1;
                 if !grad.defined() {
                     continue;
                 }
@@ -199,15 +224,19 @@ impl Adam {
                 if weight_decay != 0.0 && decoupled {
                     let _ = p.var.g_mul_scalar_(1.0 - lr * weight_decay);
                 }
-                let _ = p.exp_avg.g_mul_scalar_(beta1);
-                let _ = p.exp_avg.g_add_(&(&grad * (1.0 - beta1)));
-                let _ = p.exp_avg_sq.g_mul_scalar_(beta2);
-                let _ = p.exp_avg_sq.g_add_(&(&grad * &grad * (1.0 - beta2)));
-                let denom = (p.exp_avg_sq.sqrt() / bias_correction2.sqrt()) + eps;
-                let step_size = lr / bias_correction1;
-                let _ = p.var.g_sub_(&(&p.exp_avg / denom * step_size));
+                // In place where libtorch is (m and v as lerps: βm + (1 − β)g = m + (1 − β)(g − m)),
+                // so a step allocates two temporaries instead of eight.
+                let _ = p.exp_avg.lerp_(&grad, 1.0 - beta1);
+                let _ = p.exp_avg_sq.lerp_(&grad.square(), 1.0 - beta2);
+                let mut update = p.exp_avg_sq.sqrt();
+                let _ = update.g_div_scalar_(bias_correction2.sqrt());
+                let _ = update.g_add_scalar_(eps);
+                let _ = update.reciprocal_();
+                let _ = update.g_mul_(&p.exp_avg);
+                let _ = p.var.g_sub_(&(update.g_mul_scalar_(lr / bias_correction1)));
             }
         }
+        self.fresh = fresh;
     }
 
     /// The optimizer state as named tensors for a checkpoint.

@@ -243,3 +243,30 @@ fn gradient_norm_clipping_matches_hand_values() {
     let _ = a.grad().fill_(f64::NAN);
     assert!(!opt.grad_norm().is_finite());
 }
+
+#[test]
+fn fresh_gradients_give_the_same_steps_as_accumulated_ones() {
+    let _g = rng_lock();
+    seed_all(5);
+    let (va, vb) = (nn::VarStore::new(Device::Cpu), nn::VarStore::new(Device::Cpu));
+    let (ma, mb) = (toy(&va.root()), toy(&vb.root()));
+    copy_vars(&va, &vb);
+    let cfg = AdamConfig::adamw(1e-2, 0.1);
+    let (mut oa, mut ob) = (Adam::for_var_store(cfg, &va), Adam::for_var_store(cfg, &vb));
+    for step in 0..5 {
+        tch::manual_seed(step_seed(5, step) as i64);
+        let la = loss(&ma, step);
+        oa.zero_grad();
+        la.backward();
+        let na = oa.clip_grad_norm(0.5);
+        oa.step();
+        tch::manual_seed(step_seed(5, step) as i64);
+        let lb = loss(&mb, step);
+        ob.backward(&lb);
+        let nb = ob.clip_grad_norm(0.5);
+        ob.step();
+        assert_eq!(na, nb, "step {step}: gradient norms");
+        assert!(ob.grad_norm() <= 0.5 + 1e-6, "the clipped fresh gradients stay readable after the step");
+    }
+    assert_eq!(max_param_diff(&va, &vb), 0.0, "bit-identical");
+}
