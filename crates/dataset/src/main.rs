@@ -164,7 +164,7 @@ fn manifest_cmd(c: &ManifestCommand) -> anyhow::Result<()> {
                 version: a.version.clone(),
                 split: a.split.clone(),
                 out: a.out.clone(),
-                size: a.size.as_deref().map(real::parse_size).transpose()?,
+                size: a.size.as_deref().map(md4all_runtime::cli::parse_hw).transpose()?,
                 conditions: parse_conditions(&a.conditions)?,
                 static_filter: !a.keep_static,
             };
@@ -188,7 +188,7 @@ fn manifest_cmd(c: &ManifestCommand) -> anyhow::Result<()> {
                 models: a.models.clone().unwrap_or_else(|| parent.join("models")),
                 extrinsics: a.extrinsics.clone().unwrap_or_else(|| parent.join("extrinsics")),
                 out: a.out.clone(),
-                size: real::parse_size(&a.size)?,
+                size: md4all_runtime::cli::parse_hw(&a.size)?,
                 condition: a.condition.as_deref().map(str::parse).transpose()?,
                 split_file: a.split_file.clone(),
             };

@@ -8,7 +8,7 @@ use crate::model::LoadedDepthNet;
 use crate::train::normalize_batch;
 use anyhow::Context;
 use md4all_dataset::loader::{Loader, LoaderConfig};
-use md4all_dataset::manifest::Manifest;
+use md4all_dataset::manifest::{Manifest, Sample};
 use md4all_dataset::normalize::Normalization;
 use md4all_dataset::Condition;
 use serde::Serialize;
@@ -87,6 +87,22 @@ pub enum GroundTruth {
     Dense,
 }
 
+impl GroundTruth {
+    /// Reads this ground truth of `s` (metres, 0 = invalid; paths relative to `root`) as
+    /// (width, height, depth); None when the sample has none.
+    pub fn read(&self, root: &Path, s: &Sample) -> anyhow::Result<Option<(u32, u32, Vec<f32>)>> {
+        let file = match self {
+            GroundTruth::Lidar => &s.depth,
+            GroundTruth::Dense => &s.dense_depth,
+        };
+        let Some(rel) = file else { return Ok(None) };
+        let path = root.join(rel);
+        let depth = md4all_dataset::depth_png::read(&path)
+            .map_err(|e| anyhow::anyhow!("sample '{}': ground truth {}: {e}", s.id, path.display()))?;
+        Ok(Some(depth))
+    }
+}
+
 /// Evaluates `predictor` on every sample of `manifest` that has the chosen ground truth.
 pub fn evaluate(
     predictor: &Predictor,
@@ -130,14 +146,7 @@ pub fn evaluate(
         for (i, id) in b.ids.iter().enumerate() {
             let s = &samples[id];
             let condition = s.condition.to_string();
-            let gt_file = match ground_truth {
-                GroundTruth::Lidar => &s.depth,
-                GroundTruth::Dense => &s.dense_depth,
-            };
-            let Some(rel) = gt_file else { continue };
-            let path = root.join(rel);
-            let (gw, gh, gt) = md4all_dataset::depth_png::read(&path)
-                .map_err(|e| anyhow::anyhow!("sample '{id}': ground truth {}: {e}", path.display()))?;
+            let Some((gw, gh, gt)) = ground_truth.read(&root, s)? else { continue };
             images += 1;
             for (post, disp) in [(false, &raw), (true, &pp)] {
                 let depth =

@@ -318,13 +318,18 @@ fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `--manifest`, or the synthetic world's test split (rendered on first use).
+fn test_manifest(manifest: &Option<PathBuf>, synth_preset: &str) -> anyhow::Result<PathBuf> {
+    Ok(match manifest {
+        Some(m) => m.clone(),
+        None => synth::default_world(synth_preset)?.join("test.jsonl"),
+    })
+}
+
 fn eval_cmd(rt: &RuntimeArgs, a: &EvalArgs) -> anyhow::Result<()> {
     let device = rt.device()?;
     let ckpt = resolve_checkpoint(&a.checkpoint, &a.run)?;
-    let manifest_path = match &a.manifest {
-        Some(m) => m.clone(),
-        None => synth::default_world(&a.synth_preset)?.join("test.jsonl"),
-    };
+    let manifest_path = test_manifest(&a.manifest, &a.synth_preset)?;
     let manifest = Manifest::read(&manifest_path)?;
     let model = LoadedDepthNet::load(&ckpt, device)?;
     let name = format!("{} ({})", model.config.train.method.name(), ckpt.display());
@@ -408,10 +413,7 @@ fn bench_cmd(rt: &RuntimeArgs, a: &BenchArgs) -> anyhow::Result<()> {
 
 fn picture_cmd(rt: &RuntimeArgs, a: &PictureArgs) -> anyhow::Result<()> {
     let device = rt.device()?;
-    let manifest_path = match &a.manifest {
-        Some(m) => m.clone(),
-        None => synth::default_world(&a.synth_preset)?.join("test.jsonl"),
-    };
+    let manifest_path = test_manifest(&a.manifest, &a.synth_preset)?;
     let manifest = Manifest::read(&manifest_path)?;
     let predictors = a
         .run

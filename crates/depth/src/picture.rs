@@ -42,16 +42,9 @@ pub fn comparison(
 ) -> anyhow::Result<image::RgbImage> {
     let mut rows = Vec::new();
     for s in pick(manifest, conditions) {
-        let gt_rel = match ground_truth {
-            GroundTruth::Lidar => &s.depth,
-            GroundTruth::Dense => &s.dense_depth,
-        };
-        let gt_rel = gt_rel
-            .as_ref()
+        let (gw, gh, gt) = ground_truth
+            .read(&manifest.root, s)?
             .with_context(|| format!("sample '{}' has no {ground_truth:?} ground truth", s.id))?;
-        let gt_path = manifest.resolve(gt_rel);
-        let (gw, gh, gt) = md4all_dataset::depth_png::read(&gt_path)
-            .map_err(|e| anyhow::anyhow!("sample '{}': {}: {e}", s.id, gt_path.display()))?;
         let input_path = manifest.resolve(&s.image);
         let input = image::open(&input_path)
             .with_context(|| format!("sample '{}': {}", s.id, input_path.display()))?

@@ -137,11 +137,6 @@ pub fn join_rel(base: &str, rel: &str) -> String {
     }
 }
 
-/// Parses `--size HxW` (the toolkit's order everywhere, e.g. `320x576`).
-pub fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
-    md4all_runtime::cli::parse_hw(s)
-}
-
 /// Decodes `src`, cuts `rect` out of it, resizes it to `width`×`height` (Lanczos-3) and writes it
 /// to `dst` (JPEG quality 95 for `.jpg`/`.jpeg`, PNG otherwise), atomically.
 pub fn write_resized(
