@@ -11,24 +11,8 @@ use md4all_dataset::Condition;
 use std::path::Path;
 
 fn world(dir: &Path) -> Manifest {
-    let cfg = SynthConfig {
-        height: 32,
-        width: 96,
-        hfov_deg: 64.6,
-        camera_height: 1.5,
-        frame_rate: 10.0,
-        train_sequences: 1,
-        train_frames: 10,
-        gan_sequences: 0,
-        gan_frames: 0,
-        val_sequences: 0,
-        val_frames: 0,
-        test_sequences: 0,
-        test_frames: 0,
-        oracle: true,
-        jpeg: false,
-        supersample: 2,
-    };
+    let cfg =
+        SynthConfig { train_sequences: 1, train_frames: 10, oracle: true, ..SynthConfig::sized(32, 96) };
     synth::generate(dir, &cfg, 1, &|| {}).unwrap();
     let mut m = Manifest::read(&dir.join("train.jsonl")).unwrap();
     // Attach two of the oracle's conditions.

@@ -19,22 +19,15 @@ fn options(root: &Path, split: &str, out: &Path) -> Options {
 #[test]
 fn domains_are_counted_exactly_and_errors_name_the_frame() {
     let cfg = SynthConfig {
-        height: 24,
-        width: 64,
-        hfov_deg: 64.6,
-        camera_height: 1.5,
-        frame_rate: 10.0,
         train_sequences: 1,
         train_frames: 8,
         gan_sequences: 1,
         gan_frames: 6,
         val_sequences: 1,
         val_frames: 4,
-        test_sequences: 0,
-        test_frames: 0,
-        oracle: false,
         jpeg: true,
         supersample: 1,
+        ..SynthConfig::sized(24, 64)
     };
     let world = tmp("world");
     synth::generate(&world, &cfg, 3, &|| {}).unwrap();

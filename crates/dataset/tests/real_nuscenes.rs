@@ -21,22 +21,15 @@ fn fixture() -> &'static Fixture {
         let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("real_nuscenes");
         let _ = std::fs::remove_dir_all(&dir);
         let cfg = SynthConfig {
-            height: 40,
-            width: 120,
-            hfov_deg: 64.6,
-            camera_height: 1.5,
-            frame_rate: 10.0,
             train_sequences: 2,
             train_frames: 12,
             gan_sequences: 1,
             gan_frames: 11,
             val_sequences: 1,
             val_frames: 11,
-            test_sequences: 0,
-            test_frames: 0,
-            oracle: false,
             jpeg: true,
             supersample: 1,
+            ..SynthConfig::sized(40, 120)
         };
         let world = dir.join("world");
         synth::generate(&world, &cfg, 7, &|| {}).unwrap();

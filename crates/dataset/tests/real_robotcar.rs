@@ -34,22 +34,10 @@ fn fixture() -> &'static Fixture {
     static F: OnceLock<Fixture> = OnceLock::new();
     F.get_or_init(|| {
         let cfg = SynthConfig {
-            height: 120,
-            width: 160,
             hfov_deg: 66.0,
-            camera_height: 1.5,
-            frame_rate: 10.0,
             train_sequences: 1,
             train_frames: 30,
-            gan_sequences: 0,
-            gan_frames: 0,
-            val_sequences: 0,
-            val_frames: 0,
-            test_sequences: 0,
-            test_frames: 0,
-            oracle: false,
-            jpeg: false,
-            supersample: 2,
+            ..SynthConfig::sized(120, 160)
         };
         let world = tmp("world");
         synth::generate(&world, &cfg, 5, &|| {}).unwrap();

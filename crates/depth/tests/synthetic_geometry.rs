@@ -16,24 +16,7 @@ fn pose(p: &[f64; 16]) -> Tensor {
 #[test]
 fn true_depth_and_pose_reconstruct_the_key_frame() {
     let dir = tempfile::tempdir().unwrap();
-    let cfg = SynthConfig {
-        height: 64,
-        width: 128,
-        hfov_deg: 64.6,
-        camera_height: 1.5,
-        frame_rate: 10.0,
-        train_sequences: 1,
-        train_frames: 6,
-        gan_sequences: 0,
-        gan_frames: 0,
-        val_sequences: 0,
-        val_frames: 0,
-        test_sequences: 0,
-        test_frames: 0,
-        oracle: false,
-        jpeg: false,
-        supersample: 2,
-    };
+    let cfg = SynthConfig { train_sequences: 1, train_frames: 6, ..SynthConfig::sized(64, 128) };
     synth::generate(dir.path(), &cfg, 9, &|| {}).unwrap();
     let manifest = Manifest::read(&dir.path().join("train.jsonl")).unwrap();
     let by_image: std::collections::BTreeMap<_, _> =

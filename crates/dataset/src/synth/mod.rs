@@ -282,6 +282,30 @@ fn frame_file(frame: usize) -> String {
 }
 
 impl SynthConfig {
+    /// An empty `height`×`width` world (the presets' camera: 64.6° hfov, 1.5 m high; 10 Hz;
+    /// supersampling 2; no split, no oracle, PNG): the base of the small worlds of tests and
+    /// fixtures, which set the splits they need (`SynthConfig { train_frames: 8, ..sized(64, 128) }`).
+    pub fn sized(height: u32, width: u32) -> Self {
+        Self {
+            height,
+            width,
+            hfov_deg: 64.6,
+            camera_height: 1.5,
+            frame_rate: 10.0,
+            train_sequences: 0,
+            train_frames: 0,
+            gan_sequences: 0,
+            gan_frames: 0,
+            val_sequences: 0,
+            val_frames: 0,
+            test_sequences: 0,
+            test_frames: 0,
+            oracle: false,
+            jpeg: false,
+            supersample: 2,
+        }
+    }
+
     /// The camera images' file extension.
     pub fn image_ext(&self) -> &'static str {
         if self.jpeg {

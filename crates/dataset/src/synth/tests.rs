@@ -6,22 +6,14 @@ use super::*;
 /// A small world: 48×128, one sequence per split, few frames.
 fn cfg() -> SynthConfig {
     SynthConfig {
-        height: 48,
-        width: 128,
-        hfov_deg: 64.6,
-        camera_height: 1.5,
-        frame_rate: 10.0,
         train_sequences: 1,
         train_frames: 4,
         gan_sequences: 1,
         gan_frames: 2,
         val_sequences: 1,
         val_frames: 2,
-        test_sequences: 0,
-        test_frames: 0,
         oracle: true,
-        jpeg: false,
-        supersample: 2,
+        ..SynthConfig::sized(48, 128)
     }
 }
 

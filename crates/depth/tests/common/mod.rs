@@ -115,22 +115,12 @@ pub fn world() -> &'static Path {
     W.get_or_init(|| {
         let dir = tempfile::tempdir().unwrap();
         let cfg = SynthConfig {
-            height: 64,
-            width: 128,
-            hfov_deg: 64.6,
-            camera_height: 1.5,
-            frame_rate: 10.0,
             train_sequences: 1,
             train_frames: 8,
-            gan_sequences: 0,
-            gan_frames: 0,
-            val_sequences: 0,
-            val_frames: 0,
             test_sequences: 1,
             test_frames: 3,
             oracle: true,
-            jpeg: false,
-            supersample: 2,
+            ..SynthConfig::sized(64, 128)
         };
         synth::generate(dir.path(), &cfg, 5, &|| {}).unwrap();
         dir

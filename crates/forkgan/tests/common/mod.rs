@@ -45,22 +45,11 @@ pub fn images(seed: i64, b: i64, h: i64, w: i64) -> (Tensor, Tensor) {
 /// A synthetic world of 64×128 frames: `train_frames` day frames and `gan_frames` per condition.
 pub fn world(dir: &Path, train_frames: u32, gan_frames: u32) {
     let cfg = SynthConfig {
-        height: 64,
-        width: 128,
-        hfov_deg: 64.6,
-        camera_height: 1.5,
-        frame_rate: 10.0,
         train_sequences: 1,
         train_frames,
         gan_sequences: 1,
         gan_frames,
-        val_sequences: 0,
-        val_frames: 0,
-        test_sequences: 0,
-        test_frames: 0,
-        oracle: false,
-        jpeg: false,
-        supersample: 2,
+        ..SynthConfig::sized(64, 128)
     };
     synth::generate(dir, &cfg, 2, &|| {}).unwrap();
 }
