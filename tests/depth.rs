@@ -42,6 +42,19 @@ fn train_eval_table_predict_export_from_the_command_line() {
     run_ok("md4all-depth", &["export", "--run", &d("base"), "--out", &d("depth.pt")]);
     assert!(std::fs::metadata(dir.path().join("depth.pt")).unwrap().len() > 10_000);
 
+    // A run's config.toml as --config: its data and method stay (not the default world's), and
+    // a flag still overrides.
+    let cfg = d("base/config.toml");
+    run_ok("md4all-depth", &["train", "--config", &cfg, "--max-steps", "1", "--run", &d("again")]);
+    let again = std::fs::read_to_string(dir.path().join("again/config.toml")).unwrap();
+    assert!(again.contains(&format!("train = \"{train}\"")), "{again}");
+    assert!(again.contains("method = \"baseline\""), "{again}");
+    let o = run(
+        "md4all-depth",
+        &["train", "--config", &cfg, "--method", "ad", "--max-steps", "1", "--run", &d("ad-cfg")],
+    );
+    assert!(stderr(&o).contains("--translations"), "the flag's method applies: {}", stderr(&o));
+
     // DD without a teacher, AD without translations: refused before anything is written.
     let o = run(
         "md4all-depth",

@@ -449,7 +449,14 @@ impl DepthConfig {
         let (h, w) = (self.train.height, self.train.width);
         if h % 32 != 0 || w % 32 != 0 || h < 64 || w < 64 {
             return Err(format!(
-                "the input size {h}×{w} must be a multiple of 32 and at least 64 in both sides                  (the decoder pads the 1/32 map by reflection, which needs 2 pixels)"
+                "the input size {h}×{w} must be a multiple of 32 and at least 64 in both sides \
+                 (the decoder pads the 1/32 map by reflection, which needs 2 pixels)"
+            ));
+        }
+        if !(self.train.lr > 0.0 && self.train.lr.is_finite()) || self.train.batch_size == 0 {
+            return Err(format!(
+                "the learning rate ({}) must be a positive number and the batch ({}) at least 1",
+                self.train.lr, self.train.batch_size
             ));
         }
         if !(0.0..=1.0).contains(&self.train.mix_probability) {

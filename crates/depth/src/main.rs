@@ -151,9 +151,10 @@ struct BenchArgs {
 #[derive(Debug, clap::Args)]
 struct TrainArgs {
     /// baseline (day-clear, Monodepth2 + velocity), ad (md4all-AD), dd (md4all-DD) or
-    /// supervised (AdaBins on ground truth; with --mix, supervised md4all-AD).
-    #[arg(long, value_enum, default_value = "baseline")]
-    method: Method,
+    /// supervised (AdaBins on ground truth; with --mix, supervised md4all-AD). Default baseline,
+    /// or the method of --config.
+    #[arg(long, value_enum)]
+    method: Option<Method>,
     /// Probability x that the depth input is a translation (AD, DD; supervised md4all-AD).
     /// md4all nuScenes: 0.66; supervised default 0 (plain AdaBins).
     #[arg(long)]
@@ -188,7 +189,8 @@ struct TrainArgs {
     /// demo (narrow, 64×192; the default on the synthetic world) or tiny (tests).
     #[arg(long)]
     preset: Option<String>,
-    /// A complete DepthConfig TOML (e.g. a run's config.toml) instead of a preset.
+    /// A complete DepthConfig TOML (e.g. a run's config.toml) instead of a preset: its method,
+    /// data, translations and teacher are used unless the flags name others.
     #[arg(long)]
     config: Option<PathBuf>,
     /// Training size HxW (multiples of 32).
@@ -198,6 +200,10 @@ struct TrainArgs {
     epochs: Option<u64>,
     #[arg(long)]
     batch: Option<usize>,
+    /// The learning rate (the preset's otherwise; the CPU demo trains its self-supervised
+    /// models at 1e-4, where 64×192 frames do not collapse to a flat disparity).
+    #[arg(long)]
+    lr: Option<f64>,
     /// Stop after this many steps in total.
     #[arg(long)]
     max_steps: Option<u64>,
@@ -260,33 +266,53 @@ struct EvalArgs {
 
 fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
     let device = rt.device()?;
-    let run =
-        a.run.clone().unwrap_or_else(|| PathBuf::from(format!("runs/depth-{:?}", a.method).to_lowercase()));
+    let run = a.run.clone().unwrap_or_else(|| {
+        PathBuf::from(format!("runs/depth-{:?}", a.method.unwrap_or(Method::Baseline)).to_lowercase())
+    });
     let config = if a.resume {
         None
     } else {
-        let (train, default_preset) = match &a.data {
-            Some(d) => (d.clone(), "md4all"),
-            None => (synth::default_world(&a.synth_preset)?.join("train.jsonl"), "demo"),
-        };
-        let mut cfg = match (&a.config, &a.preset) {
+        let default_preset = if a.data.is_some() { "md4all" } else { "demo" };
+        let (mut cfg, from_file) = match (&a.config, &a.preset) {
             (Some(path), _) => {
                 let text =
                     std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-                toml::from_str(&text).with_context(|| format!("{}", path.display()))?
+                let cfg: DepthConfig =
+                    toml::from_str(&text).with_context(|| format!("{}", path.display()))?;
+                (cfg, true)
             }
-            (None, p) => {
-                DepthConfig::preset(p.as_deref().unwrap_or(default_preset)).map_err(anyhow::Error::msg)?
+            (None, p) => (
+                DepthConfig::preset(p.as_deref().unwrap_or(default_preset)).map_err(anyhow::Error::msg)?,
+                false,
+            ),
+        };
+        // A config file keeps its own method and data unless a flag names others; a preset takes
+        // the flags' (or their defaults).
+        match a.method {
+            Some(m) if !from_file || m != cfg.train.method => cfg = cfg.with_method(m),
+            None if !from_file => cfg = cfg.with_method(Method::Baseline),
+            _ => {}
+        }
+        match &a.data {
+            Some(d) => cfg.data.train = d.clone(),
+            None if !from_file || cfg.data.train.as_os_str().is_empty() => {
+                cfg.data.train = synth::default_world(&a.synth_preset)?.join("train.jsonl")
             }
-        };
-        cfg = cfg.with_method(a.method);
-        cfg.data.train = train;
-        cfg.data.translations = a.translations.clone();
-        cfg.data.teacher = match &a.teacher {
-            Some(t) => Some(resolve_checkpoint(&Some(t.clone()), &None)?),
-            None => None,
-        };
-        cfg.data.encoder_weights = a.encoder_weights.clone();
+            None => {}
+        }
+        if !from_file || !a.translations.is_empty() {
+            cfg.data.translations = a.translations.clone();
+        }
+        if let Some(t) = &a.teacher {
+            cfg.data.teacher = Some(resolve_checkpoint(&Some(t.clone()), &None)?);
+        } else if !from_file {
+            cfg.data.teacher = None;
+        }
+        if let Some(w) = &a.encoder_weights {
+            cfg.data.encoder_weights = Some(w.clone());
+        } else if !from_file {
+            cfg.data.encoder_weights = None;
+        }
         if let Some(x) = a.mix {
             cfg.train.mix_probability = x;
         }
@@ -306,6 +332,9 @@ fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
         }
         if let Some(b) = a.batch {
             cfg.train.batch_size = b;
+        }
+        if let Some(lr) = a.lr {
+            cfg.train.lr = lr;
         }
         if let Some(s) = a.seed {
             cfg.train.seed = s;
