@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The README's main command (`make demo`): the whole md4all pipeline on the tiny synthetic world,
+# The README's main command (`make demo`): the whole md4all pipeline on the demo synthetic world,
 # as pipelines/demo.toml describes it — world → ForkGAN day→night and day→rain → the translated
 # training set → baseline, md4all-AD, md4all-DD → evaluation per condition → the tables
 # (demo/results.md) and the picture (demo/comparison.png). Every stage skips finished work; a

@@ -39,7 +39,7 @@ pub struct Pipeline {
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct World {
-    /// tiny, small or bench (`data_manifests/synth-*.toml`), or `config` for a world file.
+    /// tiny, demo, small or bench (`data_manifests/synth-*.toml`), or `config` for a world file.
     #[serde(default = "tiny")]
     pub preset: String,
     #[serde(default)]
@@ -175,6 +175,13 @@ impl Pipeline {
             if seen.contains(&r.name.as_str()) {
                 bail!("depth run '{}' is named twice", r.name);
             }
+            if let Some(other) = seen.iter().find(|n| slug(n) == slug(&r.name)) {
+                bail!(
+                    "depth runs '{other}' and '{}' would share the folder depth-{}: rename one",
+                    r.name,
+                    slug(&r.name)
+                );
+            }
             if let Some(t) = &r.teacher {
                 if !seen.contains(&t.as_str()) {
                     bail!("depth run '{}': its teacher '{t}' must be an earlier run", r.name);
@@ -228,10 +235,13 @@ impl Pipeline {
 }
 
 /// A file-name-safe form of a run name.
+/// A run's folder name: lower-case letters and digits, every other run of characters one '-'.
 fn slug(name: &str) -> String {
-    name.chars()
-        .map(|c| if c.is_ascii_alphanumeric() || c == '-' { c.to_ascii_lowercase() } else { '-' })
-        .collect()
+    name.to_ascii_lowercase()
+        .split(|c: char| !c.is_ascii_alphanumeric())
+        .filter(|w| !w.is_empty())
+        .collect::<Vec<_>>()
+        .join("-")
 }
 
 /// Runs `bin args…` (a sibling binary), stdout into `log`, stderr (progress bars) to ours.
@@ -541,7 +551,14 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(e.contains("named twice"), "{e}");
+        let e = parse(&format!(
+            "{base}[[depth]]\nname = \"AD (x)\"\nmethod = \"ad\"\n[[depth]]\nname = \"ad-x\"\nmethod = \"ad\"\n"
+        ))
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("share the folder depth-ad-x"), "{e}");
         assert!(parse(&format!("{base}typo = 1\n")).is_err(), "unknown fields are refused");
-        assert_eq!(slug("md4all-DD (oracle)"), "md4all-dd--oracle-");
+        assert_eq!(slug("md4all-DD (oracle)"), "md4all-dd-oracle");
+        assert_eq!(slug("supervised md4all-AD (ForkGAN rain)"), "supervised-md4all-ad-forkgan-rain");
     }
 }

@@ -333,6 +333,7 @@ pub fn export(world_dir: &Path, out: &Path, version: &str) -> anyhow::Result<Exp
                 &seq.look,
                 exported[*s].condition,
                 seq.frame_seed(*f),
+                &seq.rain_lidar,
             );
             let (bytes, n) = point_cloud(&returns, &img, &cam_to_lidar);
             write_file(&out.join(lidar_file), &bytes)?;

@@ -20,6 +20,22 @@ pub const MOUNT_UP: f32 = 0.4;
 pub const MOUNT_BACK: f32 = 0.3;
 pub const MAX_RANGE: f32 = 100.0;
 
+/// The rain LiDAR's wet-road corruption: of the beams that meet the road in rain, the share that
+/// glances off it and returns from whatever the mirror shows (false far), and the share that
+/// returns nothing (specular drop-out). The rest are true returns.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RainLidar {
+    pub false_far: f32,
+    pub dropout: f32,
+}
+
+impl Default for RainLidar {
+    fn default() -> Self {
+        Self { false_far: 0.25, dropout: 0.20 }
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ReturnKind {
     /// A true return from the first surface the beam met.
@@ -64,7 +80,14 @@ fn virtual_camera(cam: &Camera, az_max: f32) -> Camera {
 }
 
 /// Casts the LiDAR of the frame seen by `cam` and returns what lands in the image for `condition`.
-pub fn scan(world: &World, cam: &Camera, look: &Look, condition: Condition, frame_seed: u64) -> Vec<Return> {
+pub fn scan(
+    world: &World,
+    cam: &Camera,
+    look: &Look,
+    condition: Condition,
+    frame_seed: u64,
+    wet: &RainLidar,
+) -> Vec<Return> {
     let az_max = ((cam.width as f32 / 2.0 + 2.0) / cam.fx).atan() + 2f32.to_radians();
     let lidar = virtual_camera(cam, az_max);
     let tiles = Tiles::build(world, &lidar);
@@ -103,7 +126,7 @@ pub fn scan(world: &World, cam: &Camera, look: &Look, condition: Condition, fram
             if rain {
                 if hit.mat.is_road() {
                     let roll = r(1);
-                    if roll < 0.25 {
+                    if roll < wet.false_far {
                         let (m, mt) = mirrored.as_ref().expect("rain has a mirror");
                         let mdir = v3(dir.x, -dir.y, dir.z);
                         let bounced =
@@ -113,7 +136,7 @@ pub fn scan(world: &World, cam: &Camera, look: &Look, condition: Condition, fram
                         }
                         range = bounced.dist;
                         kind = ReturnKind::FalseFar;
-                    } else if roll < 0.45 {
+                    } else if roll < wet.false_far + wet.dropout {
                         continue; // specular: nothing comes back
                     }
                 } else if r(2) < 0.04 {

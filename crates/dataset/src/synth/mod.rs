@@ -58,21 +58,26 @@ pub struct SynthConfig {
     /// LiDAR ground truth are always taken at the pixel centres. tiny and small: 2.
     #[serde(default = "one")]
     pub supersample: u32,
+    /// How often the rain LiDAR is wrong on the wet road (the artifacts supervised models learn).
+    /// Default: 25 % of road returns false far, 20 % dropped.
+    #[serde(default)]
+    pub rain_lidar: lidar::RainLidar,
 }
 
 fn one() -> u32 {
     1
 }
 
-pub const PRESETS: [(&str, &str); 3] = [
+pub const PRESETS: [(&str, &str); 4] = [
     ("tiny", include_str!("../../../../data_manifests/synth-tiny.toml")),
+    ("demo", include_str!("../../../../data_manifests/synth-demo.toml")),
     ("small", include_str!("../../../../data_manifests/synth-small.toml")),
     ("bench", include_str!("../../../../data_manifests/synth-bench.toml")),
 ];
 
 #[derive(Debug, thiserror::Error)]
 pub enum SynthError {
-    #[error("unknown synthetic preset '{0}': use tiny, small or bench")]
+    #[error("unknown synthetic preset '{0}': use tiny, demo, small or bench")]
     UnknownPreset(String),
     #[error("{path}: {cause}")]
     Config { path: PathBuf, cause: String },
@@ -124,6 +129,8 @@ pub struct Sequence {
     pub frame_rate: f32,
     /// Camera samples per pixel along each axis (see [`SynthConfig::supersample`]).
     pub supersample: u32,
+    /// The rain LiDAR's wet-road corruption (see [`SynthConfig::rain_lidar`]).
+    pub rain_lidar: lidar::RainLidar,
 }
 
 impl Sequence {
@@ -179,6 +186,7 @@ impl Sequence {
             speeds,
             frame_rate: cfg.frame_rate,
             supersample: cfg.supersample.max(1),
+            rain_lidar: cfg.rain_lidar,
         }
     }
 
@@ -228,7 +236,7 @@ pub fn render_frame(
     let lidar = lidar_conditions
         .iter()
         .map(|&c| {
-            let returns = lidar::scan(&seq.world, cam, &seq.look, c, ctx.frame_seed);
+            let returns = lidar::scan(&seq.world, cam, &seq.look, c, ctx.frame_seed, &seq.rain_lidar);
             (c, lidar::depth_map(&returns, cam.width, cam.height))
         })
         .collect();
@@ -303,6 +311,7 @@ impl SynthConfig {
             oracle: false,
             jpeg: false,
             supersample: 2,
+            rain_lidar: lidar::RainLidar::default(),
         }
     }
 
@@ -515,6 +524,17 @@ pub fn generate(
     on_frame: &(dyn Fn() + Sync),
 ) -> Result<Vec<SplitReport>, SynthError> {
     use rayon::prelude::*;
+    let wet = cfg.rain_lidar;
+    if !(wet.false_far >= 0.0 && wet.dropout >= 0.0 && wet.false_far + wet.dropout <= 1.0) {
+        return Err(SynthError::Config {
+            path: out.join("world.toml"),
+            cause: format!(
+                "rain_lidar: false_far ({}) and dropout ({}) are shares of the road's returns: each \
+                 at least 0, together at most 1",
+                wet.false_far, wet.dropout
+            ),
+        });
+    }
     let world = WorldFile { seed, config: cfg.clone() };
     claim(out, &world)?;
     let ext = cfg.image_ext();

@@ -71,7 +71,8 @@ fn lidar_points_project_back_onto_their_pixels_and_agree_with_dense_depth() {
     let cfg = cfg();
     let seq = Sequence::new("s", 11, 3, &cfg);
     let cam = &seq.cameras[1];
-    let returns = lidar::scan(&seq.world, cam, &seq.look, Condition::DayClear, seq.frame_seed(1));
+    let returns =
+        lidar::scan(&seq.world, cam, &seq.look, Condition::DayClear, seq.frame_seed(1), &seq.rain_lidar);
     assert!(returns.len() > 500, "{} returns", returns.len());
     let all: Vec<u32> = (0..seq.world.objects.len() as u32).collect();
     let mut agree = 0;
@@ -103,7 +104,7 @@ fn lidar_corruptions_show_up_where_they_should() {
     let seq = Sequence::new("s", 5, 3, &cfg);
     let cam = &seq.cameras[1];
     let fs = seq.frame_seed(1);
-    let scan = |c| lidar::scan(&seq.world, cam, &seq.look, c, fs);
+    let scan = |c| lidar::scan(&seq.world, cam, &seq.look, c, fs, &seq.rain_lidar);
     let clean = scan(Condition::DayClear);
     for c in [Condition::DayClear, Condition::Night] {
         assert!(scan(c).iter().all(|r| r.kind == ReturnKind::Clean), "{c} must be clean");
@@ -131,6 +132,17 @@ fn lidar_corruptions_show_up_where_they_should() {
         let beyond =
             false_far.iter().filter(|r| r.camera.z > g[(r.v * cfg.width + r.u) as usize].z * 1.02).count();
         assert!(beyond * 10 >= false_far.len() * 9, "{beyond} of {}", false_far.len());
+        // A wetter road: the same beams, more of them false (0.25 → 0.6 of the road's), the same
+        // drop-out share, so about 2.4× the false returns and no more true road returns.
+        let wet = lidar::RainLidar { false_far: 0.6, dropout: 0.2 };
+        let heavy = lidar::scan(&seq.world, cam, &seq.look, c, fs, &wet);
+        let heavy_far = heavy.iter().filter(|r| r.kind == ReturnKind::FalseFar).count();
+        assert!(
+            heavy_far * 10 >= false_far.len() * 18 && heavy_far * 10 <= false_far.len() * 30,
+            "{c}: {heavy_far} false returns at 0.6 vs {} at 0.25",
+            false_far.len()
+        );
+        assert!(road(&heavy) * 10 < road(&rain) * 7, "{c}: {} vs {}", road(&heavy), road(&rain));
     }
     for (c, near_max) in [(Condition::Fog, 8.0), (Condition::Snow, 12.0)] {
         let r = scan(c);
