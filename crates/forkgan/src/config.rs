@@ -236,6 +236,11 @@ pub struct ForkGanConfig {
     pub sample_every: u64,
     pub checkpoint_every: u64,
     pub seed: u64,
+    /// fp16 autocast with dynamic loss scaling (`--amp`, the port's `--amp`): the forward passes
+    /// run in mixed precision, each loss is scaled before backward and unscaled before its
+    /// optimizer's step, and a step with an inf/NaN gradient is skipped. CUDA only. Default off.
+    #[serde(default)]
+    pub amp: bool,
 }
 
 impl ForkGanConfig {
@@ -285,6 +290,7 @@ impl ForkGanConfig {
             sample_every: 500,
             checkpoint_every: 2000,
             seed: 0,
+            amp: false,
         }
     }
 

@@ -100,6 +100,9 @@ struct BenchArgs {
     /// Timed steps (after one warm-up).
     #[arg(long, default_value_t = 3)]
     steps: usize,
+    /// fp16 autocast with loss scaling (CUDA only).
+    #[arg(long)]
+    amp: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -135,6 +138,9 @@ struct TrainArgs {
     max_steps: Option<u64>,
     #[arg(long)]
     seed: Option<u64>,
+    /// fp16 autocast with dynamic loss scaling, as the port's --amp (CUDA only).
+    #[arg(long)]
+    amp: bool,
     /// Run folder (default runs/forkgan-<domain>).
     #[arg(long)]
     run: Option<PathBuf>,
@@ -233,6 +239,7 @@ fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
         if let Some(s) = a.seed {
             model.seed = s;
         }
+        model.amp |= a.amp;
         Some(RunConfig { model, data: DataConfig { domain, day, adverse } })
     };
     let report = md4all_forkgan::train::train(config, &opts)?;
@@ -298,7 +305,10 @@ fn bench_cmd(rt: &RuntimeArgs, a: &BenchArgs) -> anyhow::Result<()> {
         let (h, w) = cli::parse_hw(s)?;
         (cfg.height, cfg.width, cfg.load_height, cfg.load_width) = (h, w, h, w);
     }
-    let report = md4all_forkgan::bench::bench(&cfg, a.batch, a.steps, rt.device()?);
+    cfg.amp = a.amp;
+    let device = rt.device()?;
+    md4all_forkgan::train::check_amp(&cfg, device)?;
+    let report = md4all_forkgan::bench::bench(&cfg, a.batch, a.steps, device);
     println!("{}", serde_json::to_string_pretty(&report)?);
     Ok(())
 }

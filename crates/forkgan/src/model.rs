@@ -14,7 +14,7 @@ use crate::losses::{self, CLASSIFIER_LABELS, GENERATOR_LABELS};
 use crate::pool::ImagePool;
 use md4all_runtime::checkpoint::{named_variables, Checkpoint, CheckpointError};
 use md4all_runtime::device::step_seed;
-use md4all_runtime::{Adam, AdamConfig, ParamGroup};
+use md4all_runtime::{Adam, AdamConfig, GradScaler, ParamGroup};
 use std::collections::BTreeMap;
 use std::path::Path;
 use tch::nn::{Module, VarStore};
@@ -92,6 +92,8 @@ pub struct ForkGan {
     opt_d: Vec<Adam>,
     opt_c: Adam,
     pools: Vec<ImagePool>,
+    /// The loss scaler of fp16 autocast (`cfg.amp`); None = fp32.
+    scaler: Option<GradScaler>,
 }
 
 impl ForkGan {
@@ -138,7 +140,23 @@ impl ForkGan {
             .collect();
         let opt_c = Adam::for_var_store(adam, &vs_c);
         let pools = (0..6).map(|_| ImagePool::new(cfg.pool_size)).collect();
-        Self { cfg: cfg.clone(), device, vs_g, vs_d, vs_c, g_xy, g_yx, d, c, opt_g, opt_d, opt_c, pools }
+        let scaler = cfg.amp.then(GradScaler::default);
+        Self {
+            cfg: cfg.clone(),
+            device,
+            vs_g,
+            vs_d,
+            vs_c,
+            g_xy,
+            g_yx,
+            d,
+            c,
+            opt_g,
+            opt_d,
+            opt_c,
+            pools,
+            scaler,
+        }
     }
 
     /// Trainable parameters per network, for `forkgan info --model`.
@@ -173,6 +191,94 @@ impl ForkGan {
         let cfg = self.cfg.clone();
         tch::manual_seed(step_seed(cfg.seed, step) as i64);
         self.set_lr(lr);
+        let amp = self.scaler.is_some();
+        self.vs_d.freeze();
+        self.vs_c.freeze();
+        let pass = tch::autocast(amp, || self.generator_pass(x, y));
+        let GeneratorPass {
+            fake_y,
+            fake_x,
+            rec_x,
+            rec_y,
+            cyc_x,
+            cyc_y,
+            refine_x,
+            refine_y,
+            latents: [l_x, l_y, lt_x, lt_y],
+            g_adv,
+            cycle,
+            reconstruction,
+            perceptual,
+            classifier_adv,
+            identity,
+            g_total,
+        } = pass;
+        let fakes = [&fake_y, &fake_x, &rec_y, &rec_x, &refine_y, &refine_x];
+        let scales = cfg.disc_scale_reduction;
+        self.opt_g.zero_grad();
+        backward_step(&mut self.scaler, &mut self.opt_g, &g_total);
+        self.vs_d.unfreeze();
+        self.vs_c.unfreeze();
+
+        // Discriminator steps on pooled, detached fakes; reals are (y, x, y, x, y, x).
+        let reals = [y, x, y, x, y, x];
+        let mut d_losses = [0.0f64; 3];
+        for (k, d_loss) in d_losses.iter_mut().enumerate() {
+            let mut loss = Tensor::zeros([], (tch::Kind::Float, self.device));
+            for i in [2 * k, 2 * k + 1] {
+                // One pool per kind and domain, shared by the kind's copies (one draw feeds all).
+                let pooled = self.pools[i].query(&fakes[i].detach(), cfg.seed, step, i as u64 + 1);
+                for d in &self.d[i] {
+                    loss += tch::autocast(amp, || {
+                        losses::discriminator_loss_over(&d.forward(reals[i]), &d.forward(&pooled), scales)
+                    });
+                }
+            }
+            self.opt_d[k].zero_grad();
+            backward_step(&mut self.scaler, &mut self.opt_d[k], &loss);
+            *d_loss = loss.double_value(&[]);
+        }
+
+        // Classifier step on detached latents.
+        let classifier = tch::autocast(amp, || {
+            let logits = [&l_x, &l_y, &lt_x, &lt_y].map(|z| self.c.forward(&z.detach()));
+            let logits = [&logits[0], &logits[1], &logits[2], &logits[3]];
+            match cfg.classifier {
+                ClassifierForm::Port => losses::domain_loss(logits, CLASSIFIER_LABELS),
+                ClassifierForm::Tf => losses::tf_classifier_loss(logits),
+            }
+        });
+        self.opt_c.zero_grad();
+        backward_step(&mut self.scaler, &mut self.opt_c, &classifier);
+        if let Some(scaler) = &mut self.scaler {
+            scaler.update();
+        }
+
+        let v = |t: &Tensor| t.get(0).detach().shallow_clone();
+        let visuals = Visuals {
+            rows: [[v(x), v(&fake_y), v(&rec_x), v(&cyc_x)], [v(y), v(&fake_x), v(&rec_y), v(&cyc_y)]],
+        };
+        let s = |t: &Tensor| t.double_value(&[]);
+        let losses = StepLosses {
+            g_total: s(&g_total),
+            g_adv: s(&g_adv),
+            cycle: s(&cycle),
+            reconstruction: s(&reconstruction),
+            perceptual: s(&perceptual),
+            classifier_adv: s(&classifier_adv),
+            identity: s(&identity),
+            d_translation: d_losses[0],
+            d_reconstruction: d_losses[1],
+            d_refinement: d_losses[2],
+            classifier: s(&classifier),
+        };
+        (losses, visuals)
+    }
+
+    /// The generator side of a step: both directions' translations, reconstructions, cycles and
+    /// refinements, and the generator losses (weighted). Runs under autocast with `cfg.amp`.
+    fn generator_pass(&self, x: &Tensor, y: &Tensor) -> GeneratorPass {
+        let cfg = &self.cfg;
         // Forward, both directions. The reconstruction decoders also return their noisy input.
         let z_x = self.g_xy.encoder.forward(x);
         let fake_y = self.g_xy.translation.forward_t(&z_x, true);
@@ -190,9 +296,7 @@ impl ForkGan {
         let [l_x, l_y, lt_x, lt_y] =
             if cfg.losses_on_noisy_latent { [zn_x, zn_y, ztn_x, ztn_y] } else { [z_x, z_y, zt_x, zt_y] };
 
-        // Generator step, discriminators and classifier frozen.
-        self.vs_d.freeze();
-        self.vs_c.freeze();
+        // The generator losses (the caller froze the discriminators and the classifier).
         let fakes = [&fake_y, &fake_x, &rec_y, &rec_x, &refine_y, &refine_x];
         // Each kind's two domains summed (port) or averaged (TF), summed over copies and kinds.
         let (scales, domain_half) = (cfg.disc_scale_reduction, cfg.adv_domain_reduction == Reduction::Mean);
@@ -231,61 +335,24 @@ impl ForkGan {
             Tensor::zeros([], (tch::Kind::Float, self.device))
         };
         let g_total = &g_adv + &cycle + &reconstruction + &perceptual + &classifier_adv + &identity;
-        self.opt_g.zero_grad();
-        g_total.backward();
-        self.opt_g.step();
-        self.vs_d.unfreeze();
-        self.vs_c.unfreeze();
-
-        // Discriminator steps on pooled, detached fakes; reals are (y, x, y, x, y, x).
-        let reals = [y, x, y, x, y, x];
-        let mut d_losses = [0.0f64; 3];
-        for (k, d_loss) in d_losses.iter_mut().enumerate() {
-            let mut loss = Tensor::zeros([], (tch::Kind::Float, self.device));
-            for i in [2 * k, 2 * k + 1] {
-                // One pool per kind and domain, shared by the kind's copies (one draw feeds all).
-                let pooled = self.pools[i].query(&fakes[i].detach(), cfg.seed, step, i as u64 + 1);
-                for d in &self.d[i] {
-                    loss +=
-                        losses::discriminator_loss_over(&d.forward(reals[i]), &d.forward(&pooled), scales);
-                }
-            }
-            self.opt_d[k].zero_grad();
-            loss.backward();
-            self.opt_d[k].step();
-            *d_loss = loss.double_value(&[]);
+        GeneratorPass {
+            fake_y,
+            fake_x,
+            rec_x,
+            rec_y,
+            cyc_x,
+            cyc_y,
+            refine_x,
+            refine_y,
+            latents: [l_x, l_y, lt_x, lt_y],
+            g_adv,
+            cycle,
+            reconstruction,
+            perceptual,
+            classifier_adv,
+            identity,
+            g_total,
         }
-
-        // Classifier step on detached latents.
-        let logits = [&l_x, &l_y, &lt_x, &lt_y].map(|z| self.c.forward(&z.detach()));
-        let logits = [&logits[0], &logits[1], &logits[2], &logits[3]];
-        let classifier = match cfg.classifier {
-            ClassifierForm::Port => losses::domain_loss(logits, CLASSIFIER_LABELS),
-            ClassifierForm::Tf => losses::tf_classifier_loss(logits),
-        };
-        self.opt_c.zero_grad();
-        classifier.backward();
-        self.opt_c.step();
-
-        let v = |t: &Tensor| t.get(0).detach().shallow_clone();
-        let visuals = Visuals {
-            rows: [[v(x), v(&fake_y), v(&rec_x), v(&cyc_x)], [v(y), v(&fake_x), v(&rec_y), v(&cyc_y)]],
-        };
-        let s = |t: &Tensor| t.double_value(&[]);
-        let losses = StepLosses {
-            g_total: s(&g_total),
-            g_adv: s(&g_adv),
-            cycle: s(&cycle),
-            reconstruction: s(&reconstruction),
-            perceptual: s(&perceptual),
-            classifier_adv: s(&classifier_adv),
-            identity: s(&identity),
-            d_translation: d_losses[0],
-            d_reconstruction: d_losses[1],
-            d_refinement: d_losses[2],
-            classifier: s(&classifier),
-        };
-        (losses, visuals)
     }
 
     /// Every tensor a checkpoint holds: weights, optimizer moments, pools.
@@ -298,6 +365,9 @@ impl ForkGan {
             t.extend(o.state_tensors(&format!("optimizer.{}", D_KINDS[k])));
         }
         t.extend(self.opt_c.state_tensors("optimizer.DC"));
+        if let Some(scaler) = &self.scaler {
+            t.extend(scaler.state_tensors("scaler"));
+        }
         for (i, p) in self.pools.iter().enumerate() {
             for (j, img) in p.images.iter().enumerate() {
                 t.push((format!("pool.{}.{j:03}", DISCRIMINATORS[i]), img.shallow_clone()));
@@ -327,6 +397,9 @@ impl ForkGan {
             o.load_state(ck, &format!("optimizer.{}", D_KINDS[k]))?;
         }
         self.opt_c.load_state(ck, "optimizer.DC")?;
+        if let Some(scaler) = &mut self.scaler {
+            scaler.load_state(ck, "scaler")?;
+        }
         for (i, p) in self.pools.iter_mut().enumerate() {
             let prefix = format!("pool.{}.", DISCRIMINATORS[i]);
             p.images = ck
@@ -345,6 +418,42 @@ impl ForkGan {
         ck.load_into(&self.vs_g)?;
         ck.load_into(&self.vs_d)?;
         ck.load_into(&self.vs_c)
+    }
+}
+
+/// The tensors of [`ForkGan::generator_pass`].
+struct GeneratorPass {
+    fake_y: Tensor,
+    fake_x: Tensor,
+    rec_x: Tensor,
+    rec_y: Tensor,
+    cyc_x: Tensor,
+    cyc_y: Tensor,
+    refine_x: Tensor,
+    refine_y: Tensor,
+    /// What the perceptual loss and the classifier see: l_x, l_y, lt_x, lt_y.
+    latents: [Tensor; 4],
+    g_adv: Tensor,
+    cycle: Tensor,
+    reconstruction: Tensor,
+    perceptual: Tensor,
+    classifier_adv: Tensor,
+    identity: Tensor,
+    g_total: Tensor,
+}
+
+/// Backward and step: plain in fp32; under autocast the scaled loss, and the step skipped when
+/// the unscaled gradients are not finite.
+fn backward_step(scaler: &mut Option<GradScaler>, opt: &mut Adam, loss: &Tensor) {
+    match scaler {
+        Some(s) => {
+            s.scale(loss).backward();
+            s.step(opt);
+        }
+        None => {
+            loss.backward();
+            opt.step();
+        }
     }
 }
 

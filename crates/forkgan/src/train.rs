@@ -143,8 +143,19 @@ fn visuals_grid(v: &Visuals) -> image::RgbImage {
     grid(&rows, 2)
 }
 
+/// fp16 autocast (`amp`) needs CUDA: libtorch's CPU autocast is bfloat16, not the port's fp16.
+pub fn check_amp(cfg: &ForkGanConfig, device: tch::Device) -> anyhow::Result<()> {
+    if cfg.amp && !device.is_cuda() {
+        bail!("--amp (fp16 autocast with loss scaling) needs a CUDA device; this run is on {device:?}");
+    }
+    Ok(())
+}
+
 /// Trains (or resumes) a run.
 pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<TrainReport> {
+    if let Some(rc) = &config {
+        check_amp(&rc.model, opts.device)?; // before the run folder is written
+    }
     let (rc, mut run, start_ck) = if opts.resume {
         let latest = RunDir::latest_checkpoint(&opts.run);
         let text = RunDir::read_config(&opts.run)?;
@@ -163,6 +174,7 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
     };
     let cfg = rc.model.clone();
     cfg.validate().map_err(|e| anyhow::anyhow!("{}: {e}", opts.run.join("config.toml").display()))?;
+    check_amp(&cfg, opts.device)?;
     md4all_runtime::device::seed_all(cfg.seed);
     let mut model = ForkGan::new(&cfg, opts.device);
     let start = match &start_ck {

@@ -25,6 +25,6 @@ pub mod tensorboard;
 
 pub use checkpoint::{Checkpoint, CheckpointError};
 pub use device::{DeviceSpec, RuntimeInfo};
-pub use optim::{Adam, AdamConfig, ParamGroup};
+pub use optim::{Adam, AdamConfig, GradScaler, ParamGroup};
 pub use run::RunDir;
 pub use schedule::LrSchedule;

@@ -191,15 +191,20 @@ impl Adam {
         let norm = self.grad_norm();
         let coef = max_norm / (norm + 1e-6);
         if coef < 1.0 {
-            let _guard = tch::no_grad_guard();
-            for (i, p) in self.groups.iter().flat_map(|g| g.params.iter()).enumerate() {
-                let mut grad = Self::grad(&self.fresh, i, &p.var);
-                if grad.defined() {
-                    let _ = grad.g_mul_scalar_(coef);
-                }
-            }
+            self.scale_grads(coef);
         }
         norm
+    }
+
+    /// Multiplies every gradient by `coef` in place (gradient unscaling, clipping).
+    pub fn scale_grads(&mut self, coef: f64) {
+        let _guard = tch::no_grad_guard();
+        for (i, p) in self.groups.iter().flat_map(|g| g.params.iter()).enumerate() {
+            let mut grad = Self::grad(&self.fresh, i, &p.var);
+            if grad.defined() {
+                let _ = grad.g_mul_scalar_(coef);
+            }
+        }
     }
 
     /// Applies one update to every parameter that has a gradient.
@@ -268,6 +273,91 @@ impl Adam {
             p.exp_avg_sq.copy_(&v.to_kind(kind).to_device(device));
             p.step = ck.tensors[&format!("{prefix}.{}.step", p.name)].to_kind(Kind::Int64).int64_value(&[]);
         }
+        Ok(())
+    }
+}
+
+/// Dynamic loss scaling for fp16 autocast, as `torch.amp.GradScaler` does it: the loss is
+/// multiplied by `scale` before backward so small fp16 gradients do not flush to zero; each
+/// optimizer's gradients are unscaled before its step, and a step whose gradients hold an inf
+/// or NaN is skipped. After the iteration, [`GradScaler::update`] halves the scale if any step
+/// was skipped and doubles it after `growth_interval` clean iterations. PyTorch's defaults: scale
+/// 2¹⁶, growth 2, backoff 0.5, interval 2000.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GradScaler {
+    pub scale: f64,
+    pub growth_factor: f64,
+    pub backoff_factor: f64,
+    pub growth_interval: u64,
+    /// Clean iterations since the scale last changed.
+    pub growth_tracker: u64,
+    found_inf: bool,
+}
+
+impl Default for GradScaler {
+    fn default() -> Self {
+        Self {
+            scale: 65536.0,
+            growth_factor: 2.0,
+            backoff_factor: 0.5,
+            growth_interval: 2000,
+            growth_tracker: 0,
+            found_inf: false,
+        }
+    }
+}
+
+impl GradScaler {
+    /// `loss · scale`, to backpropagate instead of `loss`.
+    pub fn scale(&self, loss: &Tensor) -> Tensor {
+        loss * self.scale
+    }
+
+    /// Unscales `opt`'s gradients and steps it unless one is not finite; returns whether it
+    /// stepped. A skipped step leaves the parameters and the moments untouched.
+    pub fn step(&mut self, opt: &mut Adam) -> bool {
+        opt.scale_grads(1.0 / self.scale);
+        if opt.grad_norm().is_finite() {
+            opt.step();
+            true
+        } else {
+            self.found_inf = true;
+            opt.zero_grad();
+            false
+        }
+    }
+
+    /// Ends an iteration (after every optimizer's [`GradScaler::step`]): backoff on an inf,
+    /// growth after `growth_interval` clean iterations.
+    pub fn update(&mut self) {
+        if std::mem::take(&mut self.found_inf) {
+            self.scale *= self.backoff_factor;
+            self.growth_tracker = 0;
+        } else {
+            self.growth_tracker += 1;
+            if self.growth_tracker == self.growth_interval {
+                self.scale *= self.growth_factor;
+                self.growth_tracker = 0;
+            }
+        }
+    }
+
+    /// The scale and the growth tracker, for a checkpoint (an exact resume continues both).
+    pub fn state_tensors(&self, prefix: &str) -> Vec<(String, Tensor)> {
+        vec![
+            (format!("{prefix}.scale"), Tensor::from(self.scale)),
+            (format!("{prefix}.growth_tracker"), Tensor::from(self.growth_tracker as i64)),
+        ]
+    }
+
+    /// Restores the state written by [`GradScaler::state_tensors`].
+    pub fn load_state(&mut self, ck: &Checkpoint, prefix: &str) -> Result<(), CheckpointError> {
+        let scale = ck.tensor(&format!("{prefix}.scale"), Some(&[]))?.to_kind(Kind::Double).double_value(&[]);
+        let tracker =
+            ck.tensor(&format!("{prefix}.growth_tracker"), Some(&[]))?.to_kind(Kind::Int64).int64_value(&[]);
+        self.scale = scale;
+        self.growth_tracker = tracker as u64;
+        self.found_inf = false;
         Ok(())
     }
 }

@@ -270,3 +270,48 @@ fn fresh_gradients_give_the_same_steps_as_accumulated_ones() {
     }
     assert_eq!(max_param_diff(&va, &vb), 0.0, "bit-identical");
 }
+
+#[test]
+fn the_grad_scaler_unscales_skips_non_finite_steps_and_adapts_its_scale() {
+    let _g = rng_lock();
+    seed_all(9);
+    // A scaled backward, unscaled, gives the plain gradients, so the step equals an unscaled one.
+    let (va, vb) = (nn::VarStore::new(Device::Cpu), nn::VarStore::new(Device::Cpu));
+    let (ma, mb) = (toy(&va.root()), toy(&vb.root()));
+    copy_vars(&va, &vb);
+    let cfg = AdamConfig::adam(1e-2, 0.5, 0.999);
+    let (mut oa, mut ob) = (Adam::for_var_store(cfg, &va), Adam::for_var_store(cfg, &vb));
+    let mut scaler = md4all_runtime::GradScaler::default();
+    (scaler.scale, scaler.growth_interval) = (1024.0, 2);
+    for step in 0..2 {
+        oa.backward(&loss(&ma, step));
+        oa.step();
+        ob.backward(&scaler.scale(&loss(&mb, step)));
+        assert!(scaler.step(&mut ob), "finite gradients step");
+        scaler.update();
+    }
+    assert!(max_param_diff(&va, &vb) < 1e-6, "{}", max_param_diff(&va, &vb));
+    // Two clean iterations at interval 2: the scale doubles and the tracker restarts.
+    assert_eq!((scaler.scale, scaler.growth_tracker), (2048.0, 0));
+    // An overflowing loss: the step is skipped (parameters unchanged), the scale halves.
+    let before: Vec<Tensor> = vb.trainable_variables().iter().map(|t| t.detach().copy()).collect();
+    ob.backward(&scaler.scale(&(loss(&mb, 2) * 1e38)));
+    assert!(!scaler.step(&mut ob), "an inf gradient is not applied");
+    scaler.update();
+    assert_eq!((scaler.scale, scaler.growth_tracker), (1024.0, 0));
+    for (b, a) in before.iter().zip(vb.trainable_variables()) {
+        assert_eq!((b - &a).abs().max().double_value(&[]), 0.0, "a skipped step changes nothing");
+    }
+    // The next clean step goes through and counts towards growth again.
+    ob.backward(&scaler.scale(&loss(&mb, 3)));
+    assert!(scaler.step(&mut ob));
+    scaler.update();
+    assert_eq!(scaler.growth_tracker, 1);
+    // The scaler's state round-trips through a checkpoint.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("s.safetensors");
+    Checkpoint::save(&path, "toy", 4, "", &BTreeMap::new(), &scaler.state_tensors("scaler")).unwrap();
+    let mut back = md4all_runtime::GradScaler::default();
+    back.load_state(&Checkpoint::load(&path, Some("toy")).unwrap(), "scaler").unwrap();
+    assert_eq!((back.scale, back.growth_tracker), (1024.0, 1));
+}
