@@ -40,6 +40,21 @@ enum Command {
     Bench(BenchArgs),
     /// PSNR/SSIM against the synthetic world's oracle translations, with two baselines.
     Eval(EvalArgs),
+    /// Print a preset's resolved config (TOML), with --size and --config applied as `train`
+    /// applies them: what a checkpoint of such a run stores (scripts/convert_forkgan_pth.py).
+    Config(ConfigArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct ConfigArgs {
+    #[arg(long, default_value = "md4all")]
+    preset: String,
+    /// A TOML file of ForkGanConfig fields overriding the preset.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Training size HxW (also the load size).
+    #[arg(long)]
+    size: Option<String>,
 }
 
 /// Which translator: a checkpoint, or the newest checkpoint of a run.
@@ -219,19 +234,7 @@ fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
             }
         };
         let preset = a.preset.as_deref().unwrap_or(default_preset);
-        let mut model = preset_config(preset)?;
-        if let Some(p) = &a.config {
-            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-            let mut table: toml::Table = toml::Table::try_from(&model)?;
-            let overrides: toml::Table =
-                toml::from_str(&text).with_context(|| format!("parsing {}", p.display()))?;
-            table.extend(overrides);
-            model = table.try_into().with_context(|| format!("{}: not a ForkGAN config", p.display()))?;
-        }
-        if let Some(s) = &a.size {
-            let (h, w) = cli::parse_hw(s)?;
-            (model.height, model.width, model.load_height, model.load_width) = (h, w, h, w);
-        }
+        let mut model = resolve_model(preset, a.config.as_deref(), a.size.as_deref())?;
         if let Some(e) = a.epochs {
             model.n_epochs = e.div_ceil(2);
             model.n_epochs_decay = e - model.n_epochs;
@@ -274,6 +277,28 @@ fn translate_cmd(rt: &RuntimeArgs, a: &TranslateArgs) -> anyhow::Result<()> {
     );
     println!("{}", serde_json::to_string_pretty(&report)?);
     Ok(())
+}
+
+/// A preset with a `--config` file's fields and a `--size` applied (train and config).
+fn resolve_model(
+    preset: &str,
+    config: Option<&std::path::Path>,
+    size: Option<&str>,
+) -> anyhow::Result<ForkGanConfig> {
+    let mut model = preset_config(preset)?;
+    if let Some(p) = &config {
+        let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+        let mut table: toml::Table = toml::Table::try_from(&model)?;
+        let overrides: toml::Table =
+            toml::from_str(&text).with_context(|| format!("parsing {}", p.display()))?;
+        table.extend(overrides);
+        model = table.try_into().with_context(|| format!("{}: not a ForkGAN config", p.display()))?;
+    }
+    if let Some(s) = &size {
+        let (h, w) = cli::parse_hw(s)?;
+        (model.height, model.width, model.load_height, model.load_width) = (h, w, h, w);
+    }
+    Ok(model)
 }
 
 fn preset_config(name: &str) -> anyhow::Result<ForkGanConfig> {
@@ -345,6 +370,12 @@ fn main() {
             Command::Translate(a) => translate_cmd(&args.runtime, a),
             Command::Bench(a) => bench_cmd(&args.runtime, a),
             Command::Eval(a) => eval_cmd(&args.runtime, a),
+            Command::Config(a) => {
+                let cfg = resolve_model(&a.preset, a.config.as_deref(), a.size.as_deref())?;
+                cfg.validate().map_err(anyhow::Error::msg)?;
+                print!("{}", toml::to_string(&cfg)?);
+                Ok(())
+            }
         }
     });
 }
