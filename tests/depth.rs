@@ -142,3 +142,67 @@ fn a_pipeline_file_runs_every_stage_and_a_second_run_skips_them() {
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("bad.toml") && stderr(&o).contains("earlier run"), "{}", stderr(&o));
 }
+
+#[test]
+fn a_pipeline_killed_halfway_resumes_and_completes() {
+    use std::os::unix::process::CommandExt;
+    let dir = tempfile::tempdir().unwrap();
+    let d = |p: &str| dir.path().join(p).display().to_string();
+    let world = "height = 64\nwidth = 128\nhfov_deg = 64.6\ncamera_height = 1.5\nframe_rate = 30.0\n\
+        train_sequences = 1\ntrain_frames = 6\ngan_sequences = 1\ngan_frames = 4\nval_sequences = 0\n\
+        val_frames = 0\ntest_sequences = 1\ntest_frames = 2\noracle = true\nsupersample = 1\n";
+    std::fs::write(dir.path().join("world.toml"), world).unwrap();
+    // The translator checkpoints every 5 of its 200 steps (50 epochs of 4 pairs): the kill
+    // lands inside its training.
+    let pipeline = format!(
+        "out = \"{out}\"\n[world]\nconfig = \"{cfg}\"\n\
+         [forkgan]\ndomains = [\"night\"]\npreset = \"tiny\"\nsteps = 200\nargs = [\"--epochs\", \"50\"]\n\
+         [[depth]]\nname = \"baseline\"\nmethod = \"baseline\"\npreset = \"tiny\"\nsteps = 2\n",
+        out = d("out"),
+        cfg = d("world.toml")
+    );
+    std::fs::write(dir.path().join("p.toml"), pipeline).unwrap();
+    // Its own process group, killed as a whole (as Ctrl-C kills the pipeline and its stage); one
+    // libtorch thread per process, as the suite runs tests side by side.
+    let mut child = md4all::command("md4all-depth")
+        .env("OMP_NUM_THREADS", "1")
+        .args(["pipeline", &d("p.toml")])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .process_group(0)
+        .spawn()
+        .unwrap();
+    let ck = dir.path().join("out/runs/forkgan-night/checkpoints/step-00000050.safetensors");
+    let t0 = std::time::Instant::now();
+    while !ck.exists() {
+        assert!(t0.elapsed().as_secs() < 300, "no checkpoint after 300 s");
+        assert!(child.try_wait().unwrap().is_none(), "the pipeline ended before it was killed");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let killed =
+        std::process::Command::new("kill").args(["-s", "KILL", "--", &format!("-{}", child.id())]).status();
+    assert!(killed.unwrap().success());
+    child.wait().unwrap();
+    let at = t0.elapsed().as_secs_f64();
+    assert!(!dir.path().join("out/results.md").exists(), "killed before the end (at {at:.1} s)");
+    let done = std::fs::read_dir(dir.path().join("out/runs/forkgan-night/checkpoints")).unwrap().count();
+    assert!(done < 40, "killed inside the translator's training ({done} checkpoints)");
+    // Rerun: the translator resumes from its last checkpoint, then every later stage runs.
+    let again = md4all::command("md4all-depth")
+        .env("OMP_NUM_THREADS", "1")
+        .args(["pipeline", &d("p.toml")])
+        .output()
+        .unwrap();
+    assert!(again.status.success(), "{}", stderr(&again));
+    let tables = String::from_utf8_lossy(&again.stdout);
+    assert!(tables.contains("| baseline |"), "{tables}");
+    assert!(dir.path().join("out/runs/forkgan-night/checkpoints/step-00000200.safetensors").exists());
+    let steps: Vec<u64> = std::fs::read_to_string(dir.path().join("out/runs/forkgan-night/metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["step"].as_u64().unwrap())
+        .collect();
+    assert!(steps.windows(2).all(|w| w[0] < w[1]), "no step logged twice across the kill");
+    assert_eq!(steps.last(), Some(&200));
+    assert!(dir.path().join("out/comparison.png").exists());
+}
