@@ -30,13 +30,17 @@ for gt, mode, title in [
     print(f"| *{title}* |" + " |" * len(conds))
     rows = {}
     for name in runs:
-        r = json.load(open(f"{out}/eval/{slug(name)}-{gt}.json"))["report"]["results"][mode]["80"]
+        try:
+            r = json.load(open(f"{out}/eval/{slug(name)}-{gt}.json"))["report"]["results"][mode]["80"]
+        except FileNotFoundError:
+            continue  # not run yet: the row is left out (the pipeline resumes where it stopped)
         rows[name] = [r[c]["metrics"]["abs_rel"] for c in conds]
     # The best of each column in bold, within the self-supervised and the supervised rows.
-    groups = [[n for n in runs if "AdaBins" not in n and "supervised" not in n],
-              [n for n in runs if "AdaBins" in n or "supervised" in n]]
-    best = {(g, i): min(rows[n][i] for n in group) for g, group in enumerate(groups) for i in range(len(conds))}
-    for name in runs:
+    groups = [[n for n in rows if "AdaBins" not in n and "supervised" not in n],
+              [n for n in rows if "AdaBins" in n or "supervised" in n]]
+    best = {(g, i): min(rows[n][i] for n in group)
+            for g, group in enumerate(groups) if group for i in range(len(conds))}
+    for name in rows:
         g = 0 if name in groups[0] else 1
         cells = [f"**{v:.3f}**" if v == best[(g, i)] else f"{v:.3f}" for i, v in enumerate(rows[name])]
         print(f"| {name} | " + " | ".join(cells) + " |")
