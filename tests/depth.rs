@@ -98,14 +98,19 @@ fn bad_inputs_name_the_file() {
     assert!(stderr(&o).contains("multiple of 32"), "{}", stderr(&o));
 }
 
+/// The pipeline tests' world: `dir/world.toml`, one short sequence per split.
+fn write_pipeline_world(dir: &std::path::Path) {
+    let world = "height = 64\nwidth = 128\nhfov_deg = 64.6\ncamera_height = 1.5\nframe_rate = 30.0\n\
+        train_sequences = 1\ntrain_frames = 6\ngan_sequences = 1\ngan_frames = 4\nval_sequences = 0\n\
+        val_frames = 0\ntest_sequences = 1\ntest_frames = 2\noracle = true\nsupersample = 1\n";
+    std::fs::write(dir.join("world.toml"), world).unwrap();
+}
+
 #[test]
 fn a_pipeline_file_runs_every_stage_and_a_second_run_skips_them() {
     let dir = tempfile::tempdir().unwrap();
     let d = |p: &str| dir.path().join(p).display().to_string();
-    let world = "height = 64\nwidth = 128\nhfov_deg = 64.6\ncamera_height = 1.5\nframe_rate = 30.0\n\
-        train_sequences = 1\ntrain_frames = 6\ngan_sequences = 1\ngan_frames = 4\nval_sequences = 0\n\
-        val_frames = 0\ntest_sequences = 1\ntest_frames = 2\noracle = true\nsupersample = 1\n";
-    std::fs::write(dir.path().join("world.toml"), world).unwrap();
+    write_pipeline_world(dir.path());
     let pipeline = format!(
         "out = \"{out}\"\n[world]\nconfig = \"{cfg}\"\n\
          [forkgan]\ndomains = [\"night\"]\npreset = \"tiny\"\nsteps = 2\n\
@@ -148,10 +153,7 @@ fn a_pipeline_killed_halfway_resumes_and_completes() {
     use std::os::unix::process::CommandExt;
     let dir = tempfile::tempdir().unwrap();
     let d = |p: &str| dir.path().join(p).display().to_string();
-    let world = "height = 64\nwidth = 128\nhfov_deg = 64.6\ncamera_height = 1.5\nframe_rate = 30.0\n\
-        train_sequences = 1\ntrain_frames = 6\ngan_sequences = 1\ngan_frames = 4\nval_sequences = 0\n\
-        val_frames = 0\ntest_sequences = 1\ntest_frames = 2\noracle = true\nsupersample = 1\n";
-    std::fs::write(dir.path().join("world.toml"), world).unwrap();
+    write_pipeline_world(dir.path());
     // The translator checkpoints every 5 of its 200 steps (50 epochs of 4 pairs): the kill
     // lands inside its training.
     let pipeline = format!(
