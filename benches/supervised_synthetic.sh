@@ -5,15 +5,25 @@
 # (day-clear inputs or their oracle rain translations with p = 0.5, always the day-clear LiDAR).
 # Every run takes the same number of steps; each is evaluated per condition on the test split
 # against the LiDAR (what a real dataset gives) and against the clean dense depth.
-#   benches/supervised_synthetic.sh [OUT_DIR] [EPOCHS_OF_THE_DAY_CLEAR_SET]
+#   benches/supervised_synthetic.sh [OUT_DIR] [EPOCHS_OF_THE_DAY_CLEAR_SET] [WORLD_CONFIG] [SEED]
+# WORLD_CONFIG (default: the `small` preset) is a world TOML at 96×320, e.g.
+# pipelines/reproduction-world.toml (60 % false far returns on the wet road) or
+# benches/wet-world.toml (80 %); it is rendered into data/synth-<its file stem>.
 set -euo pipefail
 out=${1:-runs/bench-supervised}
 epochs=${2:-14}
+world_config=${3:-}
+seed=${4:-0}
 bin=target/release/md4all-depth
-world=data/synth-small
-common=(--method supervised --synth-preset small --preset demo --size 96x320)
+common=(--method supervised --synth-preset small --preset demo --size 96x320 --seed "$seed")
 mkdir -p "$out"
-target/release/md4all-data synth --preset small --seed 0 --out "$world" > /dev/null
+if [ -n "$world_config" ]; then
+  world=data/synth-$(basename "$world_config" .toml)
+  target/release/md4all-data synth --config "$world_config" --seed 0 --out "$world" > /dev/null
+else
+  world=data/synth-small
+  target/release/md4all-data synth --preset small --seed 0 --out "$world" > /dev/null
+fi
 stage() { # name, epochs, extra args…
   local name=$1 ep=$2; shift 2
   if [ -f "$out/$name/config.toml" ]; then

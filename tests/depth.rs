@@ -125,7 +125,14 @@ fn a_pipeline_file_runs_every_stage_and_a_second_run_skips_them() {
     let t0 = std::time::Instant::now();
     let tables = run_ok("md4all-depth", &["pipeline", &d("p.toml")]);
     let first = t0.elapsed().as_secs_f64();
-    for row in ["| baseline |", "| md4all-DD |", "| AdaBins |", "lidar ground truth", "dense ground truth"] {
+    for row in [
+        "| baseline |",
+        "| md4all-DD |",
+        "| AdaBins |",
+        "lidar ground truth",
+        "dense ground truth",
+        "each depth median-scaled to the ground truth",
+    ] {
         assert!(tables.contains(row), "{row} missing:\n{tables}");
     }
     assert_eq!(std::fs::read_to_string(dir.path().join("out/results.md")).unwrap().trim(), tables.trim());

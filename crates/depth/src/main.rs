@@ -57,6 +57,11 @@ struct PictureArgs {
     conditions: Vec<md4all_dataset::Condition>,
     #[arg(long, value_enum, default_value = "lidar")]
     ground_truth: eval::GroundTruth,
+    /// Multiply each prediction by median(GT)/median(prediction) over the image's ground truth
+    /// before colouring it (the eval's `gt` mode): shows the structure of a model whose metric
+    /// scale is off.
+    #[arg(long)]
+    median_scaled: bool,
     #[arg(long)]
     out: PathBuf,
 }
@@ -452,7 +457,13 @@ fn picture_cmd(rt: &RuntimeArgs, a: &PictureArgs) -> anyhow::Result<()> {
             Ok(Predictor::new(LoadedDepthNet::load(&ck, device)?, true, device))
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
-    let img = md4all_depth::picture::comparison(&predictors, &manifest, &a.conditions, a.ground_truth)?;
+    let img = md4all_depth::picture::comparison(
+        &predictors,
+        &manifest,
+        &a.conditions,
+        a.ground_truth,
+        a.median_scaled,
+    )?;
     if let Some(d) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
     }

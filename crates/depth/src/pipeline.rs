@@ -135,6 +135,15 @@ pub struct Report {
     /// The runs whose depth the picture shows, in column order (default: the first and the last).
     #[serde(default)]
     pub picture: Vec<String>,
+    /// Whether the picture median-scales each prediction to the ground truth before colouring it
+    /// (default: yes; short self-supervised runs get the structure right before the metric
+    /// scale, and a raw picture of them is one saturated colour).
+    #[serde(default = "yes")]
+    pub picture_median_scaled: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 fn modes() -> Vec<String> {
@@ -149,7 +158,13 @@ fn lidar() -> Vec<String> {
 
 impl Default for Report {
     fn default() -> Self {
-        Self { modes: modes(), cap: cap(), ground_truth: lidar(), picture: Vec::new() }
+        Self {
+            modes: modes(),
+            cap: cap(),
+            ground_truth: lidar(),
+            picture: Vec::new(),
+            picture_median_scaled: true,
+        }
     }
 }
 
@@ -495,11 +510,19 @@ pub fn execute(p: &Pipeline) -> anyhow::Result<String> {
         for r in &picture {
             args.extend(["--run".into(), s(&p.run_dir(&r.name))]);
         }
+        if p.report.picture_median_scaled {
+            args.push("--median-scaled".into());
+        }
         run("md4all-depth", &args, &logs.join("picture.txt"))?;
         tables.push_str(&format!(
-            "\nPicture: {} (rows: conditions; columns: input | {} | ground truth)\n",
+            "\nPicture: {} (rows: conditions; columns: input | {} | ground truth{})\n",
             png.display(),
-            picture.iter().map(|r| r.name.as_str()).collect::<Vec<_>>().join(" | ")
+            picture.iter().map(|r| r.name.as_str()).collect::<Vec<_>>().join(" | "),
+            if p.report.picture_median_scaled {
+                "; each depth median-scaled to the ground truth"
+            } else {
+                ""
+            }
         ));
     }
     let md = p.out.join("results.md");
