@@ -4,8 +4,8 @@
 # against the world's oracle night twins, next to the untranslated day image and a per-channel
 # histogram match. The model is the narrow `demo` preset (ngf/ndf 16, 2 discriminator scales)
 # with the overrides in CONFIG (the schedule's length sets the run's time):
-#   benches/forkgan-128x384.toml       full 128×384 frames, identity 0.5, Adam ε 1e-8, 6 epochs
-#   benches/forkgan-128x384-crop.toml  random 64×192 crops of them, identity 0.5, 10 epochs
+#   benches/forkgan-128x384.toml       full 128×384 frames, identity 0.5, 3 epochs (684 steps)
+#   benches/forkgan-128x384-crop.toml  random 64×192 crops of them, identity 0.5, 10 epochs (2280)
 #   benches/forkgan_synthetic.sh [OUT_RUN] [CONFIG] [THREADS]
 set -euo pipefail
 run=${1:-runs/bench-forkgan-night}
