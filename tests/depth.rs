@@ -142,10 +142,17 @@ fn a_pipeline_file_runs_every_stage_and_a_second_run_skips_them() {
     // A second run redoes nothing: the runs resume finished, the evaluations are current.
     let eval = dir.path().join("out/eval/baseline-lidar.json");
     let stamp = std::fs::metadata(&eval).unwrap().modified().unwrap();
+    let gan_eval = dir.path().join("out/runs/forkgan-night/eval/translation-night.md");
+    let gan_stamp = std::fs::metadata(&gan_eval).unwrap().modified().unwrap();
     let t1 = std::time::Instant::now();
     let again = run_ok("md4all-depth", &["pipeline", &d("p.toml")]);
     assert_eq!(again, tables);
     assert_eq!(std::fs::metadata(&eval).unwrap().modified().unwrap(), stamp, "no evaluation was redone");
+    assert_eq!(
+        std::fs::metadata(&gan_eval).unwrap().modified().unwrap(),
+        gan_stamp,
+        "the translator's evaluation was not redone"
+    );
     assert!(t1.elapsed().as_secs_f64() < first, "the second run is faster");
     // A teacher that comes later is refused before anything runs.
     let bad = "out = \"x\"\n[world]\n[[depth]]\nname = \"dd\"\nmethod = \"dd\"\nteacher = \"later\"\n";

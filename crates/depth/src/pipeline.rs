@@ -372,23 +372,34 @@ pub fn execute(p: &Pipeline) -> anyhow::Result<String> {
                 &logs.join(format!("translate-{d}.json")),
             )?;
             if p.world.is_some() {
-                run(
-                    "forkgan",
-                    &[
-                        "eval".into(),
-                        "--domain".into(),
-                        d.clone(),
-                        "--run".into(),
-                        s(&run_dir),
-                        "--world".into(),
-                        s(&p.world_dir()),
-                    ],
-                    &logs.join(format!("forkgan-eval-{d}.txt")),
-                )?;
-                eprint!(
-                    "{}",
-                    std::fs::read_to_string(logs.join(format!("forkgan-eval-{d}.txt"))).unwrap_or_default()
-                );
+                // `forkgan eval` writes its report into the run; one newer than the translator's
+                // newest checkpoint is current and is shown again instead of recomputed.
+                let condition: md4all_dataset::Condition =
+                    d.parse().with_context(|| format!("[forkgan] domains: '{d}'"))?;
+                let report = run_dir.join("eval").join(format!("translation-{condition}.md"));
+                if up_to_date(&report, &run_dir) {
+                    eprintln!("== forkgan eval --domain {d}: current ({})", report.display());
+                    eprint!("{}", std::fs::read_to_string(&report).unwrap_or_default());
+                } else {
+                    run(
+                        "forkgan",
+                        &[
+                            "eval".into(),
+                            "--domain".into(),
+                            d.clone(),
+                            "--run".into(),
+                            s(&run_dir),
+                            "--world".into(),
+                            s(&p.world_dir()),
+                        ],
+                        &logs.join(format!("forkgan-eval-{d}.txt")),
+                    )?;
+                    eprint!(
+                        "{}",
+                        std::fs::read_to_string(logs.join(format!("forkgan-eval-{d}.txt")))
+                            .unwrap_or_default()
+                    );
+                }
             }
             translated.push(out_dir);
         }
