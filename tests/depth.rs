@@ -98,30 +98,33 @@ fn bad_inputs_name_the_file() {
     assert!(stderr(&o).contains("multiple of 32"), "{}", stderr(&o));
 }
 
-/// The pipeline tests' world: `dir/world.toml`, one short sequence per split.
-fn write_pipeline_world(dir: &std::path::Path) {
+/// A pipeline test's files in `dir`: `world.toml` (one short sequence per split) and `p.toml`,
+/// whose output goes to `dir/out`, on that world, with `stages` after its `[world]` table.
+fn write_pipeline(dir: &std::path::Path, stages: &str) {
     let world = "height = 64\nwidth = 128\nhfov_deg = 64.6\ncamera_height = 1.5\nframe_rate = 30.0\n\
         train_sequences = 1\ntrain_frames = 6\ngan_sequences = 1\ngan_frames = 4\nval_sequences = 0\n\
         val_frames = 0\ntest_sequences = 1\ntest_frames = 2\noracle = true\nsupersample = 1\n";
     std::fs::write(dir.join("world.toml"), world).unwrap();
+    let pipeline = format!(
+        "out = \"{}\"\n[world]\nconfig = \"{}\"\n{stages}",
+        dir.join("out").display(),
+        dir.join("world.toml").display()
+    );
+    std::fs::write(dir.join("p.toml"), pipeline).unwrap();
 }
 
 #[test]
 fn a_pipeline_file_runs_every_stage_and_a_second_run_skips_them() {
     let dir = tempfile::tempdir().unwrap();
     let d = |p: &str| dir.path().join(p).display().to_string();
-    write_pipeline_world(dir.path());
-    let pipeline = format!(
-        "out = \"{out}\"\n[world]\nconfig = \"{cfg}\"\n\
-         [forkgan]\ndomains = [\"night\"]\npreset = \"tiny\"\nsteps = 2\n\
+    write_pipeline(
+        dir.path(),
+        "[forkgan]\ndomains = [\"night\"]\npreset = \"tiny\"\nsteps = 2\n\
          [[depth]]\nname = \"baseline\"\nmethod = \"baseline\"\npreset = \"tiny\"\nsteps = 2\n\
          [[depth]]\nname = \"md4all-DD\"\nmethod = \"dd\"\npreset = \"tiny\"\ntranslations = \"forkgan\"\nteacher = \"baseline\"\nsteps = 2\n\
          [[depth]]\nname = \"AdaBins\"\nmethod = \"supervised\"\npreset = \"tiny\"\ndata = \"all\"\nsteps = 2\nargs = [\"--conditions\", \"day-clear,day-rain\"]\n\
          [report]\nground_truth = [\"lidar\", \"dense\"]\n",
-        out = d("out"),
-        cfg = d("world.toml")
     );
-    std::fs::write(dir.path().join("p.toml"), pipeline).unwrap();
     let t0 = std::time::Instant::now();
     let tables = run_ok("md4all-depth", &["pipeline", &d("p.toml")]);
     let first = t0.elapsed().as_secs_f64();
@@ -167,17 +170,13 @@ fn a_pipeline_killed_halfway_resumes_and_completes() {
     use std::os::unix::process::CommandExt;
     let dir = tempfile::tempdir().unwrap();
     let d = |p: &str| dir.path().join(p).display().to_string();
-    write_pipeline_world(dir.path());
     // The translator checkpoints every 5 of its 200 steps (50 epochs of 4 pairs): the kill
     // lands inside its training.
-    let pipeline = format!(
-        "out = \"{out}\"\n[world]\nconfig = \"{cfg}\"\n\
-         [forkgan]\ndomains = [\"night\"]\npreset = \"tiny\"\nsteps = 200\nargs = [\"--epochs\", \"50\"]\n\
+    write_pipeline(
+        dir.path(),
+        "[forkgan]\ndomains = [\"night\"]\npreset = \"tiny\"\nsteps = 200\nargs = [\"--epochs\", \"50\"]\n\
          [[depth]]\nname = \"baseline\"\nmethod = \"baseline\"\npreset = \"tiny\"\nsteps = 2\n",
-        out = d("out"),
-        cfg = d("world.toml")
     );
-    std::fs::write(dir.path().join("p.toml"), pipeline).unwrap();
     // Its own process group, killed as a whole (as Ctrl-C kills the pipeline and its stage); one
     // libtorch thread per process, as the suite runs tests side by side.
     let mut child = md4all::command("md4all-depth")

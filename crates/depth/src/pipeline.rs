@@ -379,7 +379,6 @@ pub fn execute(p: &Pipeline) -> anyhow::Result<String> {
                 let report = run_dir.join("eval").join(format!("translation-{condition}.md"));
                 if up_to_date(&report, &run_dir) {
                     eprintln!("== forkgan eval --domain {d}: current ({})", report.display());
-                    eprint!("{}", std::fs::read_to_string(&report).unwrap_or_default());
                 } else {
                     run(
                         "forkgan",
@@ -394,12 +393,9 @@ pub fn execute(p: &Pipeline) -> anyhow::Result<String> {
                         ],
                         &logs.join(format!("forkgan-eval-{d}.txt")),
                     )?;
-                    eprint!(
-                        "{}",
-                        std::fs::read_to_string(logs.join(format!("forkgan-eval-{d}.txt")))
-                            .unwrap_or_default()
-                    );
                 }
+                // The run's report is what `forkgan eval` printed.
+                eprint!("{}", std::fs::read_to_string(&report).unwrap_or_default());
             }
             translated.push(out_dir);
         }
