@@ -21,10 +21,10 @@ scaler states are not converted (ours start fresh); a leading `module.` (DDP) is
 
 Names: the port key `K` of network `N` is ours `netN.K` (generators: `netG_A.model_enc.1.weight`,
 `model_rec` = the translation decoder, `model_dec` = the reconstruction decoder; demodulated
-weights stay 5-D [1, Cout, Cin, k, k]; DC: `netDC.model.0.weight`), except the discriminators:
-the port's MultiscaleDiscriminator stores each scale's Sequential directly as `layer{i}`
-(`layer0.0.weight`), our crate names it `netD_A.layer0.model.0.weight`. A missing or unexpected
-key, a wrong shape or a non-float tensor is refused with the file and key named.
+weights stay 5-D [1, Cout, Cin, k, k]; DC: `netDC.model.0.weight`; the discriminators: the
+port's MultiscaleDiscriminator stores each scale's Sequential directly as `layer{i}`, so
+`netD_A.layer0.0.weight`). A missing or unexpected key, a wrong shape or a non-float tensor
+is refused with the file and key named.
 
 The config: our checkpoints carry the resolved ForkGanConfig as TOML, exactly as Rust's
 `toml::to_string` writes it. The forkgan binary has no command that only prints a config, so
@@ -43,6 +43,7 @@ import argparse
 import glob
 import io
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -140,9 +141,6 @@ def port_layout(cfg):
 
 def our_name(net, key):
     """Our variable name (crates/forkgan/src/model.rs, discriminator.rs) of port key `key`."""
-    if net in DISCRIMINATORS:
-        scale, rest = key.split(".", 1)
-        return f"net{net}.{scale}.model.{rest}"
     return f"net{net}.{key}"
 
 
@@ -346,7 +344,10 @@ def ours_to_port(a):
                                f"not '{KIND}'")
         cfg = tomllib.loads(meta.get("config", ""))
         layout = port_layout(cfg)
-        names = set(f.keys())
+        # Our checkpoints written before the discriminator scales took the port's names hold
+        # them as `layer{i}.model.*`.
+        stored = {re.sub(r"^(netD_\w+\.layer\d+)\.model\.", r"\1.", n): n for n in f.keys()}
+        names = set(stored)
         wanted = {}
         for net in NETS:
             ours = {our_name(net, k): (k, s) for k, s in layout[net]}
@@ -371,7 +372,7 @@ def ours_to_port(a):
         for net, ours in wanted.items():
             sd = OrderedDict()
             for n, (key, shape) in ours.items():
-                t = f.get_tensor(n)
+                t = f.get_tensor(stored[n])
                 if list(t.shape) != shape:
                     raise ConvertError(f"{a.checkpoint}: tensor '{n}' has shape "
                                        f"{list(t.shape)}, but the config expects {shape}")

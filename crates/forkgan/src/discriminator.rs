@@ -45,7 +45,9 @@ fn conv(
 }
 
 /// CycleGAN's `NLayerDiscriminator` (n_layers 3, norm none): Sequential indices 0, 2, 5, 8, 11
-/// are its convs; the first and last have a bias.
+/// are its convs; the first and last have a bias. The port's `MultiscaleDiscriminator` stores
+/// each scale's Sequential itself as `layer{i}`, so the convs sit right under `p`
+/// (`netD_A.layer0.0.weight`), as in its state dict.
 #[derive(Debug)]
 pub struct PatchGan {
     convs: Vec<nn::Conv2D>,
@@ -53,14 +55,13 @@ pub struct PatchGan {
 
 impl PatchGan {
     pub fn new(p: &nn::Path, ndf: i64, init: WeightInit) -> Self {
-        let m = p / "model";
         Self {
             convs: vec![
-                conv(&m / 0, 3, ndf, 4, 2, 1, true, init),
-                conv(&m / 2, ndf, 2 * ndf, 4, 2, 1, false, init),
-                conv(&m / 5, 2 * ndf, 4 * ndf, 4, 2, 1, false, init),
-                conv(&m / 8, 4 * ndf, 8 * ndf, 4, 1, 1, false, init),
-                conv(&m / 11, 8 * ndf, 1, 4, 1, 1, true, init),
+                conv(p / 0, 3, ndf, 4, 2, 1, true, init),
+                conv(p / 2, ndf, 2 * ndf, 4, 2, 1, false, init),
+                conv(p / 5, 2 * ndf, 4 * ndf, 4, 2, 1, false, init),
+                conv(p / 8, 4 * ndf, 8 * ndf, 4, 1, 1, false, init),
+                conv(p / 11, 8 * ndf, 1, 4, 1, 1, true, init),
             ],
         }
     }

@@ -96,6 +96,39 @@ pub struct ForkGan {
     scaler: Option<GradScaler>,
 }
 
+/// The port's name of a discriminator tensor stored under the names of checkpoints written
+/// before our scales took them: `…netD_A.layer0.model.0.weight` (variables and their optimizer
+/// moments) is now `…netD_A.layer0.0.weight`. `None` for every other name.
+fn port_name(name: &str) -> Option<String> {
+    let d = name.find("netD_")?;
+    let layer = d + name[d..].find(".layer")? + ".layer".len();
+    let digits = name[layer..].bytes().take_while(u8::is_ascii_digit).count();
+    let rest = &name[layer + digits..];
+    (digits > 0 && rest.starts_with(".model."))
+        .then(|| format!("{}{}", &name[..layer + digits], &rest[".model".len()..]))
+}
+
+/// `ck` with the old discriminator names replaced by the port's ([`port_name`]), or `None`
+/// when it holds none.
+fn with_port_names(ck: &Checkpoint) -> Option<Checkpoint> {
+    if !ck.tensors.keys().any(|n| port_name(n).is_some()) {
+        return None;
+    }
+    let tensors = ck
+        .tensors
+        .iter()
+        .map(|(n, t)| (port_name(n).unwrap_or_else(|| n.clone()), t.shallow_clone()))
+        .collect();
+    Some(Checkpoint {
+        path: ck.path.clone(),
+        kind: ck.kind.clone(),
+        step: ck.step,
+        config: ck.config.clone(),
+        metadata: ck.metadata.clone(),
+        tensors,
+    })
+}
+
 impl ForkGan {
     /// A fresh model (weights drawn from libtorch's generator: seed it first). `cfg` must pass
     /// [`ForkGanConfig::validate`].
@@ -389,6 +422,8 @@ impl ForkGan {
 
     /// Restores weights, optimizer state and pools from a checkpoint of the same architecture.
     pub fn load(&mut self, ck: &Checkpoint) -> Result<(), CheckpointError> {
+        let renamed = with_port_names(ck);
+        let ck = renamed.as_ref().unwrap_or(ck);
         ck.load_into(&self.vs_g)?;
         ck.load_into(&self.vs_d)?;
         ck.load_into(&self.vs_c)?;
@@ -415,6 +450,8 @@ impl ForkGan {
     /// Loads only the weights (`--init-from`: fine-tune a pre-trained translator with fresh
     /// optimizers and pools).
     pub fn load_weights(&mut self, ck: &Checkpoint) -> Result<(), CheckpointError> {
+        let renamed = with_port_names(ck);
+        let ck = renamed.as_ref().unwrap_or(ck);
         ck.load_into(&self.vs_g)?;
         ck.load_into(&self.vs_d)?;
         ck.load_into(&self.vs_c)

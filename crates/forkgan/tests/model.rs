@@ -72,3 +72,61 @@ fn stopped_and_resumed_training_is_bit_identical() {
     let e = other.load(&ck).unwrap_err().to_string();
     assert!(e.contains("has shape") && e.contains("another model width or size"), "{e}");
 }
+
+#[test]
+fn checkpoints_with_the_old_discriminator_names_still_resume() {
+    use md4all_runtime::checkpoint::{named_variables, Checkpoint};
+    let cfg = ForkGanConfig { pool_size: 2, ..ForkGanConfig::tiny() };
+    let _g = rng_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let (path, _) = common::assert_stop_and_resume_is_bit_identical(&cfg, dir.path());
+    let ck = Checkpoint::load(&path, Some("forkgan")).unwrap();
+    // The port's names: each scale's Sequential is `layer{i}` itself.
+    assert!(ck.tensors.contains_key("netD_A.layer0.0.weight"));
+    assert!(ck.tensors.contains_key("optimizer.D.netD_A.layer1.11.bias.exp_avg"), "{:?}", {
+        ck.tensors.keys().filter(|k| k.starts_with("optimizer.D.")).take(3).collect::<Vec<_>>()
+    });
+    // The same checkpoint as written before the rename: `netD_A.layer0.model.0.weight`.
+    let mut renamed = 0;
+    let legacy: Vec<(String, Tensor)> = ck
+        .tensors
+        .iter()
+        .map(|(n, t)| {
+            let mut name = n.clone();
+            for i in 0..cfg.disc_scales {
+                let (new, old) = (format!(".layer{i}."), format!(".layer{i}.model."));
+                if name.contains("netD_") && name.contains(&new) {
+                    name = name.replace(&new, &old);
+                    renamed += 1;
+                }
+            }
+            (name, t.shallow_clone())
+        })
+        .collect();
+    assert!(renamed > 6 * 2 * 7, "variables and their moments: {renamed}");
+    let old_path = dir.path().join("old-names.safetensors");
+    Checkpoint::save(&old_path, "forkgan", ck.step, &ck.config, &ck.metadata, &legacy).unwrap();
+    let old = Checkpoint::load(&old_path, Some("forkgan")).unwrap();
+    assert!(old.tensors.contains_key("netD_B.layer1.model.5.weight"));
+
+    let mut a = ForkGan::new(&cfg, Device::Cpu);
+    a.load(&ck).unwrap();
+    tch::manual_seed(1);
+    let mut b = ForkGan::new(&cfg, Device::Cpu);
+    b.load(&old).unwrap();
+    let va: Vec<(String, Tensor)> = named_variables(&a.vs_d);
+    let vb: std::collections::BTreeMap<String, Tensor> = named_variables(&b.vs_d).into_iter().collect();
+    for (n, t) in &va {
+        assert!(t.equal(&vb[n]), "{n} differs after loading the old names");
+    }
+    // Optimizer moments came along: the next step is the same.
+    let (x, y) = common::images(300, 1, cfg.height as i64, cfg.width as i64);
+    tch::manual_seed(5);
+    let la = a.train_step(&x, &y, 3, 1e-3).0;
+    tch::manual_seed(5);
+    let lb = b.train_step(&x, &y, 3, 1e-3).0;
+    assert_eq!(la, lb);
+    // Loading the weights only (`--init-from`) takes the old names too.
+    let mut c = ForkGan::new(&cfg, Device::Cpu);
+    c.load_weights(&old).unwrap();
+}
