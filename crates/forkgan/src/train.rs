@@ -33,6 +33,40 @@ pub struct RunConfig {
     pub data: DataConfig,
 }
 
+/// A translation whose pixels spread less than this (std in [−1, 1]) is one constant image.
+pub const COLLAPSE_STD: f64 = 1e-3;
+/// Steps in a row a direction's translation must stay constant before the run is stopped.
+pub const COLLAPSE_STEPS: u64 = 20;
+
+/// Watches for a dead translator. Without normalization (the md4all preset's `norm = none`) the
+/// translation decoder's activations can blow up within a few dozen steps; its tanh output then
+/// saturates to one colour (all black, as measured on the demo world after 1,400 steps) and no
+/// gradient passes back, so it never recovers. Real images of any domain spread far more than
+/// [`COLLAPSE_STD`], so [`COLLAPSE_STEPS`] constant translations in a row stop the run rather than
+/// let it train a dead model. The count starts afresh on `--resume`.
+#[derive(Debug, Default)]
+pub struct CollapseWatch {
+    /// Per direction (day→adverse, adverse→day): the step its constant streak began.
+    since: [Option<u64>; 2],
+}
+
+impl CollapseWatch {
+    /// Records `spread` (the std of each direction's translation) at `step`; returns the direction
+    /// that has now been constant for [`COLLAPSE_STEPS`] steps, and the step its streak began.
+    pub fn observe(&mut self, step: u64, spread: [f64; 2]) -> Option<(usize, u64)> {
+        for (since, s) in self.since.iter_mut().zip(spread) {
+            // NaN counts as collapsed too (it cannot be a translation).
+            *since = if s < COLLAPSE_STD || s.is_nan() { Some(since.unwrap_or(step)) } else { None };
+        }
+        (0..2).find_map(|d| self.since[d].filter(|&b| step + 1 - b >= COLLAPSE_STEPS).map(|b| (d, b)))
+    }
+
+    /// Whether a direction is constant right now (a checkpoint saved now may be a dead one).
+    pub fn collapsing(&self) -> bool {
+        self.since.iter().any(Option::is_some)
+    }
+}
+
 /// Reads a domain: a manifest (`.jsonl`) or a folder of images.
 pub fn read_domain(path: &Path, condition: Condition) -> anyhow::Result<Manifest> {
     if path.is_dir() {
@@ -221,6 +255,8 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
     let mut first = BTreeMap::new();
     let mut last = BTreeMap::new();
     let mut last_ck = None;
+    let mut last_good = None;
+    let mut watch = CollapseWatch::default();
     let (mut data_s, mut step_s, mut io_s) = (0.0, 0.0, 0.0);
     for step in start..total {
         let epoch = step / steps_per_epoch;
@@ -235,6 +271,24 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
         step_s += (t_io - t_step).as_secs_f64();
         if !losses.g_total.is_finite() || !losses.d_translation.is_finite() {
             bail!("step {step}: the losses are not finite ({losses:?}); the last good checkpoint is kept");
+        }
+        let spread = [&visuals.rows[0][1], &visuals.rows[1][1]].map(|t| t.std(false).double_value(&[]));
+        if let Some((direction, since)) = watch.observe(step, spread) {
+            let names = [format!("day-clear→{}", rc.data.domain), format!("{}→day-clear", rc.data.domain)];
+            let advice = match &last_good {
+                Some(p) => format!(
+                    "The newest checkpoint from before: {p}. Start a new run from it with --init-from \
+                     and a lower --lr, or start again with another --seed."
+                ),
+                None => "Start again with a lower --lr or another --seed.".to_string(),
+            };
+            bail!(
+                "step {step}: the {} translation has been one constant image since step {since} (std {:.1e} \
+                 in [-1, 1]; the generator's tanh output saturated) and cannot recover, so training stops. \
+                 {advice}",
+                names[direction],
+                spread[direction],
+            );
         }
         let named: BTreeMap<String, f64> = losses.named().iter().map(|(k, v)| (k.to_string(), *v)).collect();
         if first.is_empty() {
@@ -251,6 +305,8 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
             let mut values: Vec<(&str, f64)> = losses.named().to_vec();
             values.push(("lr", lr));
             values.push(("epoch", epoch as f64));
+            values.push(("train/translation_std", spread[0]));
+            values.push(("train/translation_std_back", spread[1]));
             run.log(done, &values)?;
         }
         if done % cfg.sample_every == 0 || done == total {
@@ -261,6 +317,9 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
             let meta = BTreeMap::from([("domain".to_string(), rc.data.domain.to_string())]);
             model.save(&path, done, &meta)?;
             last_ck = Some(path.display().to_string());
+            if !watch.collapsing() {
+                last_good.clone_from(&last_ck);
+            }
         }
         io_s += t_io.elapsed().as_secs_f64();
     }
@@ -282,4 +341,35 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
         first_losses: first,
         last_losses: last,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn collapse_watch_stops_after_a_streak_of_constant_translations_only() {
+        let mut w = CollapseWatch::default();
+        // Healthy, then the adverse→day direction goes constant at step 5 for COLLAPSE_STEPS steps.
+        for step in 0..5 {
+            assert_eq!(w.observe(step, [0.3, 0.2]), None);
+        }
+        assert!(!w.collapsing());
+        for step in 5..5 + COLLAPSE_STEPS - 1 {
+            assert_eq!(w.observe(step, [0.3, 1e-9]), None, "step {step}");
+            assert!(w.collapsing());
+        }
+        assert_eq!(w.observe(5 + COLLAPSE_STEPS - 1, [0.3, 1e-9]), Some((1, 5)));
+        // A streak broken by one healthy step starts again; NaN counts as constant.
+        let mut w = CollapseWatch::default();
+        for step in 0..COLLAPSE_STEPS - 1 {
+            assert_eq!(w.observe(step, [0.0, 0.2]), None);
+        }
+        assert_eq!(w.observe(COLLAPSE_STEPS - 1, [0.01, 0.2]), None);
+        assert!(!w.collapsing());
+        for step in COLLAPSE_STEPS..2 * COLLAPSE_STEPS - 1 {
+            assert_eq!(w.observe(step, [f64::NAN, 0.2]), None);
+        }
+        assert_eq!(w.observe(2 * COLLAPSE_STEPS - 1, [5e-4, 0.2]), Some((0, COLLAPSE_STEPS)));
+    }
 }

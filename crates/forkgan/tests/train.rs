@@ -144,3 +144,59 @@ fn translate_skips_finished_outputs_names_bad_inputs_and_shards() {
     let e = translate(&tr, &inside, &|| {}).unwrap_err().to_string();
     assert!(e.contains("lies inside the input folder"), "{e}");
 }
+
+#[test]
+fn a_dead_translator_stops_the_run_and_names_the_last_good_checkpoint() {
+    let _g = common::rng_lock();
+    let dir = tempfile::tempdir().unwrap();
+    world(dir.path());
+    // A learning rate too small to move anything, so a constant translator stays constant, as a
+    // saturated one does in a real run (its tanh passes no gradient back).
+    let cfg = ForkGanConfig { checkpoint_every: 10, n_epochs: 4, lr: 1e-12, ..ForkGanConfig::tiny() };
+    // A dead day→night translator: its final 7×7 conv all zero, so the demodulated weight is zero
+    // and the translation is tanh(0) = 0 (grey) at every pixel of every input.
+    tch::manual_seed(0);
+    let dead = ForkGan::new(&cfg, Device::Cpu);
+    let finals: Vec<(String, tch::Tensor)> = md4all_runtime::checkpoint::named_variables(&dead.vs_g)
+        .into_iter()
+        .filter(|(n, t)| n.starts_with("netG_A.model_rec.") && t.size() == [1, 3, cfg.ngf, 7, 7])
+        .collect();
+    assert_eq!(finals.len(), 1, "{:?}", finals.iter().map(|(n, _)| n).collect::<Vec<_>>());
+    let _ = tch::no_grad(|| finals[0].1.shallow_clone().zero_());
+    let ck = dir.path().join("dead.safetensors");
+    dead.save(&ck, 0, &BTreeMap::from([("domain".to_string(), "night".to_string())])).unwrap();
+
+    let rc = RunConfig {
+        model: cfg,
+        data: DataConfig {
+            domain: Condition::Night,
+            day: dir.path().join("train.jsonl"),
+            adverse: dir.path().join("gan-night.jsonl"),
+        },
+    };
+    let run = dir.path().join("run");
+    let opts = TrainOptions {
+        run: run.clone(),
+        resume: false,
+        init_from: Some(ck),
+        max_steps: Some(60),
+        device: Device::Cpu,
+        progress: false,
+    };
+    let e = train(Some(rc), &opts).unwrap_err().to_string();
+    assert!(
+        e.contains("step 19: the day-clear→night translation has been one constant image since step 0")
+            && e.contains("cannot recover"),
+        "{e}"
+    );
+    // The checkpoints saved during the streak are dead ones: none is named as the one before.
+    assert!(
+        !e.contains("The newest checkpoint from before") && e.contains("Start again with a lower --lr"),
+        "{e}"
+    );
+    assert!(run.join("checkpoints/step-00000010.safetensors").exists());
+    // The spread is logged, so a dashboard shows the collapse coming.
+    let spread = metric(&run, "train/translation_std");
+    assert!(!spread.is_empty() && spread.iter().all(|s| *s < 1e-3), "{spread:?}");
+    assert!(metric(&run, "train/translation_std_back").iter().all(|s| *s > 1e-2));
+}
