@@ -317,7 +317,10 @@ def main():
                    help="run both [key,ref] pairs as one batch of 2B through the pose net "
                         "(md4all calls it once per pair, the default here)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu", help="cpu or cuda[:N] (every tensor and module is made there)")
     a = p.parse_args()
+    cuda = a.device.startswith("cuda")
+    torch.set_default_device(a.device)
     h, w, b = a.height, a.width, a.batch
     assert h % 32 == 0 and w % 32 == 0, "H and W must be multiples of 32"
     ch_dec = [int(v) for v in a.decoder_channels.split(",")]
@@ -400,8 +403,10 @@ def main():
           file=sys.stderr)
     losses, times = [], []
     for i in range(a.warmup + a.steps):
+        if cuda:
+            torch.cuda.synchronize()
         t0 = time.perf_counter()
-        lo = step()
+        lo = step()  # .item() waits for the step's kernels
         dt = time.perf_counter() - t0
         losses.append(lo[0])
         timed = i >= a.warmup
@@ -419,7 +424,9 @@ def main():
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "params_depth": sum(x.numel() for x in depth_params),
         "params_pose": sum(x.numel() for x in pose_params),
-        "loss_first": losses[0], "loss_last": losses[-1],
+        "loss_first": losses[0], "loss_last": losses[-1], "device": a.device,
+        **({"peak_gpu_mib": torch.cuda.max_memory_allocated() / 2**20,
+            "gpu": torch.cuda.get_device_name()} if cuda else {}),
     }))
 
 

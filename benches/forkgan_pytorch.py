@@ -122,8 +122,11 @@ def main():
     p.add_argument("--size", default="256x512")
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--steps", type=int, default=3)
+    p.add_argument("--device", default="cpu", help="cpu or cuda[:N] (every tensor and module is made there)")
     a = p.parse_args()
     h, w = (int(v) for v in a.size.split("x"))
+    cuda = a.device.startswith("cuda")
+    torch.set_default_device(a.device)
     torch.manual_seed(0)
     gxy, gyx = Generator(), Generator()
     ds = [MultiScale() for _ in range(6)]
@@ -166,17 +169,24 @@ def main():
         lc.backward()
         opt_c.step()
 
+    sync = torch.cuda.synchronize if cuda else (lambda: None)
     step()
+    sync()
     t0 = time.perf_counter()
     for _ in range(a.steps):
         step()
+    sync()
     per = (time.perf_counter() - t0) / a.steps
-    print(json.dumps({
+    out = {
         "pipeline": "pytorch eager", "torch": torch.__version__, "threads": torch.get_num_threads(),
-        "size": [h, w], "batch": a.batch, "train_steps": a.steps,
+        "device": a.device, "size": [h, w], "batch": a.batch, "train_steps": a.steps,
         "train_seconds_per_step": per, "train_steps_per_second": 1 / per,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-    }, indent=2))
+    }
+    if cuda:
+        out["peak_gpu_mb"] = torch.cuda.max_memory_allocated() / 2**20
+        out["gpu"] = torch.cuda.get_device_name()
+    print(json.dumps(out, indent=2))
 
 
 if __name__ == "__main__":
