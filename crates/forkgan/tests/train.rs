@@ -29,7 +29,7 @@ fn a_short_run_learns_and_resumes_from_its_folder() {
     let dir = tempfile::tempdir().unwrap();
     world(dir.path());
     let model = ForkGanConfig {
-        lr: 2e-3,
+        lr: 5e-4,
         n_epochs: 20,
         n_epochs_decay: 10,
         sample_every: 100,
@@ -72,7 +72,8 @@ fn a_short_run_learns_and_resumes_from_its_folder() {
     let (c0, c1) = (mean(&cycle[..20]), mean(&cycle[220..]));
     let (r0, r1) = (mean(&rec[..20]), mean(&rec[220..]));
     // On one libtorch thread (the test lock) the run is the same on every machine: cycle
-    // 10.17 → 7.59 (−25 %), reconstruction 7.53 → 2.24 (−70 %) over these 240 steps.
+    // 7.24 → 2.92 (−60 %), reconstruction 5.50 → 2.85 (−48 %) over these 240 steps. (At lr 2e-3
+    // the day→night translation died at step 71, and `train` now stops such a run.)
     eprintln!("cycle {c0} → {c1}, reconstruction {r0} → {r1}");
     assert!(c1 < 0.8 * c0, "cycle loss {c0} → {c1}");
     assert!(r1 < 0.8 * r0, "reconstruction loss {r0} → {r1}");
