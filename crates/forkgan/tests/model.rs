@@ -77,9 +77,19 @@ fn stopped_and_resumed_training_is_bit_identical() {
 fn checkpoints_with_the_old_discriminator_names_still_resume() {
     use md4all_runtime::checkpoint::{named_variables, Checkpoint};
     let cfg = ForkGanConfig { pool_size: 2, ..ForkGanConfig::tiny() };
+    let (h, w) = (cfg.height as i64, cfg.width as i64);
     let _g = rng_lock();
     let dir = tempfile::tempdir().unwrap();
-    let (path, _) = common::assert_stop_and_resume_is_bit_identical(&cfg, dir.path());
+    // A checkpoint after three steps (optimizer moments and pools filled), with today's names.
+    tch::manual_seed(7);
+    let mut trained = ForkGan::new(&cfg, Device::Cpu);
+    for step in 0..3 {
+        let (x, y) = common::images(100 + step as i64, 1, h, w);
+        trained.train_step(&x, &y, step, 1e-3);
+    }
+    let path = dir.path().join("step-00000003.safetensors");
+    trained.save(&path, 3, &std::collections::BTreeMap::new()).unwrap();
+    drop(trained);
     let ck = Checkpoint::load(&path, Some("forkgan")).unwrap();
     // The port's names: each scale's Sequential is `layer{i}` itself.
     assert!(ck.tensors.contains_key("netD_A.layer0.0.weight"));
@@ -120,7 +130,7 @@ fn checkpoints_with_the_old_discriminator_names_still_resume() {
         assert!(t.equal(&vb[n]), "{n} differs after loading the old names");
     }
     // Optimizer moments came along: the next step is the same.
-    let (x, y) = common::images(300, 1, cfg.height as i64, cfg.width as i64);
+    let (x, y) = common::images(300, 1, h, w);
     tch::manual_seed(5);
     let la = a.train_step(&x, &y, 3, 1e-3).0;
     tch::manual_seed(5);
