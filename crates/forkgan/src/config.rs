@@ -169,6 +169,14 @@ pub struct ForkGanConfig {
     pub init: WeightInit,
     /// Latent noise σ before and after the reconstruction decoder's first block (training only). 0.02.
     pub noise_std: f64,
+    /// Our departure from both references, off in every preset: the translation decoder
+    /// predicts a change to its input image in tanh's pre-activation space,
+    /// t = tanh(d + atanh(0.99·x)) instead of t = tanh(d), so an untrained translator starts at
+    /// the identity and the scene's fine structure need not pass the ¼-size latent (a global
+    /// skip, as in EnlightenGAN). The reconstruction decoders keep the plain form, so the
+    /// encoder still has to encode the scene. No parameters change; converted weights load.
+    #[serde(default)]
+    pub translation_residual: bool,
     /// Whether the perceptual loss and the classifier see the noisy latent z ⊕ ν (TF) instead of
     /// the clean one (the port), decision (b). md4all: false, official: true.
     #[serde(default)]
@@ -258,6 +266,7 @@ impl ForkGanConfig {
             norm: Norm::None,
             init: WeightInit::Normal,
             noise_std: 0.02,
+            translation_residual: false,
             losses_on_noisy_latent: false,
             disc_scales: 3,
             n_d: 1,

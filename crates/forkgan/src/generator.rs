@@ -309,6 +309,12 @@ impl Decoder {
     /// output. TF's losses read this noisy latent (`losses_on_noisy_latent`).
     /// Shapes: [B, 4·ngf, h, w] -> ([B, 4·ngf, h, w], [B, 3, 4h, 4w]).
     pub fn forward_noisy(&self, z: &Tensor, train: bool) -> (Tensor, Tensor) {
+        let (input, pre) = self.pre_tanh(z, train);
+        (input, pre.tanh())
+    }
+
+    /// [`Self::forward_noisy`] before the final tanh.
+    fn pre_tanh(&self, z: &Tensor, train: bool) -> (Tensor, Tensor) {
         let input = self.noise(z.shallow_clone(), train);
         let mut h = input.shallow_clone();
         for (i, b) in self.blocks.iter().enumerate() {
@@ -327,7 +333,7 @@ impl Decoder {
                 Upsample::Transposed => up.forward(&h).relu(),
             };
         }
-        let out = self.head.forward(&h.reflection_pad2d([3, 3, 3, 3])).tanh();
+        let out = self.head.forward(&h.reflection_pad2d([3, 3, 3, 3]));
         (input, out)
     }
 }
@@ -338,7 +344,13 @@ pub struct Generator {
     pub encoder: Encoder,
     pub translation: Decoder,
     pub reconstruction: Decoder,
+    /// `translation_residual`: the per-channel gain and offset of the skip,
+    /// t = tanh(d + gain·atanh(0.99·x) + offset) (`model_skip.weight`, `model_skip.bias`).
+    skip: Option<(Tensor, Tensor)>,
 }
+
+/// The input's share in a residual translation, below 1 so that atanh stays finite at ±1.
+pub const RESIDUAL_GAIN: f64 = 0.99;
 
 impl Generator {
     pub fn new(p: &nn::Path, cfg: &ForkGanConfig) -> Self {
@@ -346,13 +358,48 @@ impl Generator {
             encoder: Encoder::new(&(p / "model_enc"), cfg),
             translation: Decoder::translation(&(p / "model_rec"), cfg),
             reconstruction: Decoder::reconstruction(&(p / "model_dec"), cfg),
+            skip: cfg.translation_residual.then(|| {
+                let q = p / "model_skip";
+                (q.ones("weight", &[1, 3, 1, 1]), q.zeros("bias", &[1, 3, 1, 1]))
+            }),
+        }
+    }
+
+    /// The translation decoder's output for the image `x` whose latent is `z = E(x)`: tanh(d),
+    /// or tanh(d + gain·atanh(0.99·x) + offset) with `translation_residual` (a learned
+    /// per-channel tone curve plus the decoder's local change). Shapes: x [B, 3, H, W],
+    /// z [B, 4·ngf, H/4, W/4] -> [B, 3, H, W] in [−1, 1].
+    pub fn translation_of(&self, x: &Tensor, z: &Tensor, train: bool) -> Tensor {
+        let (_, d) = self.translation.pre_tanh(z, train);
+        match &self.skip {
+            Some((gain, offset)) => {
+                let skip = ((x * RESIDUAL_GAIN).atanh() * gain + offset).to_kind(d.kind());
+                (d + skip).tanh()
+            }
+            None => d.tanh(),
+        }
+    }
+
+    /// Sets the residual skip to the affine map in atanh space that takes the per-channel
+    /// [mean, std] `from` to `to`. No-op without `translation_residual`.
+    pub fn set_tone_match(&self, from: [[f64; 3]; 2], to: [[f64; 3]; 2]) {
+        if let Some((gain, offset)) = &self.skip {
+            let g = [0, 1, 2].map(|c| to[1][c] / from[1][c].max(1e-6));
+            let o = [0, 1, 2].map(|c| to[0][c] - g[c] * from[0][c]);
+            let t = |v: [f64; 3]| {
+                Tensor::from_slice(&v.map(|x| x as f32)).view([1, 3, 1, 1]).to_device(gain.device())
+            };
+            tch::no_grad(|| {
+                gain.shallow_clone().copy_(&t(g));
+                offset.shallow_clone().copy_(&t(o));
+            });
         }
     }
 
     /// The translation of `x` (inference: no noise, deterministic).
     /// Shapes: [B, 3, H, W] -> [B, 3, H, W], H and W multiples of 4.
     pub fn translate(&self, x: &Tensor) -> Tensor {
-        self.translation.forward_t(&self.encoder.forward(x), false)
+        self.translation_of(x, &self.encoder.forward(x), false)
     }
 }
 

@@ -308,22 +308,29 @@ impl ForkGan {
         (losses, visuals)
     }
 
+    /// Starts both residual translations at the tone match between the domains' per-channel
+    /// atanh statistics ([mean, std] of day `x`, adverse `y`). No-op without `translation_residual`.
+    pub fn init_tone_match(&self, x: [[f64; 3]; 2], y: [[f64; 3]; 2]) {
+        self.g_xy.set_tone_match(x, y);
+        self.g_yx.set_tone_match(y, x);
+    }
+
     /// The generator side of a step: both directions' translations, reconstructions, cycles and
     /// refinements, and the generator losses (weighted). Runs under autocast with `cfg.amp`.
     fn generator_pass(&self, x: &Tensor, y: &Tensor) -> GeneratorPass {
         let cfg = &self.cfg;
         // Forward, both directions. The reconstruction decoders also return their noisy input.
         let z_x = self.g_xy.encoder.forward(x);
-        let fake_y = self.g_xy.translation.forward_t(&z_x, true);
+        let fake_y = self.g_xy.translation_of(x, &z_x, true);
         let (zn_x, rec_x) = self.g_xy.reconstruction.forward_noisy(&z_x, true);
         let z_y = self.g_yx.encoder.forward(y);
-        let fake_x = self.g_yx.translation.forward_t(&z_y, true);
+        let fake_x = self.g_yx.translation_of(y, &z_y, true);
         let (zn_y, rec_y) = self.g_yx.reconstruction.forward_noisy(&z_y, true);
         let zt_x = self.g_yx.encoder.forward(&fake_y);
-        let cyc_x = self.g_yx.translation.forward_t(&zt_x, true);
+        let cyc_x = self.g_yx.translation_of(&fake_y, &zt_x, true);
         let (ztn_x, refine_y) = self.g_yx.reconstruction.forward_noisy(&zt_x, true);
         let zt_y = self.g_xy.encoder.forward(&fake_x);
-        let cyc_y = self.g_xy.translation.forward_t(&zt_y, true);
+        let cyc_y = self.g_xy.translation_of(&fake_x, &zt_y, true);
         let (ztn_y, refine_x) = self.g_xy.reconstruction.forward_noisy(&zt_y, true);
         // The latents the perceptual loss and the classifier see: clean (port) or z ⊕ ν (TF).
         let [l_x, l_y, lt_x, lt_y] =
@@ -361,8 +368,8 @@ impl ForkGan {
             }
         } * cfg.lambda_cls;
         let identity = if cfg.lambda_identity > 0.0 {
-            (losses::l1(&self.g_xy.translation.forward_t(&self.g_xy.encoder.forward(y), true), y)
-                + losses::l1(&self.g_yx.translation.forward_t(&self.g_yx.encoder.forward(x), true), x))
+            (losses::l1(&self.g_xy.translation_of(y, &self.g_xy.encoder.forward(y), true), y)
+                + losses::l1(&self.g_yx.translation_of(x, &self.g_yx.encoder.forward(x), true), x))
                 * (cfg.lambda_identity * cfg.lambda_cycle)
         } else {
             Tensor::zeros([], (tch::Kind::Float, self.device))

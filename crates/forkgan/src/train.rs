@@ -130,6 +130,29 @@ impl Stream {
     }
 }
 
+/// Images a residual translator's initial tone match reads from each domain.
+const TONE_IMAGES: usize = 64;
+
+/// Per-channel mean and std of atanh(0.99·x) (x in [−1, 1]) over up to [`TONE_IMAGES`] of a
+/// domain's training crops: what the residual translation's skip starts from.
+fn tone_stats(m: &Manifest, cfg: &ForkGanConfig) -> anyhow::Result<[[f64; 3]; 2]> {
+    let one = ForkGanConfig { batch_size: 1, flip_probability: 0.0, ..cfg.clone() };
+    let mut s = Stream::new(m.clone(), &one, cfg.seed ^ 0x70E, 0)?;
+    let n = m.samples.len().min(TONE_IMAGES);
+    let xs: Vec<Tensor> = (0..n).map(|_| s.next()).collect::<anyhow::Result<_>>()?;
+    Ok(tone_stats_of(&Tensor::cat(&xs, 0)))
+}
+
+/// Per-channel [mean, std] (population std) of atanh(0.99·(2u − 1)) over a batch `u` of
+/// images in [0, 1]. Shapes: [B, 3, H, W] -> [[mean; 3], [std; 3]].
+pub fn tone_stats_of(u: &Tensor) -> [[f64; 3]; 2] {
+    let t = (u * 2.0 - 1.0).clamp(-1.0, 1.0) * crate::generator::RESIDUAL_GAIN;
+    let t = t.to_kind(tch::Kind::Double).atanh().transpose(0, 1).reshape([3, -1]);
+    let (mean, std) = (t.mean_dim(1, false, None), t.std_dim(1, false, false));
+    let v = |x: &Tensor| [0, 1, 2].map(|c| x.double_value(&[c]));
+    [v(&mean), v(&std)]
+}
+
 /// Options of one `forkgan train` call.
 pub struct TrainOptions {
     pub run: PathBuf,
@@ -243,6 +266,11 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
     }
     let epoch_total = steps_per_epoch * (cfg.n_epochs + cfg.n_epochs_decay);
     let total = opts.max_steps.map_or(epoch_total, |m| m.min(epoch_total));
+    if cfg.translation_residual && start_ck.is_none() && opts.init_from.is_none() {
+        let (sx, sy) = (tone_stats(&day, &cfg)?, tone_stats(&adverse, &cfg)?);
+        model.init_tone_match(sx, sy);
+        tracing::info!("residual translation: tone match day {sx:?} -> {:?} {sy:?}", rc.data.domain);
+    }
     let mut xs = Stream::new(day, &cfg, cfg.seed ^ 0xD4, start)?;
     let mut ys = Stream::new(adverse, &cfg, cfg.seed ^ 0xAD, start)?;
     let schedule = lr_schedule(&cfg);
@@ -371,5 +399,22 @@ mod tests {
             assert_eq!(w.observe(step, [f64::NAN, 0.2]), None);
         }
         assert_eq!(w.observe(2 * COLLAPSE_STEPS - 1, [5e-4, 0.2]), Some((0, COLLAPSE_STEPS)));
+    }
+    #[test]
+    fn tone_stats_are_the_per_channel_atanh_mean_and_std() {
+        // Channel 0: 0.5 (x = 0); channel 1: half 0.75, half 0.25 (x = ±0.5); channel 2: 1.
+        let u = Tensor::zeros([2, 3, 2, 2], (tch::Kind::Float, tch::Device::Cpu));
+        let _ = u.get(0).get(0).fill_(0.5);
+        let _ = u.get(1).get(0).fill_(0.5);
+        let _ = u.get(0).get(1).fill_(0.75);
+        let _ = u.get(1).get(1).fill_(0.25);
+        let _ = u.narrow(1, 2, 1).fill_(1.0);
+        let [mean, std] = tone_stats_of(&u);
+        // atanh(0.99 · 0.5) = 0.5426615282747135 and atanh(0.99) = 2.6466524123622457 (Python).
+        let want = [[0.0, 0.0, 2.6466524123622457], [0.0, 0.5426615282747135, 0.0]];
+        for c in 0..3 {
+            assert!((mean[c] - want[0][c]).abs() < 1e-6, "mean {c}: {mean:?}");
+            assert!((std[c] - want[1][c]).abs() < 1e-6, "std {c}: {std:?}");
+        }
     }
 }

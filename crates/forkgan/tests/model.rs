@@ -58,6 +58,57 @@ fn translation_works_at_odd_sizes_and_is_deterministic() {
 }
 
 #[test]
+fn a_residual_translation_is_the_tone_matched_input_plus_the_decoders_change() {
+    let cfg = ForkGanConfig { translation_residual: true, ..ForkGanConfig::tiny() };
+    let _g = rng_lock();
+    tch::manual_seed(1);
+    let vs = VarStore::new(Device::Cpu);
+    let g = Generator::new(&(vs.root() / "netG_A"), &cfg);
+    let vars = vs.variables();
+    assert_eq!(vars["netG_A.model_skip.weight"].size(), [1, 3, 1, 1]);
+    assert_eq!(vars["netG_A.model_skip.bias"].size(), [1, 3, 1, 1]);
+    common::assert_translation_handles_odd_sizes(&g);
+    // Without the option the port's layout has no skip.
+    let plain = VarStore::new(Device::Cpu);
+    let _ = Generator::new(&(plain.root() / "netG_A"), &ForkGanConfig::tiny());
+    assert!(plain.variables().keys().all(|k| !k.contains("model_skip")));
+
+    // A translation decoder of zeros: d = 0, so at init t = tanh(atanh(0.99·x)) = 0.99·x.
+    tch::no_grad(|| {
+        for (n, t) in &vars {
+            if n.starts_with("netG_A.model_rec.") {
+                let _ = t.shallow_clone().zero_();
+            }
+        }
+    });
+    let x = Tensor::full([1, 3, 16, 16], 0.5, (Kind::Float, Device::Cpu));
+    let _ = x.narrow(2, 8, 8).fill_(-0.25);
+    let t = tch::no_grad(|| g.translate(&x));
+    assert!((t - &x * 0.99).abs().max().double_value(&[]) < 1e-6);
+    // The tone match from [mean, std] to [mean, std]: gain = std_to / std_from,
+    // offset = mean_to − gain · mean_from, per channel.
+    g.set_tone_match([[0.1, 0.2, 0.3], [0.5, 0.5, 1.0]], [[-1.0, -1.2, -1.5], [0.25, 1.0, 0.5]]);
+    let gain: Vec<f64> = Vec::try_from(vars["netG_A.model_skip.weight"].flatten(0, -1)).unwrap();
+    let offset: Vec<f64> = Vec::try_from(vars["netG_A.model_skip.bias"].flatten(0, -1)).unwrap();
+    assert!(gain.iter().zip([0.5, 2.0, 0.5]).all(|(a, b)| (a - b).abs() < 1e-6), "{gain:?}");
+    assert!(offset.iter().zip([-1.05, -1.6, -1.65]).all(|(a, b)| (a - b).abs() < 1e-6), "{offset:?}");
+    // tanh(gain · atanh(0.99 x) + offset) for x = 0.5 (top) and −0.25 (bottom), from Python.
+    let want = [
+        [-0.6519422184240004, -0.8263047976296899],
+        [-0.4735812283186379, -0.9707702198457794],
+        [-0.8806529272892205, -0.9443038318890759],
+    ];
+    let t = tch::no_grad(|| g.translate(&x));
+    for (c, [top, bottom]) in want.iter().enumerate() {
+        let c = c as i64;
+        for (row, v) in [(0, top), (15, bottom)] {
+            let got = t.double_value(&[0, c, row, 3]);
+            assert!((got - v).abs() < 1e-5, "channel {c} row {row}: {got} vs {v}");
+        }
+    }
+}
+
+#[test]
 fn stopped_and_resumed_training_is_bit_identical() {
     let cfg = ForkGanConfig { pool_size: 2, ..ForkGanConfig::tiny() };
     let _g = rng_lock();

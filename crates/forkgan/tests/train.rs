@@ -201,3 +201,74 @@ fn a_dead_translator_stops_the_run_and_names_the_last_good_checkpoint() {
     assert!(!spread.is_empty() && spread.iter().all(|s| *s < 1e-3), "{spread:?}");
     assert!(metric(&run, "train/translation_std_back").iter().all(|s| *s > 1e-2));
 }
+
+#[test]
+fn a_residual_run_starts_at_the_tone_match_of_its_two_sets_and_resumes_without_redoing_it() {
+    let _g = common::rng_lock();
+    let dir = tempfile::tempdir().unwrap();
+    world(dir.path());
+    // A learning rate too small to move the skip, so the checkpoints hold its starting values.
+    let cfg =
+        ForkGanConfig { translation_residual: true, checkpoint_every: 2, lr: 1e-12, ..ForkGanConfig::tiny() };
+    let rc = RunConfig {
+        model: cfg,
+        data: DataConfig {
+            domain: Condition::Night,
+            day: dir.path().join("train.jsonl"),
+            adverse: dir.path().join("gan-night.jsonl"),
+        },
+    };
+    let run = dir.path().join("run");
+    let opts = |resume: bool, max: u64| TrainOptions {
+        run: run.clone(),
+        resume,
+        init_from: None,
+        max_steps: Some(max),
+        device: Device::Cpu,
+        progress: false,
+    };
+    train(Some(rc), &opts(false, 2)).unwrap();
+    let skip = |step: u64| {
+        let ck = md4all_runtime::Checkpoint::load(
+            &run.join(format!("checkpoints/step-{step:08}.safetensors")),
+            Some("forkgan"),
+        )
+        .unwrap();
+        let v = |n: &str| Vec::<f64>::try_from(ck.tensors[n].flatten(0, -1)).unwrap();
+        [
+            v("netG_A.model_skip.weight"),
+            v("netG_A.model_skip.bias"),
+            v("netG_B.model_skip.weight"),
+            v("netG_B.model_skip.bias"),
+        ]
+    };
+    let [ga, oa, gb, ob] = skip(2);
+    for c in 0..3 {
+        // The world's night frames are darker than its day frames: a negative offset.
+        assert!(
+            oa[c] < -0.2 && (ga[c] - 1.0).abs() > 1e-3,
+            "day→night channel {c}: gain {ga:?}, offset {oa:?}"
+        );
+        // The night→day skip is the inverse map: gain_B = 1 / gain_A, offset_B = −offset_A / gain_A.
+        assert!((ga[c] * gb[c] - 1.0).abs() < 1e-5, "{ga:?} {gb:?}");
+        assert!((ob[c] + oa[c] / ga[c]).abs() < 1e-5, "{oa:?} {ob:?}");
+    }
+    // A resumed run keeps its trained skip: it does not match tones again. (The checkpoint's
+    // offset is moved to a value the tone match would not give.)
+    let path = run.join("checkpoints/step-00000002.safetensors");
+    let ck = md4all_runtime::Checkpoint::load(&path, Some("forkgan")).unwrap();
+    let moved: Vec<(String, tch::Tensor)> = ck
+        .tensors
+        .iter()
+        .map(|(n, t)| {
+            (n.clone(), if n == "netG_A.model_skip.bias" { t.full_like(0.25) } else { t.shallow_clone() })
+        })
+        .collect();
+    md4all_runtime::Checkpoint::save(&path, "forkgan", ck.step, &ck.config, &ck.metadata, &moved).unwrap();
+    train(None, &opts(true, 4)).unwrap();
+    let [ga4, oa4, gb4, ob4] = skip(4);
+    assert!(oa4.iter().all(|o| (o - 0.25).abs() < 1e-6), "{oa4:?}");
+    for (a, b) in [(&ga4, &ga), (&gb4, &gb), (&ob4, &ob)] {
+        assert!(a.iter().zip(b.iter()).all(|(p, q)| (p - q).abs() < 1e-6), "{a:?} vs {b:?}");
+    }
+}
