@@ -269,7 +269,15 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
     if cfg.translation_residual && start_ck.is_none() && opts.init_from.is_none() {
         let (sx, sy) = (tone_stats(&day, &cfg)?, tone_stats(&adverse, &cfg)?);
         model.init_tone_match(sx, sy);
-        tracing::info!("residual translation: tone match day {sx:?} -> {:?} {sy:?}", rc.data.domain);
+        tracing::info!(
+            "residual translation: the skip starts at the tone match day-clear → {} (per-channel \
+             atanh mean {:.3?} → {:.3?}, std {:.3?} → {:.3?})",
+            rc.data.domain.name(),
+            sx[0],
+            sy[0],
+            sx[1],
+            sy[1]
+        );
     }
     let mut xs = Stream::new(day, &cfg, cfg.seed ^ 0xD4, start)?;
     let mut ys = Stream::new(adverse, &cfg, cfg.seed ^ 0xAD, start)?;
