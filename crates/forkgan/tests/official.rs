@@ -4,12 +4,11 @@
 mod common;
 
 use common::rng_lock;
-use md4all_dataset::Condition;
 use md4all_forkgan::config::{ClassifierForm, DiscArch, EpochLength, Norm, Reduction, Upsample};
 use md4all_forkgan::discriminator::Discriminator;
 use md4all_forkgan::generator::Generator;
 use md4all_forkgan::model::{discriminator_name, ForkGan, Translator, DISCRIMINATORS};
-use md4all_forkgan::train::{lr_schedule, train, DataConfig, RunConfig, TrainOptions};
+use md4all_forkgan::train::{lr_schedule, train};
 use md4all_forkgan::ForkGanConfig;
 use tch::nn::{Module, VarStore};
 use tch::{Device, Kind, Tensor};
@@ -168,23 +167,12 @@ fn an_official_run_uses_tf_epochs_and_resumes_from_its_folder() {
     let _g = rng_lock();
     let dir = tempfile::tempdir().unwrap();
     common::world(dir.path(), 6, 4);
-    let rc = RunConfig {
-        model: ForkGanConfig { checkpoint_every: 4, ..ForkGanConfig::official_tiny() },
-        data: DataConfig {
-            domain: Condition::Night,
-            day: dir.path().join("train.jsonl"),
-            adverse: dir.path().join("gan-night.jsonl"),
-        },
-    };
+    let rc = common::night_run(
+        dir.path(),
+        ForkGanConfig { checkpoint_every: 4, ..ForkGanConfig::official_tiny() },
+    );
     let run = dir.path().join("run");
-    let opts = |resume: bool, max: u64| TrainOptions {
-        run: run.clone(),
-        resume,
-        init_from: None,
-        max_steps: Some(max),
-        device: Device::Cpu,
-        progress: false,
-    };
+    let opts = |resume: bool, max: u64| common::train_options(&run, resume, None, max);
     let report = train(Some(rc), &opts(false, 4)).unwrap();
     assert_eq!(report.steps_per_epoch, 4, "TF: min(6 day, 4 night) batches of 1");
     assert_eq!(report.total_steps, 4);
@@ -193,15 +181,9 @@ fn an_official_run_uses_tf_epochs_and_resumes_from_its_folder() {
     assert!(report.last_losses.values().all(|v| v.is_finite()), "{:?}", report.last_losses);
     assert!(run.join("checkpoints/step-00000006.safetensors").exists());
     // An invalid combination is refused before anything is written.
-    let bad = RunConfig {
-        model: ForkGanConfig { norm: Norm::None, ..ForkGanConfig::official_tiny() },
-        data: DataConfig {
-            domain: Condition::Night,
-            day: dir.path().join("train.jsonl"),
-            adverse: dir.path().join("gan-night.jsonl"),
-        },
-    };
-    let e = train(Some(bad), &TrainOptions { run: dir.path().join("bad"), ..opts(false, 1) }).unwrap_err();
+    let bad =
+        common::night_run(dir.path(), ForkGanConfig { norm: Norm::None, ..ForkGanConfig::official_tiny() });
+    let e = train(Some(bad), &common::train_options(&dir.path().join("bad"), false, None, 1)).unwrap_err();
     assert!(e.to_string().contains("transposed"), "{e}");
 }
 

@@ -4,7 +4,7 @@ mod common;
 
 use md4all_dataset::Condition;
 use md4all_forkgan::model::{ForkGan, Translator};
-use md4all_forkgan::train::{train, DataConfig, RunConfig, TrainOptions};
+use md4all_forkgan::train::train;
 use md4all_forkgan::translate::{translate, Shard, TranslateOptions};
 use md4all_forkgan::ForkGanConfig;
 use std::collections::BTreeMap;
@@ -36,23 +36,9 @@ fn a_short_run_learns_and_resumes_from_its_folder() {
         checkpoint_every: 150,
         ..ForkGanConfig::tiny()
     };
-    let rc = RunConfig {
-        model,
-        data: DataConfig {
-            domain: Condition::Night,
-            day: dir.path().join("train.jsonl"),
-            adverse: dir.path().join("gan-night.jsonl"),
-        },
-    };
+    let rc = common::night_run(dir.path(), model);
     let run = dir.path().join("run");
-    let opts = |resume: bool, max: u64| TrainOptions {
-        run: run.clone(),
-        resume,
-        init_from: None,
-        max_steps: Some(max),
-        device: Device::Cpu,
-        progress: false,
-    };
+    let opts = |resume: bool, max: u64| common::train_options(&run, resume, None, max);
     let report = train(Some(rc.clone()), &opts(false, 150)).unwrap();
     assert_eq!(report.steps_per_epoch, 8, "max(8 day, 8 night) batches of 1");
     assert_eq!(report.steps_done, 150);
@@ -167,23 +153,9 @@ fn a_dead_translator_stops_the_run_and_names_the_last_good_checkpoint() {
     let ck = dir.path().join("dead.safetensors");
     dead.save(&ck, 0, &BTreeMap::from([("domain".to_string(), "night".to_string())])).unwrap();
 
-    let rc = RunConfig {
-        model: cfg,
-        data: DataConfig {
-            domain: Condition::Night,
-            day: dir.path().join("train.jsonl"),
-            adverse: dir.path().join("gan-night.jsonl"),
-        },
-    };
+    let rc = common::night_run(dir.path(), cfg);
     let run = dir.path().join("run");
-    let opts = TrainOptions {
-        run: run.clone(),
-        resume: false,
-        init_from: Some(ck),
-        max_steps: Some(60),
-        device: Device::Cpu,
-        progress: false,
-    };
+    let opts = common::train_options(&run, false, Some(ck), 60);
     let e = train(Some(rc), &opts).unwrap_err().to_string();
     assert!(
         e.contains("step 19: the day-clear→night translation has been one constant image since step 0")
@@ -210,23 +182,9 @@ fn a_residual_run_starts_at_the_tone_match_of_its_two_sets_and_resumes_without_r
     // A learning rate too small to move the skip, so the checkpoints hold its starting values.
     let cfg =
         ForkGanConfig { translation_residual: true, checkpoint_every: 2, lr: 1e-12, ..ForkGanConfig::tiny() };
-    let rc = RunConfig {
-        model: cfg,
-        data: DataConfig {
-            domain: Condition::Night,
-            day: dir.path().join("train.jsonl"),
-            adverse: dir.path().join("gan-night.jsonl"),
-        },
-    };
+    let rc = common::night_run(dir.path(), cfg);
     let run = dir.path().join("run");
-    let opts = |resume: bool, max: u64| TrainOptions {
-        run: run.clone(),
-        resume,
-        init_from: None,
-        max_steps: Some(max),
-        device: Device::Cpu,
-        progress: false,
-    };
+    let opts = |resume: bool, max: u64| common::train_options(&run, resume, None, max);
     train(Some(rc), &opts(false, 2)).unwrap();
     let skip = |step: u64| {
         let ck = md4all_runtime::Checkpoint::load(

@@ -1,7 +1,9 @@
 //! Helpers shared by the ForkGAN integration tests (each test binary uses a subset).
 #![allow(dead_code)]
 use md4all_dataset::synth::{self, SynthConfig};
+use md4all_dataset::Condition;
 use md4all_forkgan::model::ForkGan;
+use md4all_forkgan::train::{DataConfig, RunConfig, TrainOptions};
 use md4all_forkgan::ForkGanConfig;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -52,6 +54,31 @@ pub fn world(dir: &Path, train_frames: u32, gan_frames: u32) {
         ..SynthConfig::sized(64, 128)
     };
     synth::generate(dir, &cfg, 2, &|| {}).unwrap();
+}
+
+/// A day-clear → night run on the world rendered in `dir` (its `train.jsonl` and
+/// `gan-night.jsonl`).
+pub fn night_run(dir: &Path, model: ForkGanConfig) -> RunConfig {
+    RunConfig {
+        model,
+        data: DataConfig {
+            domain: Condition::Night,
+            day: dir.join("train.jsonl"),
+            adverse: dir.join("gan-night.jsonl"),
+        },
+    }
+}
+
+/// `train`'s options for a test: the CPU, no progress bar, at most `max_steps` in all.
+pub fn train_options(run: &Path, resume: bool, init_from: Option<PathBuf>, max_steps: u64) -> TrainOptions {
+    TrainOptions {
+        run: run.to_path_buf(),
+        resume,
+        init_from,
+        max_steps: Some(max_steps),
+        device: Device::Cpu,
+        progress: false,
+    }
 }
 
 /// Trains 6 steps straight, and 3 steps + save + load into a differently seeded model + 3 steps,
