@@ -343,7 +343,7 @@ def ours_to_port(a):
             raise ConvertError(f"{a.checkpoint}: a '{meta.get('model_kind')}' checkpoint, "
                                f"not '{KIND}'")
         cfg = tomllib.loads(meta.get("config", ""))
-        if cfg.get("model", cfg).get("translation_residual"):
+        if cfg.get("translation_residual"):
             raise ConvertError(f"{a.checkpoint}: trained with translation_residual (our skip "
                                f"from the input, not in the port): it has no port counterpart")
         layout = port_layout(cfg)

@@ -171,10 +171,12 @@ pub struct ForkGanConfig {
     pub noise_std: f64,
     /// Our departure from both references, off in every preset: the translation decoder
     /// predicts a change to its input image in tanh's pre-activation space,
-    /// t = tanh(d + atanh(0.99·x)) instead of t = tanh(d), so an untrained translator starts at
-    /// the identity and the scene's fine structure need not pass the ¼-size latent (a global
-    /// skip, as in EnlightenGAN). The reconstruction decoders keep the plain form, so the
-    /// encoder still has to encode the scene. No parameters change; converted weights load.
+    /// t = tanh(d + gain·atanh(0.99·x) + offset) instead of t = tanh(d), with a per-channel gain
+    /// and offset (`model_skip.weight`, `.bias`) that a new run starts at the tone match of its
+    /// two training sets. So the scene's fine structure need not pass the ¼-size latent (a
+    /// global skip, as in EnlightenGAN). The reconstruction decoders keep the plain form, so the
+    /// encoder still has to encode the scene. The port has no skip: such checkpoints do not
+    /// convert to it.
     #[serde(default)]
     pub translation_residual: bool,
     /// Whether the perceptual loss and the classifier see the noisy latent z ⊕ ν (TF) instead of
