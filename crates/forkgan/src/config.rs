@@ -215,6 +215,13 @@ pub struct ForkGanConfig {
     pub lambda_cls: f64,
     /// λ of the identity L1 (CycleGAN form, × λ_cycle). 0 (off).
     pub lambda_identity: f64,
+    /// With `translation_residual` (our departure, 0 in every preset): λ of the L1 between each
+    /// translation of a real image and its input's tone match alone, tanh(gain·atanh(0.99·x) +
+    /// offset) detached. The translation then stays at the global tone curve wherever the
+    /// discriminators do not pay for a change, and a large painted area (a lit facade, a glowing
+    /// sky) costs in proportion to its size. 0 (off).
+    #[serde(default)]
+    pub lambda_change: f64,
     /// Adam learning rate. md4all (port README with --norm none): 1e-4, official: 2e-4.
     pub lr: f64,
     pub beta1: f64,
@@ -282,6 +289,7 @@ impl ForkGanConfig {
             lambda_perc: 20.0,
             lambda_cls: 1.0,
             lambda_identity: 0.0,
+            lambda_change: 0.0,
             lr: 1e-4,
             beta1: 0.5,
             beta2: 0.999,
@@ -445,6 +453,13 @@ impl ForkGanConfig {
         }
         if self.n_d < 1 || self.ndf % self.n_d != 0 {
             return Err(format!("n_d = {} must be at least 1 and divide ndf = {}", self.n_d, self.ndf));
+        }
+        if self.lambda_change < 0.0 || (self.lambda_change > 0.0 && !self.translation_residual) {
+            return Err(format!(
+                "lambda_change = {} needs translation_residual = true and must not be negative (it \
+                 measures a translation against the residual skip's tone match)",
+                self.lambda_change
+            ));
         }
         if self.disc_scales < 1 {
             return Err(format!("disc_scales = {}: must be at least 1", self.disc_scales));

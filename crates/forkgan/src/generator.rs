@@ -370,13 +370,26 @@ impl Generator {
     /// per-channel tone curve plus the decoder's local change). Shapes: x [B, 3, H, W],
     /// z [B, 4·ngf, H/4, W/4] -> [B, 3, H, W] in [−1, 1].
     pub fn translation_of(&self, x: &Tensor, z: &Tensor, train: bool) -> Tensor {
+        self.translation_and_tone_match(x, z, train).0
+    }
+
+    /// [`Self::translation_of`] and, with `translation_residual`, the tone match alone,
+    /// tanh(gain·atanh(0.99·x) + offset), detached: what `lambda_change` measures the
+    /// translation against. Both [B, 3, H, W].
+    pub fn translation_and_tone_match(
+        &self,
+        x: &Tensor,
+        z: &Tensor,
+        train: bool,
+    ) -> (Tensor, Option<Tensor>) {
         let (_, d) = self.translation.pre_tanh(z, train);
         match &self.skip {
             Some((gain, offset)) => {
                 let skip = ((x * RESIDUAL_GAIN).atanh() * gain + offset).to_kind(d.kind());
-                (d + skip).tanh()
+                let tone = skip.detach().tanh();
+                ((d + skip).tanh(), Some(tone))
             }
-            None => d.tanh(),
+            None => (d.tanh(), None),
         }
     }
 

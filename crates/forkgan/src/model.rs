@@ -48,6 +48,7 @@ pub struct StepLosses {
     pub perceptual: f64,
     pub classifier_adv: f64,
     pub identity: f64,
+    pub change: f64,
     pub d_translation: f64,
     pub d_reconstruction: f64,
     pub d_refinement: f64,
@@ -55,7 +56,7 @@ pub struct StepLosses {
 }
 
 impl StepLosses {
-    pub fn named(&self) -> [(&'static str, f64); 11] {
+    pub fn named(&self) -> [(&'static str, f64); 12] {
         [
             ("loss/g_total", self.g_total),
             ("loss/g_adv", self.g_adv),
@@ -64,6 +65,7 @@ impl StepLosses {
             ("loss/perceptual", self.perceptual),
             ("loss/classifier_adv", self.classifier_adv),
             ("loss/identity", self.identity),
+            ("loss/change", self.change),
             ("loss/d_translation", self.d_translation),
             ("loss/d_reconstruction", self.d_reconstruction),
             ("loss/d_refinement", self.d_refinement),
@@ -244,6 +246,7 @@ impl ForkGan {
             perceptual,
             classifier_adv,
             identity,
+            change,
             g_total,
         } = pass;
         let fakes = [&fake_y, &fake_x, &rec_y, &rec_x, &refine_y, &refine_x];
@@ -300,6 +303,7 @@ impl ForkGan {
             perceptual: s(&perceptual),
             classifier_adv: s(&classifier_adv),
             identity: s(&identity),
+            change: s(&change),
             d_translation: d_losses[0],
             d_reconstruction: d_losses[1],
             d_refinement: d_losses[2],
@@ -321,10 +325,10 @@ impl ForkGan {
         let cfg = &self.cfg;
         // Forward, both directions. The reconstruction decoders also return their noisy input.
         let z_x = self.g_xy.encoder.forward(x);
-        let fake_y = self.g_xy.translation_of(x, &z_x, true);
+        let (fake_y, tone_y) = self.g_xy.translation_and_tone_match(x, &z_x, true);
         let (zn_x, rec_x) = self.g_xy.reconstruction.forward_noisy(&z_x, true);
         let z_y = self.g_yx.encoder.forward(y);
-        let fake_x = self.g_yx.translation_of(y, &z_y, true);
+        let (fake_x, tone_x) = self.g_yx.translation_and_tone_match(y, &z_y, true);
         let (zn_y, rec_y) = self.g_yx.reconstruction.forward_noisy(&z_y, true);
         let zt_x = self.g_yx.encoder.forward(&fake_y);
         let cyc_x = self.g_yx.translation_of(&fake_y, &zt_x, true);
@@ -374,7 +378,13 @@ impl ForkGan {
         } else {
             Tensor::zeros([], (tch::Kind::Float, self.device))
         };
-        let g_total = &g_adv + &cycle + &reconstruction + &perceptual + &classifier_adv + &identity;
+        let change = match (&tone_y, &tone_x) {
+            (Some(ty), Some(tx)) if cfg.lambda_change > 0.0 => {
+                (losses::l1(&fake_y, ty) + losses::l1(&fake_x, tx)) * cfg.lambda_change
+            }
+            _ => Tensor::zeros([], (tch::Kind::Float, self.device)),
+        };
+        let g_total = &g_adv + &cycle + &reconstruction + &perceptual + &classifier_adv + &identity + &change;
         GeneratorPass {
             fake_y,
             fake_x,
@@ -391,6 +401,7 @@ impl ForkGan {
             perceptual,
             classifier_adv,
             identity,
+            change,
             g_total,
         }
     }
@@ -483,6 +494,7 @@ struct GeneratorPass {
     perceptual: Tensor,
     classifier_adv: Tensor,
     identity: Tensor,
+    change: Tensor,
     g_total: Tensor,
 }
 

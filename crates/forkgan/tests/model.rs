@@ -109,6 +109,70 @@ fn a_residual_translation_is_the_tone_matched_input_plus_the_decoders_change() {
 }
 
 #[test]
+fn the_change_loss_is_the_l1_from_each_translation_to_its_inputs_tone_match() {
+    use tch::nn::Module;
+    let cfg = ForkGanConfig {
+        translation_residual: true,
+        lambda_change: 2.5,
+        pool_size: 2,
+        ..ForkGanConfig::tiny()
+    };
+    assert!(cfg.validate().is_ok());
+    let e = ForkGanConfig { lambda_change: 1.0, ..ForkGanConfig::tiny() }.validate().unwrap_err();
+    assert!(e.contains("lambda_change") && e.contains("translation_residual"), "{e}");
+    let (h, w) = (cfg.height as i64, cfg.width as i64);
+    let _g = rng_lock();
+    let set = |model: &ForkGan, prefix: &str, value: f64| {
+        tch::no_grad(|| {
+            for (n, t) in model.vs_g.variables() {
+                if n.contains(prefix) {
+                    let _ = t.shallow_clone().fill_(value);
+                }
+            }
+        })
+    };
+    let (x, y) = common::images(5, 1, h, w);
+
+    // The skip at 0 (gain 0, offset 0): each tone match is tanh(0) = 0, so the loss is
+    // λ · (mean |x→y| + mean |y→x|), read off the step's own translations.
+    tch::manual_seed(3);
+    let mut model = ForkGan::new(&cfg, Device::Cpu);
+    set(&model, ".model_skip.", 0.0);
+    let (losses, v) = model.train_step(&x, &y, 0, 1e-3);
+    let mean_abs = |t: &Tensor| t.abs().mean(Kind::Double).double_value(&[]);
+    let want = 2.5 * (mean_abs(&v.rows[0][1]) + mean_abs(&v.rows[1][1]));
+    assert!(want > 0.1, "{want}");
+    assert!((losses.change - want).abs() < 1e-5 * want, "{} vs {want}", losses.change);
+    assert_eq!(losses.named()[7], ("loss/change", losses.change));
+
+    // Both translation decoders at 0 (d = 0): each translation is its tone match, tanh(0.5·atanh(0.99x) − 0.3)
+    // here, far from 0, and the loss vanishes.
+    tch::manual_seed(3);
+    let mut model = ForkGan::new(&cfg, Device::Cpu);
+    set(&model, ".model_rec.", 0.0);
+    set(&model, ".model_skip.weight", 0.5);
+    set(&model, ".model_skip.bias", -0.3);
+    let z = model.g_xy.encoder.forward(&x);
+    let (t, tone) = tch::no_grad(|| model.g_xy.translation_and_tone_match(&x, &z, true));
+    let tone = tone.expect("a residual generator has a tone match");
+    assert!((&t - &tone).abs().max().double_value(&[]) < 1e-7);
+    let expect = ((&x * 0.99).atanh() * 0.5 - 0.3).tanh();
+    assert!((&tone - expect).abs().max().double_value(&[]) < 1e-6);
+    let (losses, v) = model.train_step(&x, &y, 0, 1e-3);
+    assert!(mean_abs(&v.rows[0][1]) > 0.1 && mean_abs(&v.rows[1][1]) > 0.1);
+    assert!(losses.change.abs() < 1e-7, "{}", losses.change);
+
+    // The tone match is detached: the loss moves the decoder, not the skip.
+    let z = model.g_xy.encoder.forward(&x);
+    let (t, tone) = model.g_xy.translation_and_tone_match(&x, &z, true);
+    assert!(t.requires_grad() && !tone.unwrap().requires_grad());
+    // Without the option there is no tone match to measure against.
+    let plain = VarStore::new(Device::Cpu);
+    let g = Generator::new(&(plain.root() / "netG_A"), &ForkGanConfig::tiny());
+    assert!(g.translation_and_tone_match(&x, &g.encoder.forward(&x), false).1.is_none());
+}
+
+#[test]
 fn stopped_and_resumed_training_is_bit_identical() {
     let cfg = ForkGanConfig { pool_size: 2, ..ForkGanConfig::tiny() };
     let _g = rng_lock();
