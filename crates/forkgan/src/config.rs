@@ -173,10 +173,11 @@ pub struct ForkGanConfig {
     /// predicts a change to its input image in tanh's pre-activation space,
     /// t = tanh(d + gain·atanh(0.99·x) + offset) instead of t = tanh(d), with a per-channel gain
     /// and offset (`model_skip.weight`, `.bias`) that a new run starts at the tone match of its
-    /// two training sets. So the scene's fine structure need not pass the ¼-size latent (a
-    /// global skip, as in EnlightenGAN). The reconstruction decoders keep the plain form, so the
-    /// encoder still has to encode the scene. The port has no skip: such checkpoints do not
-    /// convert to it.
+    /// two training sets (up to 1,024 images of each), and the decoder's final conv plain and
+    /// started at zero, so a new translator is exactly that tone curve and d grows from 0. So
+    /// the scene's fine structure need not pass the ¼-size latent (a global skip, as in
+    /// EnlightenGAN). The reconstruction decoders keep the plain form, so the encoder still has
+    /// to encode the scene. The port has no skip: such checkpoints do not convert to it.
     #[serde(default)]
     pub translation_residual: bool,
     /// Whether the perceptual loss and the classifier see the noisy latent z ⊕ ν (TF) instead of

@@ -2,6 +2,8 @@
 //! each translation against its physically rendered twin — next to two baselines computed in the
 //! same run: the untranslated day image, and a per-channel histogram match of the day image to
 //! the target domain. A translator that cannot beat the histogram match has learned nothing.
+//! A residual translator (`translation_residual`) is also scored with its decoder switched off
+//! (its own tone curve alone), so the report shows what the GAN's change adds to that curve.
 use crate::model::Translator;
 use anyhow::{bail, Context};
 use md4all_dataset::augment::{self, Crop, Planar};
@@ -113,6 +115,9 @@ pub struct EvalReport {
     pub forkgan: Scores,
     pub untranslated: Scores,
     pub histogram_match: Scores,
+    /// A residual translator's own tone curve alone (its skip, the decoder's change off).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tone_curve: Option<Scores>,
     pub beats_baselines: bool,
     pub verdict: String,
 }
@@ -120,16 +125,45 @@ pub struct EvalReport {
 impl EvalReport {
     pub fn markdown(&self) -> String {
         let row = |name: &str, s: &Scores| format!("| {name} | {:.2} | {:.4} |\n", s.psnr, s.ssim);
+        let tone = self
+            .tone_curve
+            .as_ref()
+            .map_or(String::new(), |t| row("its own tone curve alone (decoder off)", t));
         format!(
-            "Translation quality day-clear → {} on {} oracle pairs of the synthetic world\n\n| translation | PSNR (dB) ↑ | SSIM ↑ |\n|---|---|---|\n{}{}{}\n{}\n",
+            "Translation quality day-clear → {} on {} oracle pairs of the synthetic world\n\n| translation | PSNR (dB) ↑ | SSIM ↑ |\n|---|---|---|\n{}{}{}{}\n{}\n",
             self.condition,
             self.pairs,
             row("ForkGAN", &self.forkgan),
+            tone,
             row("untranslated day image", &self.untranslated),
             row("histogram match to the domain", &self.histogram_match),
             self.verdict
         )
     }
+}
+
+/// Whether the translator `g` beats both baselines (untranslated `u`, histogram match `h`) on
+/// PSNR and SSIM, and the report's verdict; with a residual translator's own tone curve, also
+/// what its decoder's change adds to it.
+pub fn verdict(g: &Scores, u: &Scores, h: &Scores, tone: Option<&Scores>) -> (bool, String) {
+    let beats = g.psnr > u.psnr.max(h.psnr) && g.ssim > u.ssim.max(h.ssim);
+    let mut v = if beats {
+        "ForkGAN beats both baselines on PSNR and SSIM.".to_string()
+    } else {
+        "ForkGAN does NOT beat both baselines: as a translator it has learned nothing a histogram match does not give (train longer, or wider).".to_string()
+    };
+    if let Some(t) = tone {
+        let (dp, ds) = (g.psnr - t.psnr, g.ssim - t.ssim);
+        v.push_str(&if dp > 0.0 && ds > 0.0 {
+            format!(" Its decoder's change adds {dp:+.2} dB and {ds:+.4} SSIM to its own tone curve.")
+        } else {
+            format!(
+                " Its decoder's change does NOT improve on its own tone curve in both ({dp:+.2} dB, {ds:+.4} SSIM): \
+                 what it beats, the tone curve beats."
+            )
+        });
+    }
+    (beats, v)
 }
 
 fn to_tensor(p: &Planar) -> Tensor {
@@ -160,40 +194,46 @@ pub fn evaluate(
             world.display()
         );
     }
-    let (mut g, mut u, mut h) = (Scores::default(), Scores::default(), Scores::default());
+    let residual = tr.cfg.translation_residual;
+    let (mut g, mut u, mut h, mut c) =
+        (Scores::default(), Scores::default(), Scores::default(), Scores::default());
+    // The 8-bit image `translate` would write, [3, H, W] in [0, 1], from [1, 3, H, W] in [−1, 1].
+    let eight_bit = |t: Tensor| {
+        let t = ((t + 1.0) / 2.0).clamp(0.0, 1.0).squeeze_dim(0).to_device(tch::Device::Cpu);
+        (t * 255.0).round() / 255.0
+    };
     for s in &pairs {
         let (day, _) = augment::load(&train.resolve(&s.image), &Crop::default(), s.width, s.height)?;
         let (oracle, _) =
             augment::load(&train.resolve(&s.translations[&condition]), &Crop::default(), s.width, s.height)?;
         let (d, o) = (to_tensor(&day), to_tensor(&oracle));
         let x = d.unsqueeze(0).to_device(tr.device) * 2.0 - 1.0;
-        let t = tch::no_grad(|| crate::generator::translate_any_size(&tr.generator, &x));
-        // The 8-bit image `translate` would write.
-        let t = ((t + 1.0) / 2.0).clamp(0.0, 1.0).squeeze_dim(0).to_device(tch::Device::Cpu);
-        let t = (t * 255.0).round() / 255.0;
+        let t = eight_bit(tch::no_grad(|| crate::generator::translate_any_size(&tr.generator, &x)));
         let m = to_tensor(&target.match_image(&day));
         for (acc, img) in [(&mut g, &t), (&mut u, &d), (&mut h, &m)] {
             acc.psnr += psnr(img, &o);
             acc.ssim += ssim(img, &o);
         }
+        if let Some(tone) = tch::no_grad(|| tr.generator.tone_curve(&x)) {
+            let tone = eight_bit(tone);
+            c.psnr += psnr(&tone, &o);
+            c.ssim += ssim(&tone, &o);
+        }
     }
     let n = pairs.len() as f64;
-    for acc in [&mut g, &mut u, &mut h] {
+    for acc in [&mut g, &mut u, &mut h, &mut c] {
         acc.psnr /= n;
         acc.ssim /= n;
     }
-    let beats = g.psnr > u.psnr.max(h.psnr) && g.ssim > u.ssim.max(h.ssim);
-    let verdict = if beats {
-        "ForkGAN beats both baselines on PSNR and SSIM.".to_string()
-    } else {
-        "ForkGAN does NOT beat both baselines: as a translator it has learned nothing a histogram match does not give (train longer, or wider).".to_string()
-    };
+    let tone_curve = residual.then_some(c);
+    let (beats, verdict) = verdict(&g, &u, &h, tone_curve.as_ref());
     Ok(EvalReport {
         condition,
         pairs: pairs.len(),
         forkgan: g,
         untranslated: u,
         histogram_match: h,
+        tone_curve,
         beats_baselines: beats,
         verdict,
     })
@@ -217,6 +257,25 @@ mod tests {
         let x = Tensor::rand([3, 20, 24], (Kind::Float, tch::Device::Cpu));
         assert!((ssim(&x, &x) - 1.0).abs() < 1e-5);
         assert!(ssim(&x, &(1.0 - &x)) < 0.0, "an inverted image anti-correlates");
+    }
+
+    #[test]
+    fn the_verdict_compares_with_both_baselines_and_a_residual_translators_own_tone_curve() {
+        let sc = |psnr, ssim| Scores { psnr, ssim };
+        let (u, h) = (sc(11.0, 0.33), sc(15.4, 0.47));
+        let (beats, v) = verdict(&sc(16.0, 0.50), &u, &h, None);
+        assert!(beats && v == "ForkGAN beats both baselines on PSNR and SSIM.", "{v}");
+        // Better PSNR than both but not SSIM: not beaten.
+        let (beats, v) = verdict(&sc(16.0, 0.46), &u, &h, None);
+        assert!(!beats && v.contains("does NOT beat both baselines"), "{v}");
+        // The decoder's share over its own tone curve, signed.
+        let (beats, v) = verdict(&sc(16.0, 0.50), &u, &h, Some(&sc(15.5, 0.49)));
+        assert!(beats && v.ends_with("adds +0.50 dB and +0.0100 SSIM to its own tone curve."), "{v}");
+        let (beats, v) = verdict(&sc(16.0, 0.50), &u, &h, Some(&sc(16.25, 0.49)));
+        assert!(
+            beats && v.contains("does NOT improve on its own tone curve in both (-0.25 dB, +0.0100 SSIM)"),
+            "{v}"
+        );
     }
 
     #[test]

@@ -152,6 +152,14 @@ impl Stage {
         Self { conv, norm: None }
     }
 
+    /// The residual translation's final 7×7 conv to RGB: plain, no bias, started at zero, so a
+    /// new translator is exactly its skip's tone match and the decoder's change d grows from 0
+    /// (a demodulated conv normalizes its weight and cannot start at zero).
+    fn zero_head(p: &nn::Path, index: i64, cfg: &ForkGanConfig, c_in: i64) -> Self {
+        let conv = Conv::new(&(p / index), c_in, 3, 7, 1, 1, Padding::Valid, cfg.init).zeroed();
+        Self { conv: StageConv::Plain(conv), norm: None }
+    }
+
     fn forward(&self, x: &Tensor) -> Tensor {
         let y = match &self.conv {
             StageConv::Demod(c) => c.forward(x),
@@ -270,7 +278,11 @@ impl Decoder {
             blocks,
             up1: Stage::up(p, base + 2, cfg, 4 * g, 2 * g),
             up2: Stage::up(p, base + 7, cfg, 2 * g, g),
-            head: Stage::head(p, base + 11, cfg, g, false),
+            head: if cfg.translation_residual {
+                Stage::zero_head(p, base + 11, cfg, g)
+            } else {
+                Stage::head(p, base + 11, cfg, g, false)
+            },
             upsample: cfg.upsample,
             noise_std: 0.0,
         }
@@ -391,6 +403,13 @@ impl Generator {
             }
             None => (d.tanh(), None),
         }
+    }
+
+    /// With `translation_residual`, the skip alone, tanh(gain·atanh(0.99·x) + offset): the
+    /// translator's own global tone curve with its decoder's change switched off (what
+    /// `forkgan eval` scores the decoder against). None for the plain form. [B, 3, H, W].
+    pub fn tone_curve(&self, x: &Tensor) -> Option<Tensor> {
+        self.skip.as_ref().map(|(gain, offset)| ((x * RESIDUAL_GAIN).atanh() * gain + offset).tanh())
     }
 
     /// Sets the residual skip to the affine map in atanh space that takes the per-channel

@@ -105,6 +105,14 @@ impl Conv {
         Self { weight: weight(p, &[c_out, c_in, k, k], init), k, stride, dilation, padding }
     }
 
+    /// The same conv with its weight set to zero (a residual branch that starts silent).
+    pub fn zeroed(self) -> Self {
+        tch::no_grad(|| {
+            let _ = self.weight.shallow_clone().zero_();
+        });
+        self
+    }
+
     /// Shapes: [B, C_in, H, W] -> [B, C_out, H', W'] (⌈H/s⌉ × ⌈W/s⌉ under `Same`).
     pub fn forward(&self, x: &Tensor) -> Tensor {
         let (x, pad) = match self.padding {

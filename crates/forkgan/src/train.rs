@@ -130,27 +130,57 @@ impl Stream {
     }
 }
 
-/// Images a residual translator's initial tone match reads from each domain.
-const TONE_IMAGES: usize = 64;
+/// Images a residual translator's initial tone match reads from each domain: the whole set when
+/// it is smaller (a 64-image sample moved the start's PSNR by 0.2 dB between seeds).
+const TONE_IMAGES: usize = 1024;
 
 /// Per-channel mean and std of atanh(0.99·x) (x in [−1, 1]) over up to [`TONE_IMAGES`] of a
-/// domain's training crops: what the residual translation's skip starts from.
+/// domain's training crops, read one at a time: what the residual translation's skip starts from.
 fn tone_stats(m: &Manifest, cfg: &ForkGanConfig) -> anyhow::Result<[[f64; 3]; 2]> {
     let one = ForkGanConfig { batch_size: 1, flip_probability: 0.0, ..cfg.clone() };
     let mut s = Stream::new(m.clone(), &one, cfg.seed ^ 0x70E, 0)?;
-    let n = m.samples.len().min(TONE_IMAGES);
-    let xs: Vec<Tensor> = (0..n).map(|_| s.next()).collect::<anyhow::Result<_>>()?;
-    Ok(tone_stats_of(&Tensor::cat(&xs, 0)))
+    let mut sums = ToneSums::default();
+    for _ in 0..m.samples.len().min(TONE_IMAGES) {
+        sums.add(&s.next()?);
+    }
+    Ok(sums.stats())
+}
+
+/// Running per-channel count, sum and sum of squares of atanh(0.99·(2u − 1)), in f64.
+#[derive(Debug, Default)]
+struct ToneSums {
+    n: f64,
+    sum: [f64; 3],
+    squares: [f64; 3],
+}
+
+impl ToneSums {
+    /// Adds a batch `u` of images in [0, 1], [B, 3, H, W].
+    fn add(&mut self, u: &Tensor) {
+        let t = (u * 2.0 - 1.0).clamp(-1.0, 1.0) * crate::generator::RESIDUAL_GAIN;
+        let t = t.to_kind(tch::Kind::Double).atanh().transpose(0, 1).reshape([3, -1]);
+        let (sum, squares) = (t.sum_dim_intlist(1, false, None), t.square().sum_dim_intlist(1, false, None));
+        self.n += t.size()[1] as f64;
+        for c in 0..3 {
+            self.sum[c] += sum.double_value(&[c as i64]);
+            self.squares[c] += squares.double_value(&[c as i64]);
+        }
+    }
+
+    /// [[mean; 3], [std; 3]] (population std).
+    fn stats(&self) -> [[f64; 3]; 2] {
+        let mean = self.sum.map(|s| s / self.n);
+        let std = [0, 1, 2].map(|c| (self.squares[c] / self.n - mean[c] * mean[c]).max(0.0).sqrt());
+        [mean, std]
+    }
 }
 
 /// Per-channel [mean, std] (population std) of atanh(0.99·(2u − 1)) over a batch `u` of
 /// images in [0, 1]. Shapes: [B, 3, H, W] -> [[mean; 3], [std; 3]].
 pub fn tone_stats_of(u: &Tensor) -> [[f64; 3]; 2] {
-    let t = (u * 2.0 - 1.0).clamp(-1.0, 1.0) * crate::generator::RESIDUAL_GAIN;
-    let t = t.to_kind(tch::Kind::Double).atanh().transpose(0, 1).reshape([3, -1]);
-    let (mean, std) = (t.mean_dim(1, false, None), t.std_dim(1, false, false));
-    let v = |x: &Tensor| [0, 1, 2].map(|c| x.double_value(&[c]));
-    [v(&mean), v(&std)]
+    let mut sums = ToneSums::default();
+    sums.add(u);
+    sums.stats()
 }
 
 /// Options of one `forkgan train` call.
@@ -423,6 +453,14 @@ mod tests {
         for c in 0..3 {
             assert!((mean[c] - want[0][c]).abs() < 1e-6, "mean {c}: {mean:?}");
             assert!((std[c] - want[1][c]).abs() < 1e-6, "std {c}: {std:?}");
+        }
+        // One image at a time, as `tone_stats` reads a set, gives the same.
+        let mut sums = ToneSums::default();
+        sums.add(&u.get(0).unsqueeze(0));
+        sums.add(&u.get(1).unsqueeze(0));
+        let [m1, s1] = sums.stats();
+        for c in 0..3 {
+            assert!((m1[c] - want[0][c]).abs() < 1e-6 && (s1[c] - want[1][c]).abs() < 1e-6, "{m1:?} {s1:?}");
         }
     }
 }

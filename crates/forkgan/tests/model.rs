@@ -70,17 +70,20 @@ fn a_residual_translation_is_the_tone_matched_input_plus_the_decoders_change() {
     common::assert_translation_handles_odd_sizes(&g);
     // Without the option the port's layout has no skip.
     let plain = VarStore::new(Device::Cpu);
-    let _ = Generator::new(&(plain.root() / "netG_A"), &ForkGanConfig::tiny());
+    let pg = Generator::new(&(plain.root() / "netG_A"), &ForkGanConfig::tiny());
     assert!(plain.variables().keys().all(|k| !k.contains("model_skip")));
+    assert!(pg.tone_curve(&Tensor::zeros([1, 3, 4, 4], (Kind::Float, Device::Cpu))).is_none());
 
-    // A translation decoder of zeros: d = 0, so at init t = tanh(atanh(0.99·x)) = 0.99·x.
-    tch::no_grad(|| {
-        for (n, t) in &vars {
-            if n.starts_with("netG_A.model_rec.") {
-                let _ = t.shallow_clone().zero_();
-            }
-        }
-    });
+    // The translation decoder's final conv starts at zero: d = 0, so a new translator is its
+    // skip alone, at init t = tanh(atanh(0.99·x)) = 0.99·x, whatever the seed.
+    let heads: Vec<&Tensor> = vars
+        .iter()
+        .filter(|(n, t)| n.starts_with("netG_A.model_rec.") && t.size()[0] == 3)
+        .map(|(_, t)| t)
+        .collect();
+    assert_eq!(heads.len(), 1);
+    assert_eq!(heads[0].size(), [3, 4, 7, 7], "a plain head, not demodulated");
+    assert_eq!(heads[0].abs().max().double_value(&[]), 0.0);
     let x = Tensor::full([1, 3, 16, 16], 0.5, (Kind::Float, Device::Cpu));
     let _ = x.narrow(2, 8, 8).fill_(-0.25);
     let t = tch::no_grad(|| g.translate(&x));
@@ -106,6 +109,9 @@ fn a_residual_translation_is_the_tone_matched_input_plus_the_decoders_change() {
             assert!((got - v).abs() < 1e-5, "channel {c} row {row}: {got} vs {v}");
         }
     }
+    // With its decoder still at zero, the translator is its own tone curve.
+    let curve = tch::no_grad(|| g.tone_curve(&x)).expect("a residual generator has a tone curve");
+    assert!((curve - t).abs().max().double_value(&[]) < 1e-7);
 }
 
 #[test]
@@ -134,10 +140,18 @@ fn the_change_loss_is_the_l1_from_each_translation_to_its_inputs_tone_match() {
     let (x, y) = common::images(5, 1, h, w);
 
     // The skip at 0 (gain 0, offset 0): each tone match is tanh(0) = 0, so the loss is
-    // λ · (mean |x→y| + mean |y→x|), read off the step's own translations.
+    // λ · (mean |x→y| + mean |y→x|), read off the step's own translations. The decoders' final
+    // convs (which start at zero) get random weights, so that the translations are not 0.
     tch::manual_seed(3);
     let mut model = ForkGan::new(&cfg, Device::Cpu);
     set(&model, ".model_skip.", 0.0);
+    tch::no_grad(|| {
+        for (n, t) in model.vs_g.variables() {
+            if n.contains(".model_rec.") && t.size()[0] == 3 {
+                let _ = t.shallow_clone().copy_(&(t.randn_like() * 0.05));
+            }
+        }
+    });
     let (losses, v) = model.train_step(&x, &y, 0, 1e-3);
     let mean_abs = |t: &Tensor| t.abs().mean(Kind::Double).double_value(&[]);
     let want = 2.5 * (mean_abs(&v.rows[0][1]) + mean_abs(&v.rows[1][1]));
