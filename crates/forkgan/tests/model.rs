@@ -148,7 +148,7 @@ fn the_change_loss_is_the_l1_from_each_translation_to_its_inputs_tone_match() {
     tch::no_grad(|| {
         for (n, t) in model.vs_g.variables() {
             if n.contains(".model_rec.") && t.size()[0] == 3 {
-                let _ = t.shallow_clone().copy_(&(t.randn_like() * 0.05));
+                t.shallow_clone().copy_(&(t.randn_like() * 0.05));
             }
         }
     });
