@@ -395,9 +395,9 @@ impl Generator {
         train: bool,
     ) -> (Tensor, Option<Tensor>) {
         let (_, d) = self.translation.pre_tanh(z, train);
-        match &self.skip {
-            Some((gain, offset)) => {
-                let skip = ((x * RESIDUAL_GAIN).atanh() * gain + offset).to_kind(d.kind());
+        match self.skip_of(x) {
+            Some(skip) => {
+                let skip = skip.to_kind(d.kind());
                 let tone = skip.detach().tanh();
                 ((d + skip).tanh(), Some(tone))
             }
@@ -405,11 +405,16 @@ impl Generator {
         }
     }
 
+    /// With `translation_residual`, the skip's pre-activation gain·atanh(0.99·x) + offset.
+    fn skip_of(&self, x: &Tensor) -> Option<Tensor> {
+        self.skip.as_ref().map(|(gain, offset)| (x * RESIDUAL_GAIN).atanh() * gain + offset)
+    }
+
     /// With `translation_residual`, the skip alone, tanh(gain·atanh(0.99·x) + offset): the
     /// translator's own global tone curve with its decoder's change switched off (what
     /// `forkgan eval` scores the decoder against). None for the plain form. [B, 3, H, W].
     pub fn tone_curve(&self, x: &Tensor) -> Option<Tensor> {
-        self.skip.as_ref().map(|(gain, offset)| ((x * RESIDUAL_GAIN).atanh() * gain + offset).tanh())
+        self.skip_of(x).map(|skip| skip.tanh())
     }
 
     /// Sets the residual skip to the affine map in atanh space that takes the per-channel
