@@ -223,6 +223,15 @@ pub struct ForkGanConfig {
     /// sky) costs in proportion to its size. 0 (off).
     #[serde(default)]
     pub lambda_change: f64,
+    /// Our departure, 0 in the paper presets: λ of the saturation guard, the mean of
+    /// relu(|a| − 3) over every generator output's pre-tanh activation a (translations,
+    /// reconstructions, cycles, refinements). Without normalization a decoder's activations can
+    /// jump so far that its tanh output is one flat colour (the night reconstruction went black
+    /// within 110 demo steps), its gradient vanishes and Adam's long memory of earlier gradients
+    /// keeps it dead. The guard is 0 while |a| ≤ 3 (|tanh a| ≤ 0.995) and pulls a saturated
+    /// output back at a rate that does not vanish. 0 (off).
+    #[serde(default)]
+    pub lambda_saturation: f64,
     /// Adam learning rate. md4all (port README with --norm none): 1e-4, official: 2e-4.
     pub lr: f64,
     pub beta1: f64,
@@ -291,6 +300,7 @@ impl ForkGanConfig {
             lambda_cls: 1.0,
             lambda_identity: 0.0,
             lambda_change: 0.0,
+            lambda_saturation: 0.0,
             lr: 1e-4,
             beta1: 0.5,
             beta2: 0.999,
@@ -380,7 +390,9 @@ impl ForkGanConfig {
     }
 
     /// The md4all architecture narrowed for the CPU demo (compute-budget.md): ngf/ndf 16,
-    /// 64×192, 2 discriminator scales.
+    /// 64×192, 2 discriminator scales, md4all's Adam 1e-4. (At 2e-4 the night encoder's latent
+    /// scale swung up to ×5 from one step to the next, its reconstruction saturated to black in
+    /// 3 of 4 runs of 150 demo steps, in one for good, and the decoder's change added less.)
     pub fn demo() -> Self {
         Self {
             preset: "demo".into(),
@@ -391,7 +403,6 @@ impl ForkGanConfig {
             load_width: 192,
             height: 64,
             width: 192,
-            lr: 2e-4,
             n_epochs: 4,
             n_epochs_decay: 4,
             log_every: 10,
@@ -461,6 +472,9 @@ impl ForkGanConfig {
                  measures a translation against the residual skip's tone match)",
                 self.lambda_change
             ));
+        }
+        if self.lambda_saturation < 0.0 || self.lambda_saturation.is_nan() {
+            return Err(format!("lambda_saturation = {}: must not be negative", self.lambda_saturation));
         }
         if self.disc_scales < 1 {
             return Err(format!("disc_scales = {}: must be at least 1", self.disc_scales));

@@ -325,8 +325,8 @@ impl Decoder {
         (input, pre.tanh())
     }
 
-    /// [`Self::forward_noisy`] before the final tanh.
-    fn pre_tanh(&self, z: &Tensor, train: bool) -> (Tensor, Tensor) {
+    /// [`Self::forward_noisy`] before the final tanh: the noisy input and the pre-activation.
+    pub fn pre_tanh(&self, z: &Tensor, train: bool) -> (Tensor, Tensor) {
         let input = self.noise(z.shallow_clone(), train);
         let mut h = input.shallow_clone();
         for (i, b) in self.blocks.iter().enumerate() {
@@ -394,14 +394,21 @@ impl Generator {
         z: &Tensor,
         train: bool,
     ) -> (Tensor, Option<Tensor>) {
+        let (pre, tone) = self.translation_pre(x, z, train);
+        (pre.tanh(), tone)
+    }
+
+    /// [`Self::translation_and_tone_match`] before the translation's tanh: the pre-activation
+    /// d (+ the skip's gain·atanh(0.99·x) + offset) and the detached tone match.
+    pub fn translation_pre(&self, x: &Tensor, z: &Tensor, train: bool) -> (Tensor, Option<Tensor>) {
         let (_, d) = self.translation.pre_tanh(z, train);
         match self.skip_of(x) {
             Some(skip) => {
                 let skip = skip.to_kind(d.kind());
                 let tone = skip.detach().tanh();
-                ((d + skip).tanh(), Some(tone))
+                (d + skip, Some(tone))
             }
-            None => (d.tanh(), None),
+            None => (d, None),
         }
     }
 

@@ -46,6 +46,15 @@ pub fn l1(a: &Tensor, b: &Tensor) -> Tensor {
     (a - b).abs().mean(Kind::Float)
 }
 
+/// The pre-activation bound of the saturation guard: tanh(3) = 0.995.
+pub const SATURATION_BOUND: f64 = 3.0;
+
+/// The saturation guard of one generator output: mean(relu(|a| − 3)) over its pre-tanh
+/// activation `a`, 0 while every |tanh a| ≤ 0.995; its gradient does not vanish where tanh's does.
+pub fn saturation(pre: &Tensor) -> Tensor {
+    (pre.abs() - SATURATION_BOUND).relu().mean(Kind::Float)
+}
+
 /// The channel mean m(z) of a latent: [B, C, h, w] -> [B, 1, h, w].
 pub fn channel_mean(z: &Tensor) -> Tensor {
     z.mean_dim([1i64].as_slice(), true, Kind::Float)
@@ -132,6 +141,21 @@ mod tests {
         let z = t(&[1.0, 2.0, 3.0, 4.0], &[1, 2, 1, 2]);
         let zt = t(&[0.0, 6.0, 2.0, 4.0], &[1, 2, 1, 2]);
         assert!((value(&perceptual_loss(&z, &zt)) - 1.5).abs() < 1e-7);
+    }
+
+    #[test]
+    fn the_saturation_guard_matches_hand_values_and_its_gradient_does_not_vanish() {
+        // relu(|a| − 3) of [−5, −3, 0, 2.9, 3.5, 10] = [2, 0, 0, 0, 0.5, 7]: mean 9.5/6.
+        let a = t(&[-5.0, -3.0, 0.0, 2.9, 3.5, 10.0], &[1, 1, 2, 3]).set_requires_grad(true);
+        let g = saturation(&a);
+        assert!((value(&g) - 9.5 / 6.0).abs() < 1e-6);
+        g.backward();
+        // ±1/6 where |a| > 3, whatever tanh′(a) is there (tanh′(10) ≈ 8e-9).
+        let grad = Vec::<f32>::try_from(a.grad().flatten(0, -1)).unwrap();
+        let want = [-1.0 / 6.0, 0.0, 0.0, 0.0, 1.0 / 6.0, 1.0 / 6.0];
+        assert!(grad.iter().zip(want).all(|(g, w)| (*g as f64 - w).abs() < 1e-7), "{grad:?}");
+        // Nothing within the bound.
+        assert_eq!(value(&saturation(&t(&[-2.99, 0.5, 3.0], &[1, 3]))), 0.0);
     }
 
     #[test]

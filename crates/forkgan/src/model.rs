@@ -49,6 +49,7 @@ pub struct StepLosses {
     pub classifier_adv: f64,
     pub identity: f64,
     pub change: f64,
+    pub saturation: f64,
     pub d_translation: f64,
     pub d_reconstruction: f64,
     pub d_refinement: f64,
@@ -56,7 +57,7 @@ pub struct StepLosses {
 }
 
 impl StepLosses {
-    pub fn named(&self) -> [(&'static str, f64); 12] {
+    pub fn named(&self) -> [(&'static str, f64); 13] {
         [
             ("loss/g_total", self.g_total),
             ("loss/g_adv", self.g_adv),
@@ -66,6 +67,7 @@ impl StepLosses {
             ("loss/classifier_adv", self.classifier_adv),
             ("loss/identity", self.identity),
             ("loss/change", self.change),
+            ("loss/saturation", self.saturation),
             ("loss/d_translation", self.d_translation),
             ("loss/d_reconstruction", self.d_reconstruction),
             ("loss/d_refinement", self.d_refinement),
@@ -247,6 +249,7 @@ impl ForkGan {
             classifier_adv,
             identity,
             change,
+            saturation,
             g_total,
         } = pass;
         let fakes = [&fake_y, &fake_x, &rec_y, &rec_x, &refine_y, &refine_x];
@@ -304,6 +307,7 @@ impl ForkGan {
             classifier_adv: s(&classifier_adv),
             identity: s(&identity),
             change: s(&change),
+            saturation: s(&saturation),
             d_translation: d_losses[0],
             d_reconstruction: d_losses[1],
             d_refinement: d_losses[2],
@@ -324,18 +328,24 @@ impl ForkGan {
     fn generator_pass(&self, x: &Tensor, y: &Tensor) -> GeneratorPass {
         let cfg = &self.cfg;
         // Forward, both directions. The reconstruction decoders also return their noisy input.
+        // Every output is kept before its tanh too, for the saturation guard.
         let z_x = self.g_xy.encoder.forward(x);
-        let (fake_y, tone_y) = self.g_xy.translation_and_tone_match(x, &z_x, true);
-        let (zn_x, rec_x) = self.g_xy.reconstruction.forward_noisy(&z_x, true);
+        let (a_fake_y, tone_y) = self.g_xy.translation_pre(x, &z_x, true);
+        let fake_y = a_fake_y.tanh();
+        let (zn_x, a_rec_x) = self.g_xy.reconstruction.pre_tanh(&z_x, true);
         let z_y = self.g_yx.encoder.forward(y);
-        let (fake_x, tone_x) = self.g_yx.translation_and_tone_match(y, &z_y, true);
-        let (zn_y, rec_y) = self.g_yx.reconstruction.forward_noisy(&z_y, true);
+        let (a_fake_x, tone_x) = self.g_yx.translation_pre(y, &z_y, true);
+        let fake_x = a_fake_x.tanh();
+        let (zn_y, a_rec_y) = self.g_yx.reconstruction.pre_tanh(&z_y, true);
         let zt_x = self.g_yx.encoder.forward(&fake_y);
-        let cyc_x = self.g_yx.translation_of(&fake_y, &zt_x, true);
-        let (ztn_x, refine_y) = self.g_yx.reconstruction.forward_noisy(&zt_x, true);
+        let (a_cyc_x, _) = self.g_yx.translation_pre(&fake_y, &zt_x, true);
+        let (ztn_x, a_refine_y) = self.g_yx.reconstruction.pre_tanh(&zt_x, true);
         let zt_y = self.g_xy.encoder.forward(&fake_x);
-        let cyc_y = self.g_xy.translation_of(&fake_x, &zt_y, true);
-        let (ztn_y, refine_x) = self.g_xy.reconstruction.forward_noisy(&zt_y, true);
+        let (a_cyc_y, _) = self.g_xy.translation_pre(&fake_x, &zt_y, true);
+        let (ztn_y, a_refine_x) = self.g_xy.reconstruction.pre_tanh(&zt_y, true);
+        let pre = [&a_fake_y, &a_fake_x, &a_rec_x, &a_rec_y, &a_cyc_x, &a_cyc_y, &a_refine_y, &a_refine_x];
+        let [rec_x, rec_y, cyc_x, cyc_y, refine_y, refine_x] =
+            [&a_rec_x, &a_rec_y, &a_cyc_x, &a_cyc_y, &a_refine_y, &a_refine_x].map(|a| a.tanh());
         // The latents the perceptual loss and the classifier see: clean (port) or z ⊕ ν (TF).
         let [l_x, l_y, lt_x, lt_y] =
             if cfg.losses_on_noisy_latent { [zn_x, zn_y, ztn_x, ztn_y] } else { [z_x, z_y, zt_x, zt_y] };
@@ -384,7 +394,19 @@ impl ForkGan {
             }
             _ => Tensor::zeros([], (tch::Kind::Float, self.device)),
         };
-        let g_total = &g_adv + &cycle + &reconstruction + &perceptual + &classifier_adv + &identity + &change;
+        let saturation = if cfg.lambda_saturation > 0.0 {
+            pre.iter().map(|a| losses::saturation(a)).sum::<Tensor>() * cfg.lambda_saturation
+        } else {
+            Tensor::zeros([], (tch::Kind::Float, self.device))
+        };
+        let g_total = &g_adv
+            + &cycle
+            + &reconstruction
+            + &perceptual
+            + &classifier_adv
+            + &identity
+            + &change
+            + &saturation;
         GeneratorPass {
             fake_y,
             fake_x,
@@ -402,6 +424,7 @@ impl ForkGan {
             classifier_adv,
             identity,
             change,
+            saturation,
             g_total,
         }
     }
@@ -495,6 +518,7 @@ struct GeneratorPass {
     classifier_adv: Tensor,
     identity: Tensor,
     change: Tensor,
+    saturation: Tensor,
     g_total: Tensor,
 }
 

@@ -323,6 +323,7 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
     let mut last_ck = None;
     let mut last_good = None;
     let mut watch = CollapseWatch::default();
+    let mut rec_watch = CollapseWatch::default();
     let (mut data_s, mut step_s, mut io_s) = (0.0, 0.0, 0.0);
     for step in start..total {
         let epoch = step / steps_per_epoch;
@@ -339,6 +340,21 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
             bail!("step {step}: the losses are not finite ({losses:?}); the last good checkpoint is kept");
         }
         let spread = [&visuals.rows[0][1], &visuals.rows[1][1]].map(|t| t.std(false).double_value(&[]));
+        let rec_spread = [&visuals.rows[0][2], &visuals.rows[1][2]].map(|t| t.std(false).double_value(&[]));
+        // A constant reconstruction is reported once per streak; it can recover, so it does not stop the run.
+        if let Some((d, since)) = rec_watch.observe(step, rec_spread) {
+            if step + 1 - since == COLLAPSE_STEPS {
+                let domain = [Condition::DayClear, rc.data.domain][d];
+                tracing::warn!(
+                    "step {step}: the {domain} reconstruction has been one constant image since step {since} \
+                     (std {:.1e}; its tanh saturated), so the encoder gets no reconstruction gradient while it \
+                     lasts. If it stays so (train/reconstruction_std{} in the logs), train with a lower --lr or \
+                     set lambda_saturation.",
+                    rec_spread[d],
+                    ["", "_back"][d]
+                );
+            }
+        }
         if let Some((direction, since)) = watch.observe(step, spread) {
             let names = [format!("day-clear→{}", rc.data.domain), format!("{}→day-clear", rc.data.domain)];
             let advice = match &last_good {
@@ -373,6 +389,8 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
             values.push(("epoch", epoch as f64));
             values.push(("train/translation_std", spread[0]));
             values.push(("train/translation_std_back", spread[1]));
+            values.push(("train/reconstruction_std", rec_spread[0]));
+            values.push(("train/reconstruction_std_back", rec_spread[1]));
             run.log(done, &values)?;
         }
         if done % cfg.sample_every == 0 || done == total {

@@ -187,6 +187,62 @@ fn the_change_loss_is_the_l1_from_each_translation_to_its_inputs_tone_match() {
 }
 
 #[test]
+fn the_saturation_guard_is_lambda_times_every_outputs_overshoot_beyond_3() {
+    use md4all_forkgan::losses::saturation;
+    use tch::nn::Module;
+    // No latent noise, so that the reconstructions are reproducible outside the step.
+    let cfg = ForkGanConfig { lambda_saturation: 0.5, noise_std: 0.0, pool_size: 2, ..ForkGanConfig::tiny() };
+    assert!(cfg.validate().is_ok());
+    let e = ForkGanConfig { lambda_saturation: -1.0, ..ForkGanConfig::tiny() }.validate().unwrap_err();
+    assert!(e.contains("lambda_saturation"), "{e}");
+    let (h, w) = (cfg.height as i64, cfg.width as i64);
+    let _g = rng_lock();
+    let (x, y) = common::images(7, 1, h, w);
+    tch::manual_seed(4);
+    let mut model = ForkGan::new(&cfg, Device::Cpu);
+    // The day reconstruction decoder's final bias at +20: its outputs (x's reconstruction and
+    // the refinement of y's translation) saturate at +1 everywhere.
+    tch::no_grad(|| {
+        for (n, t) in model.vs_g.variables() {
+            if n.starts_with("netG_A.model_dec.") && n.ends_with(".bias") {
+                let _ = t.shallow_clone().fill_(20.0);
+            }
+        }
+    });
+    // Every output's pre-activation, as the step computes it (before its update).
+    let want = tch::no_grad(|| {
+        let (gx, gy) = (&model.g_xy, &model.g_yx);
+        let (z_x, z_y) = (gx.encoder.forward(&x), gy.encoder.forward(&y));
+        let a_fy = gx.translation_pre(&x, &z_x, true).0;
+        let a_fx = gy.translation_pre(&y, &z_y, true).0;
+        let (fy, fx) = (a_fy.tanh(), a_fx.tanh());
+        let (zt_x, zt_y) = (gy.encoder.forward(&fy), gx.encoder.forward(&fx));
+        let pre = [
+            gx.reconstruction.pre_tanh(&z_x, true).1,
+            gy.reconstruction.pre_tanh(&z_y, true).1,
+            gy.translation_pre(&fy, &zt_x, true).0,
+            gx.translation_pre(&fx, &zt_y, true).0,
+            gy.reconstruction.pre_tanh(&zt_x, true).1,
+            gx.reconstruction.pre_tanh(&zt_y, true).1,
+            a_fy,
+            a_fx,
+        ];
+        0.5 * pre.iter().map(|a| saturation(a).double_value(&[])).sum::<f64>()
+    });
+    // Two saturated outputs of about 20 − 3 each, halved.
+    assert!(want > 10.0, "{want}");
+    let (losses, v) = model.train_step(&x, &y, 0, 1e-3);
+    assert!((losses.saturation - want).abs() < 1e-4 * want, "{} vs {want}", losses.saturation);
+    assert_eq!(losses.named()[8], ("loss/saturation", losses.saturation));
+    assert!(v.rows[0][2].min().double_value(&[]) > 0.999, "the reconstruction is saturated at +1");
+    // It enters the generator's total; without the option it is 0.
+    assert!(losses.g_total > losses.saturation);
+    tch::manual_seed(4);
+    let mut plain = ForkGan::new(&ForkGanConfig { lambda_saturation: 0.0, ..cfg }, Device::Cpu);
+    assert_eq!(plain.train_step(&x, &y, 0, 1e-3).0.saturation, 0.0);
+}
+
+#[test]
 fn stopped_and_resumed_training_is_bit_identical() {
     let cfg = ForkGanConfig { pool_size: 2, ..ForkGanConfig::tiny() };
     let _g = rng_lock();

@@ -175,6 +175,37 @@ fn a_dead_translator_stops_the_run_and_names_the_last_good_checkpoint() {
 }
 
 #[test]
+fn a_dead_reconstruction_is_logged_but_does_not_stop_the_run() {
+    let _g = common::rng_lock();
+    let dir = tempfile::tempdir().unwrap();
+    world(dir.path());
+    // As above, a rate too small to move anything: a constant reconstruction stays constant.
+    let cfg = ForkGanConfig { checkpoint_every: 10, n_epochs: 4, lr: 1e-12, ..ForkGanConfig::tiny() };
+    // A dead day reconstruction decoder: its final 7×7 conv (plain, with bias) all zero, so the
+    // reconstruction is tanh(0) = 0 at every pixel. It can recover in a real run (the encoder
+    // still learns from the translations), so the run goes on past the translation watch's 20 steps.
+    tch::manual_seed(0);
+    let dead = ForkGan::new(&cfg, Device::Cpu);
+    let head = format!("netG_A.model_dec.{}.", cfg.decoder_blocks() + 11);
+    let finals: Vec<(String, tch::Tensor)> = md4all_runtime::checkpoint::named_variables(&dead.vs_g)
+        .into_iter()
+        .filter(|(n, _)| n.starts_with(&head))
+        .collect();
+    assert_eq!(finals.len(), 2, "{:?}", finals.iter().map(|(n, _)| n).collect::<Vec<_>>());
+    tch::no_grad(|| finals.iter().for_each(|(_, t)| drop(t.shallow_clone().zero_())));
+    let ck = dir.path().join("dead.safetensors");
+    dead.save(&ck, 0, &BTreeMap::from([("domain".to_string(), "night".to_string())])).unwrap();
+
+    let rc = common::night_run(dir.path(), cfg);
+    let run = dir.path().join("run");
+    let report = train(Some(rc), &common::train_options(&run, false, Some(ck), 25)).unwrap();
+    assert_eq!(report.steps_done, 25);
+    let spread = metric(&run, "train/reconstruction_std");
+    assert!(spread.len() == 25 && spread.iter().all(|s| *s < 1e-3), "{spread:?}");
+    assert!(metric(&run, "train/reconstruction_std_back").iter().all(|s| *s > 1e-2));
+}
+
+#[test]
 fn a_residual_run_starts_at_the_tone_match_of_its_two_sets_and_resumes_without_redoing_it() {
     let _g = common::rng_lock();
     let dir = tempfile::tempdir().unwrap();
