@@ -157,7 +157,7 @@ pub fn verdict(g: &Scores, u: &Scores, h: &Scores, tone: Option<&Scores>) -> (bo
         v.push_str(&if dp > 0.0 && ds > 0.0 {
             format!(" Its decoder's change adds {dp:+.2} dB and {ds:+.4} SSIM to its own tone curve.")
         } else {
-            format!(" Its decoder's change does NOT improve on its own tone curve in both ({dp:+.2} dB, {ds:+.4} SSIM).")
+            format!(" Its decoder's change moves it from its own tone curve by {dp:+.2} dB and {ds:+.4} SSIM: it does NOT improve both.")
         });
     }
     (beats, v)
@@ -270,7 +270,7 @@ mod tests {
         assert!(beats && v.ends_with("adds +0.50 dB and +0.0100 SSIM to its own tone curve."), "{v}");
         let (beats, v) = verdict(&sc(16.0, 0.50), &u, &h, Some(&sc(16.25, 0.49)));
         assert!(
-            beats && v.ends_with("does NOT improve on its own tone curve in both (-0.25 dB, +0.0100 SSIM)."),
+            beats && v.ends_with("own tone curve by -0.25 dB and +0.0100 SSIM: it does NOT improve both."),
             "{v}"
         );
     }
