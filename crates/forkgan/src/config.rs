@@ -391,8 +391,9 @@ impl ForkGanConfig {
 
     /// The md4all architecture narrowed for the CPU demo (compute-budget.md): ngf/ndf 16,
     /// 64×192, 2 discriminator scales, md4all's Adam 1e-4. (At 2e-4 the night encoder's latent
-    /// scale swung up to ×5 from one step to the next, its reconstruction saturated to black in
-    /// 3 of 4 runs of 150 demo steps, in one for good, and the decoder's change added less.)
+    /// scale swung up to ×6 from one step to the next, its reconstruction saturated to one flat
+    /// image at some step of all 4 runs of 150 demo steps, for good in one, and the decoder's
+    /// change added less.)
     pub fn demo() -> Self {
         Self {
             preset: "demo".into(),
