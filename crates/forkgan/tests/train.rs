@@ -8,7 +8,7 @@ use md4all_forkgan::train::train;
 use md4all_forkgan::translate::{translate, Shard, TranslateOptions};
 use md4all_forkgan::ForkGanConfig;
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use tch::Device;
 
 fn world(dir: &Path) {
@@ -132,6 +132,27 @@ fn translate_skips_finished_outputs_names_bad_inputs_and_shards() {
     assert!(e.contains("lies inside the input folder"), "{e}");
 }
 
+/// Saves `dir/dead.safetensors`: a night translator (seed 0) whose generator variables that
+/// `zero` picks (exactly `count` of them) are all zero.
+fn dead_checkpoint(
+    dir: &Path,
+    cfg: &ForkGanConfig,
+    count: usize,
+    zero: impl Fn(&str, &tch::Tensor) -> bool,
+) -> PathBuf {
+    tch::manual_seed(0);
+    let dead = ForkGan::new(cfg, Device::Cpu);
+    let picked: Vec<(String, tch::Tensor)> = md4all_runtime::checkpoint::named_variables(&dead.vs_g)
+        .into_iter()
+        .filter(|(n, t)| zero(n, t))
+        .collect();
+    assert_eq!(picked.len(), count, "{:?}", picked.iter().map(|(n, _)| n).collect::<Vec<_>>());
+    tch::no_grad(|| picked.iter().for_each(|(_, t)| drop(t.shallow_clone().zero_())));
+    let ck = dir.join("dead.safetensors");
+    dead.save(&ck, 0, &BTreeMap::from([("domain".to_string(), "night".to_string())])).unwrap();
+    ck
+}
+
 #[test]
 fn a_dead_translator_stops_the_run_and_names_the_last_good_checkpoint() {
     let _g = common::rng_lock();
@@ -142,16 +163,9 @@ fn a_dead_translator_stops_the_run_and_names_the_last_good_checkpoint() {
     let cfg = ForkGanConfig { checkpoint_every: 10, n_epochs: 4, lr: 1e-12, ..ForkGanConfig::tiny() };
     // A dead day→night translator: its final 7×7 conv all zero, so the demodulated weight is zero
     // and the translation is tanh(0) = 0 (grey) at every pixel of every input.
-    tch::manual_seed(0);
-    let dead = ForkGan::new(&cfg, Device::Cpu);
-    let finals: Vec<(String, tch::Tensor)> = md4all_runtime::checkpoint::named_variables(&dead.vs_g)
-        .into_iter()
-        .filter(|(n, t)| n.starts_with("netG_A.model_rec.") && t.size() == [1, 3, cfg.ngf, 7, 7])
-        .collect();
-    assert_eq!(finals.len(), 1, "{:?}", finals.iter().map(|(n, _)| n).collect::<Vec<_>>());
-    let _ = tch::no_grad(|| finals[0].1.shallow_clone().zero_());
-    let ck = dir.path().join("dead.safetensors");
-    dead.save(&ck, 0, &BTreeMap::from([("domain".to_string(), "night".to_string())])).unwrap();
+    let ck = dead_checkpoint(dir.path(), &cfg, 1, |n, t| {
+        n.starts_with("netG_A.model_rec.") && t.size() == [1, 3, cfg.ngf, 7, 7]
+    });
 
     let rc = common::night_run(dir.path(), cfg);
     let run = dir.path().join("run");
@@ -184,17 +198,8 @@ fn a_dead_reconstruction_is_logged_but_does_not_stop_the_run() {
     // A dead day reconstruction decoder: its final 7×7 conv (plain, with bias) all zero, so the
     // reconstruction is tanh(0) = 0 at every pixel. It can recover in a real run (the encoder
     // still learns from the translations), so the run goes on past the translation watch's 20 steps.
-    tch::manual_seed(0);
-    let dead = ForkGan::new(&cfg, Device::Cpu);
     let head = format!("netG_A.model_dec.{}.", cfg.decoder_blocks() + 11);
-    let finals: Vec<(String, tch::Tensor)> = md4all_runtime::checkpoint::named_variables(&dead.vs_g)
-        .into_iter()
-        .filter(|(n, _)| n.starts_with(&head))
-        .collect();
-    assert_eq!(finals.len(), 2, "{:?}", finals.iter().map(|(n, _)| n).collect::<Vec<_>>());
-    tch::no_grad(|| finals.iter().for_each(|(_, t)| drop(t.shallow_clone().zero_())));
-    let ck = dir.path().join("dead.safetensors");
-    dead.save(&ck, 0, &BTreeMap::from([("domain".to_string(), "night".to_string())])).unwrap();
+    let ck = dead_checkpoint(dir.path(), &cfg, 2, |n, _| n.starts_with(&head));
 
     let rc = common::night_run(dir.path(), cfg);
     let run = dir.path().join("run");
