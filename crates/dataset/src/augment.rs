@@ -44,6 +44,20 @@ impl Planar {
         Self { width, height, data }
     }
 
+    /// The image as interleaved 8-bit RGB; values are rounded, so an image decoded from 8 bits
+    /// comes back exactly.
+    pub fn to_rgb8(&self) -> Vec<u8> {
+        let n = self.plane();
+        (0..n)
+            .flat_map(|i| [0, 1, 2].map(|c| (self.data[c * n + i] * 255.0).round().clamp(0.0, 255.0) as u8))
+            .collect()
+    }
+
+    /// Replaces the pixels by interleaved 8-bit RGB of the same size (x/255, as `to_tensor`).
+    pub fn set_rgb8(&mut self, rgb: &[u8]) {
+        *self = Self::from_rgb8(self.width, self.height, rgb);
+    }
+
     /// Mirrors the image left to right.
     pub fn flip_horizontal(&mut self) {
         let w = self.width as usize;
@@ -72,6 +86,32 @@ pub struct Crop {
 }
 
 impl Crop {
+    /// Parses `none` or `SIDE=FRACTION,…` (sides top, bottom, left, right), e.g. `bottom=0.2`.
+    pub fn parse(s: &str) -> Result<Self, String> {
+        let mut c = Self::default();
+        if s.trim() == "none" {
+            return Ok(c);
+        }
+        for part in s.split(',') {
+            let (side, v) =
+                part.split_once('=').ok_or_else(|| format!("crop '{part}': expected SIDE=FRACTION"))?;
+            let v: f64 = v.trim().parse().map_err(|_| format!("crop '{part}': '{v}' is not a number"))?;
+            if !(0.0..1.0).contains(&v) {
+                return Err(format!("crop '{part}': a fraction in [0, 1) is expected"));
+            }
+            match side.trim() {
+                "top" => c.top = v,
+                "bottom" => c.bottom = v,
+                "left" => c.left = v,
+                "right" => c.right = v,
+                other => {
+                    return Err(format!("crop '{part}': unknown side '{other}' (top, bottom, left, right)"))
+                }
+            }
+        }
+        Ok(c)
+    }
+
     /// The kept rectangle `(left, top, width, height)` of a `w`×`h` source, whole pixels.
     pub fn rect(&self, w: u32, h: u32) -> (u32, u32, u32, u32) {
         let l = (self.left * w as f64).round() as u32;
@@ -82,8 +122,44 @@ impl Crop {
     }
 }
 
+/// How pinhole intrinsics follow an image that is cropped and resized to the network size.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum IntrinsicsScaling {
+    /// md4all (`data/transforms.py`, `Crop` then `Resize`): the crop shifts the principal point by
+    /// its offset, then both rows of K are multiplied by the network size over the *source* image
+    /// size, f′ = f·W′/W and c′ = (c − offset)·W′/W, with no half-pixel term. With a crop the scale
+    /// is still the uncropped one: on RobotCar (1280×960, top 1280×768 kept, 544×320) fy and cy
+    /// are multiplied by 320/960 although the image rows shrink by 320/768 (docs/parity.md).
+    #[default]
+    Md4all,
+    /// Pixel centres at integer coordinates and the crop's own scale:
+    /// f′ = f·s, c′ = (c − offset + ½)·s − ½ with s = W′/crop width (rows: H′/crop height).
+    PixelCentre,
+}
+
+/// Intrinsics after cropping `rect` out of a `source`-sized image and resizing the crop to
+/// `width`×`height`, by `mode`.
+pub fn scale_intrinsics(
+    k: Intrinsics,
+    rect: (u32, u32, u32, u32),
+    source: (u32, u32),
+    width: u32,
+    height: u32,
+    mode: IntrinsicsScaling,
+) -> Intrinsics {
+    match mode {
+        IntrinsicsScaling::PixelCentre => crop_resize_intrinsics(k, rect, width, height),
+        IntrinsicsScaling::Md4all => {
+            let (l, t, _, _) = rect;
+            let (sx, sy) = (width as f64 / source.0 as f64, height as f64 / source.1 as f64);
+            [k[0] * sx, k[1] * sy, (k[2] - l as f64) * sx, (k[3] - t as f64) * sy]
+        }
+    }
+}
+
 /// Intrinsics after cropping `rect` out of the source and resizing it to `width`×`height`:
-/// f′ = f·s, c′ = (c − offset + ½)·s − ½.
+/// f′ = f·s, c′ = (c − offset + ½)·s − ½ ([`IntrinsicsScaling::PixelCentre`]).
 pub fn crop_resize_intrinsics(
     k: Intrinsics,
     rect: (u32, u32, u32, u32),
@@ -116,7 +192,7 @@ pub fn load(path: &Path, crop: &Crop, width: u32, height: u32) -> Result<(Planar
         .into_rgb8();
     let (sw, sh) = img.dimensions();
     let rect = crop.rect(sw, sh);
-    if rect == (0, 0, width, height) {
+    if rect == (0, 0, sw, sh) && (sw, sh) == (width, height) {
         return Ok((Planar::from_rgb8(width, height, img.as_raw()), (sw, sh)));
     }
     let resized = crop_resize_rgb(img, rect, width, height)
@@ -143,6 +219,21 @@ pub fn crop_resize_rgb(
     Ok(image::RgbImage::from_raw(width, height, dst.into_vec()).expect("the resizer fills its buffer"))
 }
 
+/// The order of the four jitter operations.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum JitterOrder {
+    /// md4all's `RandomColorJitter`: brightness, contrast, saturation, hue, always.
+    Fixed,
+    /// torchvision's `ColorJitter`: a random permutation per sample.
+    Random,
+}
+
+/// A config written before `order` existed drew a random order.
+fn random_order() -> JitterOrder {
+    JitterOrder::Random
+}
+
 /// Colour-jitter ranges (md4all: brightness, contrast, saturation ∈ [0.8, 1.2], hue ∈ ±0.05).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -151,12 +242,27 @@ pub struct JitterConfig {
     pub contrast: f64,
     pub saturation: f64,
     pub hue: f64,
+    /// md4all: fixed (brightness, contrast, saturation, hue); torchvision's `ColorJitter`: random.
+    #[serde(default = "random_order")]
+    pub order: JitterOrder,
 }
 
 impl Default for JitterConfig {
     fn default() -> Self {
-        Self { brightness: 0.2, contrast: 0.2, saturation: 0.2, hue: 0.05 }
+        Self { brightness: 0.2, contrast: 0.2, saturation: 0.2, hue: 0.05, order: JitterOrder::Fixed }
     }
+}
+
+/// The arithmetic of the colour jitter and the noise.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PixelArithmetic {
+    /// md4all: its augmentations run on 8-bit PIL images, so every jitter operation and the
+    /// noise are rounded or truncated to 8 bits as Pillow and torchvision do (`crate::pil`).
+    Pil8,
+    /// f32 throughout, as torchvision's tensor functions.
+    #[default]
+    Float,
 }
 
 /// One sample's jitter: the order of the four operations and their factors.
@@ -171,11 +277,15 @@ pub struct Jitter {
 }
 
 impl Jitter {
-    /// Draws like torchvision's `ColorJitter.get_params`: a random order, factors uniform in
-    /// [1 − b, 1 + b] and hue in [−h, h].
+    /// Draws like torchvision's `ColorJitter.get_params`: a random order (kept only with
+    /// [`JitterOrder::Random`]; drawn either way, so both orders see the same factors), factors
+    /// uniform in [1 − b, 1 + b] and hue in [−h, h].
     pub fn draw(cfg: &JitterConfig, rng: &mut SampleRng) -> Self {
         let p = rng.permutation(4);
-        let order = [p[0], p[1], p[2], p[3]];
+        let order = match cfg.order {
+            JitterOrder::Random => [p[0], p[1], p[2], p[3]],
+            JitterOrder::Fixed => [0, 1, 2, 3],
+        };
         let brightness = rng.range(1.0 - cfg.brightness, 1.0 + cfg.brightness) as f32;
         let contrast = rng.range(1.0 - cfg.contrast, 1.0 + cfg.contrast) as f32;
         let saturation = rng.range(1.0 - cfg.saturation, 1.0 + cfg.saturation) as f32;
@@ -183,6 +293,7 @@ impl Jitter {
         Self { order, brightness, contrast, saturation, hue }
     }
 
+    /// Applies the jitter in f32 ([`PixelArithmetic::Float`]).
     pub fn apply(&self, img: &mut Planar) {
         for op in self.order {
             match op {
@@ -192,6 +303,23 @@ impl Jitter {
                 _ => adjust_hue(img, self.hue),
             }
         }
+    }
+
+    /// Applies the jitter in `arithmetic`.
+    pub fn apply_with(&self, img: &mut Planar, arithmetic: PixelArithmetic) {
+        if arithmetic == PixelArithmetic::Float {
+            return self.apply(img);
+        }
+        let mut rgb = img.to_rgb8();
+        for op in self.order {
+            match op {
+                0 => crate::pil::adjust_brightness(&mut rgb, self.brightness),
+                1 => crate::pil::adjust_contrast(&mut rgb, self.contrast),
+                2 => crate::pil::adjust_saturation(&mut rgb, self.saturation),
+                _ => crate::pil::adjust_hue(&mut rgb, self.hue),
+            }
+        }
+        img.set_rgb8(&rgb);
     }
 }
 
@@ -279,23 +407,25 @@ pub fn adjust_hue(img: &mut Planar, f: f32) {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct NoiseConfig {
-    /// Share of samples whose inputs get noise. 0.5 (nuScenes, synthetic); 0 for RobotCar.
+    /// Share of samples whose inputs get noise. md4all: 0.5 for md4all-DD on nuScenes; 0 for its
+    /// baselines and for RobotCar.
     pub probability: f64,
+    /// md4all's code: gaussian; the paper's text: uniform.
     pub kind: NoiseKind,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum NoiseKind {
-    /// The paper: per pixel and channel, u ~ U(0.005, 0.05).
+    /// The paper's text: per pixel and channel, u ~ U(0.005, 0.05).
     Uniform,
-    /// The reference code: 0.005 + 0.045·n, n ~ N(0, 1).
+    /// md4all's code (`RandomGaussianNoise`): 0.005 + 0.045·n, n ~ N(0, 1).
     Gaussian,
 }
 
 impl Default for NoiseConfig {
     fn default() -> Self {
-        Self { probability: 0.5, kind: NoiseKind::Uniform }
+        Self { probability: 0.5, kind: NoiseKind::Gaussian }
     }
 }
 
@@ -316,6 +446,19 @@ pub fn add_noise(img: &mut Planar, field: &[f32]) {
     }
 }
 
+/// Adds a noise field in `arithmetic`: clamped to [0, 1], and with [`PixelArithmetic::Pil8`]
+/// truncated back to 8 bits as md4all's `to_pil_image` does.
+pub fn add_noise_with(img: &mut Planar, field: &[f32], arithmetic: PixelArithmetic) {
+    match arithmetic {
+        PixelArithmetic::Float => add_noise(img, field),
+        PixelArithmetic::Pil8 => {
+            let mut rgb = img.to_rgb8();
+            crate::pil::add_noise_truncating(&mut rgb, field);
+            img.set_rgb8(&rgb);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -330,6 +473,19 @@ mod tests {
         assert_eq!(flip_intrinsics([2.0, 2.0, 1.0, 0.5], 4), [2.0, 2.0, 2.0, 0.5]);
         // The centre of a symmetric camera, (W − 1)/2, stays put.
         assert_eq!(flip_intrinsics([2.0, 2.0, 1.5, 0.5], 4)[2], 1.5);
+    }
+
+    #[test]
+    fn crops_parse() {
+        assert_eq!(Crop::parse("none").unwrap(), Crop::default());
+        assert_eq!(Crop::parse("bottom=0.2").unwrap(), Crop { bottom: 0.2, ..Default::default() });
+        assert_eq!(
+            Crop::parse("top=0.1, left=0.05").unwrap(),
+            Crop { top: 0.1, left: 0.05, ..Default::default() }
+        );
+        assert!(Crop::parse("bottom").unwrap_err().contains("SIDE=FRACTION"));
+        assert!(Crop::parse("middle=0.1").unwrap_err().contains("unknown side"));
+        assert!(Crop::parse("top=1.5").unwrap_err().contains("[0, 1)"));
     }
 
     #[test]

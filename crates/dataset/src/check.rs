@@ -102,11 +102,15 @@ fn check_sample(root: &Path, s: &Sample) -> Vec<String> {
         }
         match crate::depth_png::read(&path) {
             Err(e) => problems.push(format!("{field}: {} {e}", path.display())),
-            Ok((w, h, _)) if (w, h) != expect => problems.push(format!(
-                "{field}: {} is {w}×{h}, the image is {}×{}",
+            // Ground truth may keep the camera's native size while the image is resized (md4all
+            // evaluates nuScenes at 1600×900): it must show the same view, so the same shape.
+            Ok((w, h, _)) if !same_view((w, h), expect) => problems.push(format!(
+                "{field}: {} is {w}×{h}, which is not the view of the {}×{} image (aspect ratios differ by more \
+                 than {:.0} %)",
                 path.display(),
                 expect.0,
-                expect.1
+                expect.1,
+                ASPECT_TOLERANCE * 100.0
             )),
             Ok((_, _, d)) if !d.iter().any(|&v| v > 0.0) => {
                 problems.push(format!("{field}: {} holds no valid depth", path.display()))
@@ -115,6 +119,16 @@ fn check_sample(root: &Path, s: &Sample) -> Vec<String> {
         }
     }
     problems
+}
+
+/// How far (relative) the aspect ratio of a ground-truth map may differ from its image's: resizing
+/// 1600×900 to 576×320 (nuScenes) changes it by 1.2 %, 1280×768 to 544×320 (RobotCar) by 2 %.
+pub const ASPECT_TOLERANCE: f64 = 0.05;
+
+/// Whether a `depth`-sized map can be the ground truth of an `image`-sized image.
+fn same_view(depth: (u32, u32), image: (u32, u32)) -> bool {
+    let aspect = |(w, h): (u32, u32)| w as f64 / h.max(1) as f64;
+    depth == image || (aspect(depth) / aspect(image) - 1.0).abs() <= ASPECT_TOLERANCE
 }
 
 /// Checks the manifest at `path`.

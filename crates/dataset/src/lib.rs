@@ -10,6 +10,7 @@ pub mod loader;
 pub mod manifest;
 pub mod mix;
 pub mod normalize;
+pub mod pil;
 pub mod real;
 pub mod rng;
 pub mod stats;

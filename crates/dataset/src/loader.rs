@@ -14,7 +14,9 @@
 //! - `intrinsics` `[B, 4]` (fx, fy, cx, cy at the network size, after crop, resize and flip),
 //!   `translation` `[B, 2]` (ego translation to prev and next, NaN when unknown),
 //!   `depth` `[B, 1, H, W]` (sparse ground truth at the network size, 0 = invalid) when asked.
-use crate::augment::{self, Crop, Jitter, JitterConfig, LoadError, NoiseConfig, Planar};
+use crate::augment::{
+    self, Crop, IntrinsicsScaling, Jitter, JitterConfig, LoadError, NoiseConfig, PixelArithmetic, Planar,
+};
 use crate::manifest::{Manifest, Sample};
 use crate::mix::Mixer;
 use crate::normalize::Normalization;
@@ -41,12 +43,18 @@ pub struct LoaderConfig {
     pub depth: bool,
     /// Cut away before resizing (RobotCar: bottom 0.2).
     pub crop: Crop,
+    /// How the intrinsics follow the crop and the resize. md4all: md4all.
+    #[serde(default)]
+    pub intrinsics_scaling: IntrinsicsScaling,
     /// Colour jitter (None: off). md4all: p = 1, ±0.2, hue ±0.05.
     pub jitter: Option<JitterConfig>,
     /// Horizontal flip of the whole sample. 0.5.
     pub flip_probability: f64,
     /// Noise on the network inputs (probability 0: off).
     pub noise: NoiseConfig,
+    /// The arithmetic of the jitter and the noise. md4all: pil8.
+    #[serde(default)]
+    pub arithmetic: PixelArithmetic,
     /// The easy/translated mixer (None: originals only).
     pub mix: Option<Mixer>,
     pub normalization: Normalization,
@@ -89,9 +97,11 @@ impl Default for LoaderConfig {
             neighbours: true,
             depth: false,
             crop: Crop::default(),
+            intrinsics_scaling: IntrinsicsScaling::Md4all,
             jitter: Some(JitterConfig::default()),
             flip_probability: 0.5,
             noise: NoiseConfig::default(),
+            arithmetic: PixelArithmetic::Pil8,
             mix: None,
             normalization: Normalization::Dataset,
             shuffle: true,
@@ -161,25 +171,31 @@ pub enum LoaderError {
     Sample { id: String, what: String },
 }
 
-/// Maps a sparse depth map of a `sw`×`sh` source through `rect` crop and resize to the network
-/// size: each valid point moves to its new pixel (the nearest wins), so no point is smeared.
+/// Maps a sparse depth map through the crop `rect` and the resize to the network size: each
+/// valid point moves to its new pixel (the nearest wins), so no point is smeared. The map is
+/// `depth_size` and covers the same view as the `image_size` image that `rect` is given in (a
+/// real dataset's ground truth may stay at the camera's native size while its images are resized:
+/// md4all evaluates nuScenes at 1600×900 and RobotCar at 1280×768).
 fn transform_sparse_depth(
     depth: &[f32],
-    sw: u32,
+    depth_size: (u32, u32),
+    image_size: (u32, u32),
     rect: (u32, u32, u32, u32),
     width: u32,
     height: u32,
 ) -> Vec<f32> {
-    let (l, t, w, h) = rect;
-    let (sx, sy) = (width as f64 / w as f64, height as f64 / h as f64);
+    let (gx, gy) = (depth_size.0 as f64 / image_size.0 as f64, depth_size.1 as f64 / image_size.1 as f64);
+    let (l, t) = (rect.0 as f64 * gx, rect.1 as f64 * gy);
+    let (sx, sy) = (width as f64 / (rect.2 as f64 * gx), height as f64 / (rect.3 as f64 * gy));
+    let dw = depth_size.0;
     let mut out = vec![0.0f32; (width * height) as usize];
     for (i, &d) in depth.iter().enumerate() {
         if d <= 0.0 {
             continue;
         }
-        let (u, v) = ((i as u32 % sw) as f64, (i as u32 / sw) as f64);
-        let nu = ((u - l as f64 + 0.5) * sx - 0.5).round();
-        let nv = ((v - t as f64 + 0.5) * sy - 0.5).round();
+        let (u, v) = ((i as u32 % dw) as f64, (i as u32 / dw) as f64);
+        let nu = ((u - l + 0.5) * sx - 0.5).round();
+        let nv = ((v - t + 0.5) * sy - 0.5).round();
         if nu < 0.0 || nv < 0.0 || nu >= width as f64 || nv >= height as f64 {
             continue;
         }
@@ -342,7 +358,8 @@ fn load_item(
         }
     }
     let rect = cfg.crop.rect(sw, sh);
-    let mut intrinsics = augment::crop_resize_intrinsics(s.intrinsics, rect, w, h);
+    let mut intrinsics =
+        augment::scale_intrinsics(s.intrinsics, rect, (sw, sh), w, h, cfg.intrinsics_scaling);
     // The random crop's offsets, one per sample, shared by its frames.
     let (oh, ow) = cfg.output_size();
     let crop_at = (cfg.random_crop.is_some() && (oh, ow) != (h, w)).then(|| {
@@ -384,9 +401,9 @@ fn load_item(
     let mut pose_inputs = frames.clone();
     if let Some(jc) = &cfg.jitter {
         let jitter = Jitter::draw(jc, &mut SampleRng::new(seed, epoch, entry as u64, Purpose::Jitter));
-        jitter.apply(&mut depth_input);
+        jitter.apply_with(&mut depth_input, cfg.arithmetic);
         for p in &mut pose_inputs {
-            jitter.apply(p);
+            jitter.apply_with(p, cfg.arithmetic);
         }
     }
     let mut noise_rng = SampleRng::new(seed, epoch, entry as u64, Purpose::Noise);
@@ -395,9 +412,9 @@ fn load_item(
         for (f, p) in pose_inputs.iter_mut().enumerate() {
             let field = augment::noise_field(cfg.noise.kind, p.data.len(), &mut noise_rng);
             if f == 0 {
-                augment::add_noise(&mut depth_input, &field);
+                augment::add_noise_with(&mut depth_input, &field, cfg.arithmetic);
             }
-            augment::add_noise(p, &field);
+            augment::add_noise_with(p, &field, cfg.arithmetic);
         }
     }
     let flipped = cfg.flip_probability > 0.0
@@ -413,13 +430,7 @@ fn load_item(
             id: s.id.clone(),
             source: LoadError::Decode { path: path.display().to_string(), cause: e.to_string() },
         })?;
-        if (dw, dh) != (sw, sh) {
-            return Err(LoaderError::Sample {
-                id: s.id.clone(),
-                what: format!("depth {rel} is {dw}×{dh}, the image {sw}×{sh}"),
-            });
-        }
-        let mut full = transform_sparse_depth(&d, sw, rect, w, h);
+        let mut full = transform_sparse_depth(&d, (dw, dh), (sw, sh), rect, w, h);
         if let Some((left, top)) = crop_at {
             full = (top..top + oh)
                 .flat_map(|y| full[(y * w + left) as usize..(y * w + left + ow) as usize].to_vec())

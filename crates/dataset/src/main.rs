@@ -70,6 +70,12 @@ struct RobotcarArgs {
     /// A WSGD-style split file naming the keyframes (one timestamp or image path a line).
     #[arg(long)]
     split_file: Option<PathBuf>,
+    /// The pose of each LMS scan: sdk (md4all's ground truth, the SDK's pairing and no
+    /// interpolation) or interpolated (each scan at its own time).
+    #[arg(long, value_enum, default_value = "sdk")]
+    scan_poses: md4all_dataset::real::robotcar::ScanPoses,
+    #[command(flatten)]
+    gt: GroundTruthArgs,
 }
 
 #[derive(Debug, clap::Args)]
@@ -125,7 +131,8 @@ struct NuscenesArgs {
     /// Output folder: SPLIT.jsonl, depth/, and images/ when resizing.
     #[arg(long)]
     out: PathBuf,
-    /// Resize images and depth to HxW (md4all trains at 320x576); default: native 900x1600.
+    /// Resize the images to HxW (md4all trains at 320x576); default: native 900x1600. The ground
+    /// truth stays at 900x1600 unless --gt-size images.
     #[arg(long)]
     size: Option<String>,
     /// Conditions to keep (comma-separated); default day-clear for train, all for val.
@@ -134,6 +141,28 @@ struct NuscenesArgs {
     /// Keep static train keyframes (mean speed < 0.5 m/s).
     #[arg(long)]
     keep_static: bool,
+    /// Whose speed the static filter measures: ego (md4all) or camera.
+    #[arg(long, value_enum, default_value = "ego")]
+    static_speed: md4all_dataset::real::nuscenes::StaticSpeed,
+    /// Intrinsics from each sample's own calibration, or md4all's first CAM_FRONT record.
+    #[arg(long, value_enum, default_value = "own")]
+    calibration: md4all_dataset::real::nuscenes::Calibration,
+    #[command(flatten)]
+    gt: GroundTruthArgs,
+}
+
+/// How a reader resizes intrinsics and writes ground truth (docs/parity.md).
+#[derive(Debug, clap::Args)]
+struct GroundTruthArgs {
+    /// How the intrinsics follow the resize: md4all (K·scale) or pixel-centre.
+    #[arg(long, value_enum, default_value = "md4all")]
+    intrinsics_scaling: md4all_dataset::augment::IntrinsicsScaling,
+    /// Ground truth at the camera's native size (md4all) or at the images' size.
+    #[arg(long, value_enum, default_value = "native")]
+    gt_size: md4all_dataset::real::GroundTruthSize,
+    /// How LiDAR points become pixels (default: md4all's rule for the dataset).
+    #[arg(long, value_enum)]
+    rasterizer: Option<md4all_dataset::real::Rasterizer>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -167,6 +196,11 @@ fn manifest_cmd(c: &ManifestCommand) -> anyhow::Result<()> {
                 size: a.size.as_deref().map(md4all_runtime::cli::parse_hw).transpose()?,
                 conditions: parse_conditions(&a.conditions)?,
                 static_filter: !a.keep_static,
+                static_speed: a.static_speed,
+                calibration: a.calibration,
+                intrinsics_scaling: a.gt.intrinsics_scaling,
+                gt_size: a.gt.gt_size,
+                rasterizer: a.gt.rasterizer.unwrap_or(real::Rasterizer::NuscenesDevkit),
             };
             serde_json::to_value(real::nuscenes::read(&opts)?.1)?
         }
@@ -191,6 +225,10 @@ fn manifest_cmd(c: &ManifestCommand) -> anyhow::Result<()> {
                 size: md4all_runtime::cli::parse_hw(&a.size)?,
                 condition: a.condition.as_deref().map(str::parse).transpose()?,
                 split_file: a.split_file.clone(),
+                intrinsics_scaling: a.gt.intrinsics_scaling,
+                gt_size: a.gt.gt_size,
+                rasterizer: a.gt.rasterizer.unwrap_or(real::Rasterizer::RobotcarSdk),
+                scan_poses: a.scan_poses,
             };
             serde_json::to_value(real::robotcar::read(&opts)?.1)?
         }

@@ -1,10 +1,14 @@
 //! The loader on a small synthetic world: what the mixer replaces and what it never touches,
 //! flips, noise, batching, resume, and bad inputs.
-use md4all_dataset::augment::{self, Crop, JitterConfig, NoiseConfig, NoiseKind, Planar};
+use md4all_dataset::augment::{
+    self, Crop, IntrinsicsScaling, Jitter, JitterConfig, JitterOrder, NoiseConfig, NoiseKind,
+    PixelArithmetic, Planar,
+};
 use md4all_dataset::loader::{Loader, LoaderConfig};
 use md4all_dataset::manifest::Manifest;
 use md4all_dataset::mix::Mixer;
 use md4all_dataset::normalize::Normalization;
+use md4all_dataset::rng::{Purpose, SampleRng};
 use md4all_dataset::synth::{self, SynthConfig};
 use md4all_dataset::translations::{attach, TranslationSource};
 use md4all_dataset::Condition;
@@ -38,6 +42,7 @@ fn plain() -> LoaderConfig {
         jitter: None,
         flip_probability: 0.0,
         noise: NoiseConfig { probability: 0.0, kind: NoiseKind::Uniform },
+        arithmetic: PixelArithmetic::Float,
         normalization: Normalization::None,
         depth: true,
         ..LoaderConfig::default()
@@ -205,15 +210,105 @@ fn random_crops_share_one_offset_per_sample() {
 fn resize_and_crop_reach_the_network_size() {
     let dir = tempfile::tempdir().unwrap();
     let m = world(dir.path());
-    let cfg =
-        LoaderConfig { height: 16, width: 40, crop: Crop { bottom: 0.25, ..Default::default() }, ..plain() };
-    let it = Loader::new(m.clone(), cfg, 0).item(0, 0).unwrap();
-    assert_eq!((it.color[0].width, it.color[0].height), (40, 16));
-    let k = m.samples[it.index].intrinsics;
-    // 96×32 → crop to 96×24 → 40×16.
-    assert!((it.intrinsics[0] - k[0] * 40.0 / 96.0).abs() < 1e-9);
-    assert!((it.intrinsics[1] - k[1] * 16.0 / 24.0).abs() < 1e-9);
-    let d = it.depth.unwrap();
-    assert_eq!(d.len(), 40 * 16);
-    assert!(d.iter().filter(|v| **v > 0.0).count() > 20, "sparse points survive the resize");
+    for scaling in [IntrinsicsScaling::Md4all, IntrinsicsScaling::PixelCentre] {
+        let cfg = LoaderConfig {
+            height: 16,
+            width: 40,
+            crop: Crop { bottom: 0.25, ..Default::default() },
+            intrinsics_scaling: scaling,
+            ..plain()
+        };
+        let it = Loader::new(m.clone(), cfg, 0).item(0, 0).unwrap();
+        assert_eq!((it.color[0].width, it.color[0].height), (40, 16));
+        let k = m.samples[it.index].intrinsics;
+        // 96×32 → crop to 96×24 → 40×16: md4all scales row 1 by the uncropped 16/32 with no
+        // half-pixel term, the pixel-centre rule by the crop's 16/24 about pixel centres.
+        let (sy, half) = match scaling {
+            IntrinsicsScaling::Md4all => (16.0 / 32.0, 0.0),
+            IntrinsicsScaling::PixelCentre => (16.0 / 24.0, 0.5),
+        };
+        assert!((it.intrinsics[0] - k[0] * 40.0 / 96.0).abs() < 1e-9);
+        assert!((it.intrinsics[1] - k[1] * sy).abs() < 1e-9);
+        assert!((it.intrinsics[3] - ((k[3] + half) * sy - half)).abs() < 1e-9);
+        let d = it.depth.unwrap();
+        assert_eq!(d.len(), 40 * 16);
+        assert!(d.iter().filter(|v| **v > 0.0).count() > 20, "sparse points survive the resize");
+    }
+}
+
+#[test]
+fn ground_truth_at_another_size_maps_onto_the_network_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut m = world(dir.path());
+    // The first sample's ground truth at twice the image's size (a native-size map of a resized
+    // image): each point at (2u, 2v) of the big map lands on (u, v), the same as from the image-size map.
+    let s = &m.samples[0];
+    let (w, h, small) = md4all_dataset::depth_png::read(&m.resolve(s.depth.as_ref().unwrap())).unwrap();
+    let mut big = vec![0.0f32; (4 * w * h) as usize];
+    for (i, &d) in small.iter().enumerate() {
+        let (u, v) = (i as u32 % w, i as u32 / w);
+        big[((2 * v) * 2 * w + 2 * u) as usize] = d;
+    }
+    let path = dir.path().join("big.png");
+    md4all_dataset::depth_png::write(&path, 2 * w, 2 * h, &big).unwrap();
+    let want =
+        Loader::new(m.clone(), LoaderConfig { shuffle: false, ..plain() }, 0).item(0, 0).unwrap().depth;
+    m.samples[0].depth = Some("big.png".into());
+    let got = Loader::new(m, LoaderConfig { shuffle: false, ..plain() }, 0).item(0, 0).unwrap().depth;
+    assert_eq!(got, want);
+}
+
+/// md4all jitters and noises PIL images: each operation rounds or truncates to 8 bits
+/// (`md4all_dataset::pil`, checked against Pillow byte for byte in tests/jitter_pil.rs), in the
+/// fixed order brightness, contrast, saturation, hue.
+#[test]
+fn md4alls_augmentation_runs_in_8_bit_in_a_fixed_order() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = world(dir.path());
+    let jc = JitterConfig::default();
+    assert_eq!(jc.order, JitterOrder::Fixed);
+    let cfg = LoaderConfig {
+        jitter: Some(jc),
+        noise: NoiseConfig { probability: 1.0, kind: NoiseKind::Gaussian },
+        arithmetic: PixelArithmetic::Pil8,
+        ..plain()
+    };
+    let loader = Loader::new(m.clone(), cfg.clone(), 4);
+    for entry in 0..3usize {
+        let it = loader.item(0, entry).unwrap();
+        let s = &m.samples[it.index];
+        let jitter = Jitter::draw(&jc, &mut SampleRng::new(4, 0, entry as u64, Purpose::Jitter));
+        assert_eq!(jitter.order, [0, 1, 2, 3]);
+        let mut noise_rng = SampleRng::new(4, 0, entry as u64, Purpose::Noise);
+        noise_rng.uniform(); // the draw that decides whether the sample is noised
+        let clean = original(&m, &s.image);
+        let field = augment::noise_field(NoiseKind::Gaussian, clean.data.len(), &mut noise_rng);
+        let mut rgb = clean.to_rgb8();
+        md4all_dataset::pil::jitter(
+            &mut rgb,
+            jitter.brightness,
+            jitter.contrast,
+            jitter.saturation,
+            jitter.hue,
+        );
+        md4all_dataset::pil::add_noise_truncating(&mut rgb, &field);
+        assert_eq!(it.depth_input, Planar::from_rgb8(96, 32, &rgb), "entry {entry}");
+        assert!(it.depth_input.data.iter().all(|v| (v * 255.0 - (v * 255.0).round()).abs() < 1e-3));
+        // The f32 arithmetic of the same draws is off the 8-bit grid.
+        let float =
+            Loader::new(m.clone(), LoaderConfig { arithmetic: PixelArithmetic::Float, ..cfg.clone() }, 4);
+        let f = float.item(0, entry).unwrap().depth_input;
+        assert!(f.data.iter().any(|v| (v * 255.0 - (v * 255.0).round()).abs() > 1e-2));
+    }
+    // torchvision's random order draws the same factors, in another order.
+    let random = JitterConfig { order: JitterOrder::Random, ..jc };
+    let a = Jitter::draw(&jc, &mut SampleRng::new(1, 2, 3, Purpose::Jitter));
+    let b = Jitter::draw(&random, &mut SampleRng::new(1, 2, 3, Purpose::Jitter));
+    assert_eq!(
+        (a.brightness, a.contrast, a.saturation, a.hue),
+        (b.brightness, b.contrast, b.saturation, b.hue)
+    );
+    let orders: std::collections::BTreeSet<[usize; 4]> =
+        (0..64).map(|i| Jitter::draw(&random, &mut SampleRng::new(1, 0, i, Purpose::Jitter)).order).collect();
+    assert!(orders.len() > 10, "random orders vary: {}", orders.len());
 }

@@ -1,9 +1,11 @@
 //! The nuScenes reader on the synthetic world exported in nuScenes' format: the round trip gives
 //! back the world's intrinsics, neighbours, ego translations and LiDAR depth, and malformed
 //! inputs give errors that name the file and the record.
+use md4all_dataset::augment::{scale_intrinsics, IntrinsicsScaling};
 use md4all_dataset::export::nuscenes::{export, Export, ExportedScene};
 use md4all_dataset::manifest::{Manifest, Sample};
-use md4all_dataset::real::nuscenes::{read, Options, Report};
+use md4all_dataset::real::nuscenes::{read, Calibration, Options, Report, StaticSpeed};
+use md4all_dataset::real::{GroundTruthSize, Rasterizer};
 use md4all_dataset::synth::{self, SynthConfig};
 use md4all_dataset::{depth_png, Condition};
 use std::path::{Path, PathBuf};
@@ -39,15 +41,13 @@ fn fixture() -> &'static Fixture {
     })
 }
 
+/// The reader with the world's own rules for what it is compared with: ground truth rasterized
+/// by the nearest pixel (as the world's LiDAR maps are) and the camera's speed in the filter.
 fn options(root: &Path, split: &str, out: &Path) -> Options {
     Options {
-        root: root.into(),
-        version: "v1.0-trainval".into(),
-        split: split.into(),
-        out: out.into(),
-        size: None,
-        conditions: None,
-        static_filter: true,
+        rasterizer: Rasterizer::Nearest,
+        static_speed: StaticSpeed::Camera,
+        ..Options::new(root, "v1.0-trainval", split, out)
     }
 }
 
@@ -158,24 +158,140 @@ fn train_and_val_round_trip_to_the_world() {
 }
 
 #[test]
-fn resizing_scales_images_intrinsics_and_depth() {
+fn resizing_scales_images_and_intrinsics_and_keeps_native_ground_truth() {
     let f = fixture();
-    let out = out_dir("resized");
-    let mut o = options(&f.nuscenes, "val", &out);
-    o.size = Some((20, 60));
-    let (m, _) = read(&o).unwrap();
     let (full, _) = read(&options(&f.nuscenes, "val", &out_dir("full"))).unwrap();
-    for (s, g) in m.samples.iter().zip(&full.samples) {
-        assert_eq!((s.width, s.height), (60, 20));
-        assert_eq!(image::image_dimensions(m.resolve(&s.image)).unwrap(), (60, 20));
-        let k = md4all_dataset::augment::crop_resize_intrinsics(g.intrinsics, (0, 0, 120, 40), 60, 20);
-        assert_eq!(s.intrinsics, k);
-        let (w, h, d) = depth_png::read(&m.resolve(s.depth.as_ref().unwrap())).unwrap();
-        assert_eq!((w, h), (60, 20));
-        assert!(d.iter().filter(|&&v| v > 0.0).count() > 20);
+    for (scaling, gt_size) in [
+        (IntrinsicsScaling::Md4all, GroundTruthSize::Native),
+        (IntrinsicsScaling::PixelCentre, GroundTruthSize::Images),
+    ] {
+        let out = out_dir(&format!("resized-{scaling:?}"));
+        let mut o = options(&f.nuscenes, "val", &out);
+        (o.size, o.intrinsics_scaling, o.gt_size) = (Some((20, 60)), scaling, gt_size);
+        let (m, _) = read(&o).unwrap();
+        for (s, g) in m.samples.iter().zip(&full.samples) {
+            assert_eq!((s.width, s.height), (60, 20));
+            assert_eq!(image::image_dimensions(m.resolve(&s.image)).unwrap(), (60, 20));
+            let k = scale_intrinsics(g.intrinsics, (0, 0, 120, 40), (120, 40), 60, 20, scaling);
+            assert_eq!(s.intrinsics, k);
+            let (w, h, d) = depth_png::read(&m.resolve(s.depth.as_ref().unwrap())).unwrap();
+            match gt_size {
+                // md4all evaluates nuScenes at the native size, whatever the network's.
+                GroundTruthSize::Native => {
+                    assert_eq!((w, h), (120, 40));
+                    let (_, _, native) = depth_png::read(&full.resolve(g.depth.as_ref().unwrap())).unwrap();
+                    assert_eq!(d, native, "{}", s.id);
+                }
+                GroundTruthSize::Images => assert_eq!((w, h), (60, 20)),
+            }
+            assert!(d.iter().filter(|&&v| v > 0.0).count() > 20);
+        }
+        let check = md4all_dataset::check::check(&out.join("val.jsonl")).unwrap();
+        assert!(check.is_ok(), "{:?}", check.problems);
     }
-    let check = md4all_dataset::check::check(&out.join("val.jsonl")).unwrap();
-    assert!(check.is_ok(), "{:?}", check.problems);
+    // md4all's scaling is K times the size ratio; the pixel-centre rule shifts c by ½ − ½·s.
+    let k = [94.9, 94.9, 60.0, 20.0];
+    let md = scale_intrinsics(k, (0, 0, 120, 40), (120, 40), 60, 20, IntrinsicsScaling::Md4all);
+    assert_eq!(md, [47.45, 47.45, 30.0, 10.0]);
+    let pc = scale_intrinsics(k, (0, 0, 120, 40), (120, 40), 60, 20, IntrinsicsScaling::PixelCentre);
+    assert_eq!(pc, [47.45, 47.45, 29.75, 9.75]);
+}
+
+/// md4all's ground truth, static filter and velocity targets on this export, made once with the
+/// official nuScenes devkit and md4all's own functions (scripts/fixtures/md4all_gt_reference.py;
+/// the layout is in tests/fixtures/md4all_gt.md).
+fn md4all_reference() -> &'static serde_json::Value {
+    static R: OnceLock<serde_json::Value> = OnceLock::new();
+    R.get_or_init(|| serde_json::from_str(include_str!("fixtures/md4all_gt.json")).unwrap())
+}
+
+/// A sparse fixture map `[[row, col, depth], …]` as a dense `width`×`height` one.
+fn dense(sparse: &serde_json::Value, width: usize, height: usize) -> Vec<f32> {
+    let mut d = vec![0.0f32; width * height];
+    for p in sparse.as_array().unwrap() {
+        let (r, c) = (p[0].as_u64().unwrap() as usize, p[1].as_u64().unwrap() as usize);
+        d[r * width + c] = p[2].as_f64().unwrap() as f32;
+    }
+    d
+}
+
+#[test]
+fn md4all_rules_reproduce_the_devkit_and_md4alls_code() {
+    let f = fixture();
+    let reference = &md4all_reference()["nuscenes"];
+    let mut compared = 0;
+    for split in ["train", "val"] {
+        let mut o = Options::new(&f.nuscenes, "v1.0-trainval", split, &out_dir(&format!("md4all-{split}")));
+        (o.conditions, o.static_filter) = (Some(Condition::ALL.to_vec()), false);
+        let (m, _) = read(&o).unwrap();
+        for s in &m.samples {
+            let token = s.id.rsplit('/').next().unwrap();
+            let r = &reference["samples"][token];
+            assert!(r.is_object(), "{}: not in the fixture", s.id);
+            // Ground truth: the devkit's projection, truncated pixels, the last point of a pixel.
+            let (w, h, ours) = depth_png::read(&m.resolve(s.depth.as_ref().unwrap())).unwrap();
+            assert_eq!([h, w], [40, 120]);
+            let theirs = dense(&r["depth_gt"], 120, 40);
+            for (k, (a, b)) in ours.iter().zip(&theirs).enumerate() {
+                // The PNG holds depth·256 rounded; the devkit's f32 point chain moves a depth
+                // by at most 1.5e-5 m against ours in f64.
+                assert!(
+                    (*a == 0.0) == (*b == 0.0) && (a - b).abs() <= 0.5 / 256.0 + 2e-5,
+                    "{}: pixel ({}, {}): ours {a}, md4all {b}",
+                    s.id,
+                    k / 120,
+                    k % 120
+                );
+            }
+            // The static filter's speed (the ego origin's) and the velocity targets (the camera's).
+            let v = &r["velocity"]["vel_mean"];
+            match s.speed {
+                Some(speed) if v.is_f64() => {
+                    let want = v.as_f64().unwrap();
+                    assert!((speed - want).abs() <= 1e-6 * want, "{}: speed {speed} vs md4all {want}", s.id)
+                }
+                _ => assert!(s.prev.is_none() || s.next.is_none(), "{}: md4all has no speed", s.id),
+            }
+            for (ours, key) in [(s.translation_prev, "-1"), (s.translation_next, "1")] {
+                let want = r["pose_gt"][key]["translation_norm"].as_f64();
+                assert_eq!(ours.is_some(), want.is_some(), "{} {key}", s.id);
+                if let (Some(a), Some(b)) = (ours, want) {
+                    assert!((a - b).abs() <= 1e-6 * b, "{} {key}: translation {a} vs md4all {b}", s.id);
+                }
+            }
+            compared += 1;
+        }
+    }
+    assert_eq!(compared, 19, "the 12 val key frames and the 7 train key frames with both neighbours");
+}
+
+#[test]
+fn md4alls_calibration_is_the_first_cam_front_record() {
+    let f = fixture();
+    let root = out_dir("calibration");
+    copy_dir(&f.nuscenes, &root);
+    // Give the first CAM_FRONT record another focal length: md4all's rule puts it on every sample.
+    let sensors: Vec<serde_json::Value> =
+        serde_json::from_slice(&std::fs::read(root.join("v1.0-trainval/sensor.json")).unwrap()).unwrap();
+    let cam = sensors.iter().find(|s| s["channel"] == "CAM_FRONT").unwrap()["token"].clone();
+    edit_json(&root.join("v1.0-trainval/calibrated_sensor.json"), |v| {
+        let first = v.iter_mut().find(|c| c["sensor_token"] == cam).unwrap();
+        first["camera_intrinsic"][0][0] = 50.0.into();
+    });
+    let mut o = Options::new(&root, "v1.0-trainval", "val", &root.join("own"));
+    let (own, _) = read(&o).unwrap();
+    (o.calibration, o.out) = (Calibration::First, root.join("first"));
+    let (first, _) = read(&o).unwrap();
+    assert!(first.samples.iter().all(|s| s.intrinsics[0] == 50.0));
+    assert!(own.samples.iter().filter(|s| s.intrinsics[0] != 50.0).count() >= 9, "own records differ");
+    for (a, b) in own.samples.iter().zip(&first.samples) {
+        assert_eq!(a.intrinsics[1..], b.intrinsics[1..]);
+        // The ground truth is projected with each image's own calibration either way.
+        assert_eq!(
+            bytes(&own.resolve(a.depth.as_ref().unwrap())),
+            bytes(&first.resolve(b.depth.as_ref().unwrap()))
+        );
+    }
 }
 
 fn copy_dir(src: &Path, dst: &Path) {

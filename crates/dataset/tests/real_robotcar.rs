@@ -1,10 +1,13 @@
 //! The RobotCar reader on the synthetic world exported as a RobotCar traversal: demosaicing
 //! within a stated tolerance, the world's intrinsics and ego translations back, LMS ground
 //! truth that agrees with the world's dense depth, the filters, and errors that name the file.
-use md4all_dataset::augment::{crop_resize_intrinsics, crop_resize_rgb, Crop};
+use md4all_dataset::augment::{crop_resize_intrinsics, crop_resize_rgb, Crop, IntrinsicsScaling};
 use md4all_dataset::export::robotcar::{export, Export};
 use md4all_dataset::manifest::Manifest;
-use md4all_dataset::real::robotcar::{load_image, read, CameraModel, Options, CAMERA_MODEL};
+use md4all_dataset::real::robotcar::{
+    load_image, read, CameraModel, Options, ScanPoses, Trajectory, CAMERA_MODEL,
+};
+use md4all_dataset::real::{GroundTruthSize, Rasterizer};
 use md4all_dataset::synth::{self, SynthConfig};
 use md4all_dataset::{depth_png, Condition};
 use std::path::{Path, PathBuf};
@@ -47,15 +50,16 @@ fn fixture() -> &'static Fixture {
     })
 }
 
+/// The reader with the rules of the world it is compared with: each scan at its own
+/// interpolated pose, the nearest pixel, the crop's own intrinsics scale, ground truth at the
+/// output size.
 fn options(root: &Path, out: &Path, size: (u32, u32)) -> Options {
     Options {
-        root: root.join("2014-12-09-13-21-02"),
-        models: root.join("models"),
-        extrinsics: root.join("extrinsics"),
-        out: out.into(),
-        size,
-        condition: None,
-        split_file: None,
+        intrinsics_scaling: IntrinsicsScaling::PixelCentre,
+        gt_size: GroundTruthSize::Images,
+        rasterizer: Rasterizer::Nearest,
+        scan_poses: ScanPoses::Interpolated,
+        ..Options::new(&root.join("2014-12-09-13-21-02"), out, size)
     }
 }
 
@@ -166,6 +170,74 @@ fn triplets_round_trip_to_the_world() {
     let expect =
         crop_resize_rgb(full, Crop { bottom: 0.2, ..Crop::default() }.rect(160, 120), 68, 40).unwrap();
     assert_eq!(image::open(m.resolve(&m.samples[0].image)).unwrap().into_rgb8(), expect);
+}
+
+/// md4all's ground truth on this export, made once with the RobotCar SDK and md4all's own
+/// functions (scripts/fixtures/md4all_gt_reference.py; layout in tests/fixtures/md4all_gt.md).
+#[test]
+fn md4all_rules_reproduce_the_sdk_and_md4alls_code() {
+    let f = fixture();
+    let reference: serde_json::Value = serde_json::from_str(include_str!("fixtures/md4all_gt.json")).unwrap();
+    let reference = &reference["robotcar"];
+    let (m, _) = read(&Options::new(&f.root.join("2014-12-09-13-21-02"), &tmp("md4all"), (40, 68))).unwrap();
+    // md4all scales K by the output over the uncropped size: fy and cy by 40/120, not 40/96.
+    let k = &reference["md4all_K_after_crop"];
+    let kf = |r: usize, c: usize| k[r][c].as_f64().unwrap() as f32 as f64;
+    let want =
+        [kf(0, 0) * 68.0 / 160.0, kf(1, 1) * 40.0 / 120.0, kf(0, 2) * 68.0 / 160.0, kf(1, 2) * 40.0 / 120.0];
+    for (a, b) in m.samples[0].intrinsics.iter().zip(want) {
+        assert!((a - b).abs() < 1e-4, "intrinsics {:?} vs md4all {want:?}", m.samples[0].intrinsics);
+    }
+    let crop_rows = reference["crop"]["height"].as_u64().unwrap() as usize;
+    let mut compared = 0;
+    for t in reference["keyframes_with_depth_gt"].as_array().unwrap() {
+        let t = t.as_str().unwrap().to_string();
+        let s = m.samples.iter().find(|s| s.id.ends_with(&t)).unwrap_or_else(|| panic!("no keyframe {t}"));
+        // md4all evaluates at the camera's size, cut like the images (here the top 96 of 120 rows).
+        let (w, h, ours) = depth_png::read(&m.resolve(s.depth.as_ref().unwrap())).unwrap();
+        assert_eq!((w as usize, h as usize), (160, crop_rows));
+        let full = dense(&reference["keyframes"][&t]["depth_gt"], 160, 120);
+        for (i, (a, b)) in ours.iter().zip(&full[..160 * crop_rows]).enumerate() {
+            assert!(
+                (*a == 0.0) == (*b == 0.0) && (a - b).abs() <= 0.5 / 256.0 + 1e-5,
+                "{t}: pixel ({}, {}): ours {a}, md4all {b}",
+                i / 160,
+                i % 160
+            );
+        }
+        compared += 1;
+    }
+    assert_eq!(compared, 10);
+}
+
+/// A sparse fixture map `[[row, col, depth], …]` as a dense `width`×`height` one.
+fn dense(sparse: &serde_json::Value, width: usize, height: usize) -> Vec<f32> {
+    let mut d = vec![0.0f32; width * height];
+    for p in sparse.as_array().unwrap() {
+        let (r, c) = (p[0].as_u64().unwrap() as usize, p[1].as_u64().unwrap() as usize);
+        d[r * width + c] = p[2].as_f64().unwrap() as f32;
+    }
+    d
+}
+
+/// The SDK's pose lookup between VO rows snaps to the earlier row (its fraction is an integer
+/// division); `at` interpolates.
+#[test]
+fn sdk_poses_snap_to_the_earlier_vo_row() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("vo.csv");
+    std::fs::write(
+        &p,
+        "source,destination,x,y,z,roll,pitch,yaw\n200,100,1.0,0,0,0,0,0\n300,200,1.0,0,0,0,0,0\n",
+    )
+    .unwrap();
+    let vo = Trajectory::read(&p).unwrap();
+    assert!(vo.at_floor(99).is_none());
+    assert_eq!(vo.at_floor(100).unwrap().t[0], 0.0);
+    assert_eq!(vo.at_floor(199).unwrap().t[0], 0.0);
+    assert_eq!(vo.at_floor(250).unwrap().t[0], 1.0);
+    assert_eq!(vo.at(250).unwrap().t[0], 1.5);
+    assert_eq!(vo.at_floor(900).unwrap().t[0], 2.0, "after the last row: the last pose");
 }
 
 fn copy_dir(src: &Path, dst: &Path) {

@@ -7,7 +7,7 @@ use crate::adabins::AdaBinsConfig;
 use crate::decoder::DecoderChannels;
 use crate::geometry::{Padding, PoseParameterization};
 use crate::resnet::ResNetConfig;
-use md4all_dataset::augment::{JitterConfig, NoiseConfig};
+use md4all_dataset::augment::{IntrinsicsScaling, JitterConfig, NoiseConfig, PixelArithmetic};
 use md4all_dataset::normalize::{DaytimeStats, Normalization};
 use md4all_dataset::Condition;
 use serde::{Deserialize, Serialize};
@@ -209,6 +209,65 @@ pub enum NormalizationMode {
     Imagenet,
 }
 
+/// Where the horizontal flip augmentation happens.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum FlipMode {
+    /// md4all (`trainer.py`, `depth_estimation`): one draw per batch; the depth net's input is
+    /// flipped and its outputs flipped back, so warping, the pose net and the teacher always see
+    /// the original geometry.
+    DepthInput,
+    /// Monodepth2-style, per sample: every frame of the sample is mirrored (the pose net sees the
+    /// mirrored pair) and cx becomes W − 1 − cx.
+    Sample,
+}
+
+/// BatchNorm of md4all-DD's frozen teacher.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TeacherBatchNorm {
+    /// md4all: the teacher is a submodule of the training module, so it runs in train mode:
+    /// batch statistics (its running statistics are updated and never used).
+    Train,
+    /// The teacher's running statistics, as at inference.
+    Eval,
+}
+
+/// The normalization of md4all-DD's teacher input (the original day keyframe).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TeacherNormalization {
+    /// md4all (`losses/SupervisedLoss.py`): the teacher is built from the DD run's config, so
+    /// the student's normalization with the sample's own (day) label.
+    Student,
+    /// The normalization recorded in the teacher checkpoint's own config.
+    Own,
+}
+
+/// Serde defaults of the fields added for md4all parity: the behaviour of configs written before
+/// them, so an older run resumes (and an older checkpoint loads) as it was trained.
+mod earlier {
+    use super::*;
+    pub fn flip() -> FlipMode {
+        FlipMode::Sample
+    }
+    pub fn teacher_bn() -> TeacherBatchNorm {
+        TeacherBatchNorm::Eval
+    }
+    pub fn teacher_normalization() -> TeacherNormalization {
+        TeacherNormalization::Own
+    }
+    pub fn drop_last() -> bool {
+        true
+    }
+    pub fn intrinsics_scaling() -> IntrinsicsScaling {
+        IntrinsicsScaling::PixelCentre
+    }
+    pub fn arithmetic() -> PixelArithmetic {
+        PixelArithmetic::Float
+    }
+}
+
 /// The training recipe (§3).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -239,10 +298,33 @@ pub struct TrainConfig {
     pub normalization: NormalizationMode,
     /// Colour jitter (p = 1, ±0.2, hue ±0.05), one draw per sample.
     pub jitter: Option<JitterConfig>,
-    /// Noise on the network inputs (p = 0.5, U(0.005, 0.05)); off for RobotCar.
+    /// Noise on the network inputs. md4all: 0.005 + 0.045·N(0, 1) with p = 0.5 for md4all-AD
+    /// and -DD on nuScenes; p = 0 for its baselines and on RobotCar.
     pub noise: NoiseConfig,
     /// Horizontal flip probability. 0.5.
     pub flip_probability: f64,
+    /// md4all: depth-input (per batch, outputs flipped back); sample (per sample, all frames).
+    #[serde(default = "earlier::flip")]
+    pub flip: FlipMode,
+    /// The last, smaller batch of an epoch is trained on (md4all's DataLoader keeps it) or
+    /// dropped. md4all: false.
+    #[serde(default = "earlier::drop_last")]
+    pub drop_last: bool,
+    /// How the intrinsics follow the crop and resize to the network size. md4all: md4all
+    /// (K·scale, no half-pixel term); pixel-centre.
+    #[serde(default = "earlier::intrinsics_scaling")]
+    pub intrinsics_scaling: IntrinsicsScaling,
+    /// The arithmetic of the jitter and the noise. md4all: pil8 (its augmentations run on 8-bit
+    /// PIL images); float.
+    #[serde(default = "earlier::arithmetic")]
+    pub pixel_arithmetic: PixelArithmetic,
+    /// md4all-DD's teacher BatchNorm. md4all: train (batch statistics); eval.
+    #[serde(default = "earlier::teacher_bn")]
+    pub teacher_bn: TeacherBatchNorm,
+    /// md4all-DD's teacher input normalization. md4all: student (the DD run's normalization, by
+    /// the original sample's label); own (the teacher checkpoint's).
+    #[serde(default = "earlier::teacher_normalization")]
+    pub teacher_normalization: TeacherNormalization,
     pub seed: u64,
     /// Metrics every N steps, depth grids every M, a checkpoint every K (and at the end).
     pub log_every: u64,
@@ -250,8 +332,10 @@ pub struct TrainConfig {
     pub checkpoint_every: u64,
     /// Loader threads (see `LoaderConfig::workers`); 0 = the global pool.
     pub workers: usize,
-    /// The day and night statistics of `daytime` normalization, computed from the training set
-    /// (with its translations) when the run is created.
+    /// The day and night statistics of `daytime` normalization. md4all: its fixed nuScenes
+    /// values (day 0.4130/0.2093, night 0.1652/0.1728; RobotCar's are `DaytimeStats::robotcar`);
+    /// none = computed from the training set (with its translations) when the run is created
+    /// (the CPU presets, whose synthetic world is not nuScenes).
     #[serde(default)]
     pub daytime_stats: Option<DaytimeStats>,
     /// The supervised recipe (`--method supervised`); `lr` is its max lr.
@@ -280,14 +364,20 @@ impl Default for TrainConfig {
             mix_conditions: vec![Condition::Night, Condition::DayRain],
             normalization: NormalizationMode::Dataset,
             jitter: Some(JitterConfig::default()),
-            noise: NoiseConfig::default(),
+            noise: NoiseConfig { probability: 0.0, ..NoiseConfig::default() },
             flip_probability: 0.5,
+            flip: FlipMode::DepthInput,
+            drop_last: false,
+            intrinsics_scaling: IntrinsicsScaling::Md4all,
+            pixel_arithmetic: PixelArithmetic::Pil8,
+            teacher_bn: TeacherBatchNorm::Train,
+            teacher_normalization: TeacherNormalization::Student,
             seed: 42,
             log_every: 50,
             sample_every: 500,
             checkpoint_every: 2000,
             workers: 0,
-            daytime_stats: None,
+            daytime_stats: Some(DaytimeStats::nuscenes()),
             supervised: SupervisedTraining::default(),
         }
     }
@@ -368,6 +458,8 @@ impl DepthConfig {
         c.train.sample_every = 100;
         c.train.checkpoint_every = 200;
         c.train.workers = 1;
+        // The synthetic world is not nuScenes: its statistics are computed.
+        c.train.daytime_stats = None;
         c.model.adabins = AdaBinsConfig {
             encoder: ResNetConfig { layers: 18, width: 16 },
             decoder_features: None,
@@ -415,15 +507,23 @@ impl DepthConfig {
         }
     }
 
-    /// Sets the method and what follows from it: DD trains on the distillation loss alone, AD
-    /// and DD normalize by daytime.
+    /// Sets the method and what md4all's configs set with it: the baseline normalizes by the
+    /// dataset statistics without noise (`config/config.py`), AD and DD by daytime with noise at
+    /// p = 0.5 (`train_md4allDDa_nuscenes.yaml`), DD trains on the distillation loss alone.
     pub fn with_method(mut self, method: Method) -> Self {
         self.train.method = method;
         match method {
-            Method::Baseline => self.train.normalization = NormalizationMode::Dataset,
-            Method::Ad => self.train.normalization = NormalizationMode::Daytime,
+            Method::Baseline => {
+                self.train.normalization = NormalizationMode::Dataset;
+                self.train.noise.probability = 0.0;
+            }
+            Method::Ad => {
+                self.train.normalization = NormalizationMode::Daytime;
+                self.train.noise.probability = 0.5;
+            }
             Method::Dd => {
                 self.train.normalization = NormalizationMode::Daytime;
+                self.train.noise.probability = 0.5;
                 self.loss.photometric_weight = 0.0;
                 self.loss.smoothness_weight = 0.0;
                 self.loss.velocity_weight = 0.0;
@@ -434,6 +534,8 @@ impl DepthConfig {
                 // unless `--mix` asks for supervised md4all-AD, which translates to rain (§10).
                 self.train.normalization = NormalizationMode::Imagenet;
                 self.train.noise.probability = 0.0;
+                // AdaBins flips the image and its ground truth together.
+                self.train.flip = FlipMode::Sample;
                 self.train.lr = 3.57e-4;
                 self.train.mix_probability = 0.0;
                 self.train.mix_conditions = vec![Condition::DayRain];
@@ -461,6 +563,9 @@ impl DepthConfig {
         }
         if !(0.0..=1.0).contains(&self.train.mix_probability) {
             return Err(format!("mix probability {} is not in [0, 1]", self.train.mix_probability));
+        }
+        if !(0.0..=1.0).contains(&self.train.noise.probability) {
+            return Err(format!("noise probability {} is not in [0, 1]", self.train.noise.probability));
         }
         if self.model.min_depth <= 0.0 || self.model.max_depth <= self.model.min_depth {
             return Err(format!("bad depth range {}–{} m", self.model.min_depth, self.model.max_depth));

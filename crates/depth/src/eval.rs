@@ -3,7 +3,9 @@
 //! off), optional flip post-processing on inverse depth, bilinear (align corners) upsampling of
 //! depth to the GT resolution, then [`crate::metrics`] per image and per condition bucket, for
 //! every mode (raw, pp, gt = median-scaled, pp_gt) and cap (40/50/60/80 m).
-use crate::metrics::{cap_key, image_metrics, mode_name, Aggregator, EvalProtocol, EvalReport, CAPS};
+use crate::metrics::{
+    cap_key, image_metrics, mode_name, Aggregator, EvalProtocol, EvalReport, MedianRule, CAPS,
+};
 use crate::model::LoadedDepthNet;
 use crate::train::normalize_batch;
 use anyhow::Context;
@@ -103,7 +105,8 @@ impl GroundTruth {
     }
 }
 
-/// Evaluates `predictor` on every sample of `manifest` that has the chosen ground truth.
+/// Evaluates `predictor` on every sample of `manifest` that has the chosen ground truth, median
+/// scaling by `median` (md4all: [`MedianRule::Lower`]).
 pub fn evaluate(
     predictor: &Predictor,
     manifest: Manifest,
@@ -111,6 +114,7 @@ pub fn evaluate(
     batch: usize,
     progress: bool,
     ground_truth: GroundTruth,
+    median: MedianRule,
 ) -> anyhow::Result<EvalRun> {
     let (h, w) = predictor.size();
     let samples: BTreeMap<String, md4all_dataset::manifest::Sample> =
@@ -152,10 +156,10 @@ pub fn evaluate(
                 let depth =
                     upsample_depth(&disp.get(i as i64).unsqueeze(0).reciprocal(), gh as i64, gw as i64);
                 let pred: Vec<f32> = Vec::try_from(depth.flatten(0, -1)).context("depth to f32")?;
-                for median in [false, true] {
+                for median_scaling in [false, true] {
                     for cap in CAPS {
-                        let protocol = EvalProtocol::new(cap, median);
-                        let key = (mode_name(post, median).to_string(), cap_key(cap));
+                        let protocol = EvalProtocol::new(cap, median_scaling).with_median(median);
+                        let key = (mode_name(post, median_scaling).to_string(), cap_key(cap));
                         let agg = aggregators.entry(key).or_default();
                         match image_metrics(&pred, &gt, &protocol) {
                             Some(r) => agg.add(&condition, &r),

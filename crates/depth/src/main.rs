@@ -21,6 +21,7 @@ struct Cli {
 }
 
 #[derive(Debug, Subcommand)]
+#[allow(clippy::large_enum_variant)] // parsed once per process: the size does not matter
 enum Command {
     /// The libtorch version, thread counts, whether CUDA loaded, and the devices.
     Info(InfoArgs),
@@ -209,6 +210,15 @@ struct TrainArgs {
     /// models at 1e-4, where 64×192 frames do not collapse to a flat disparity).
     #[arg(long)]
     lr: Option<f64>,
+    /// Share of samples whose network inputs get md4all's noise (md4all: 0.5 for AD and DD on
+    /// nuScenes, 0 for its baselines and on RobotCar).
+    #[arg(long)]
+    noise: Option<f64>,
+    /// The day/night statistics of daytime normalization: md4all's nuScenes or RobotCar values,
+    /// or computed from the training set when the run starts (default: the preset's; md4all:
+    /// nuscenes; the CPU presets: computed).
+    #[arg(long, value_parser = ["nuscenes", "robotcar", "computed"])]
+    daytime_stats: Option<String>,
     /// Stop after this many steps in total.
     #[arg(long)]
     max_steps: Option<u64>,
@@ -267,6 +277,10 @@ struct EvalArgs {
     /// synthetic world's exact depth: clean in every condition).
     #[arg(long, value_enum, default_value = "lidar")]
     ground_truth: eval::GroundTruth,
+    /// The median of median scaling (the `gt` modes) for an even pixel count: lower (md4all's
+    /// torch.median) or mean (numpy's).
+    #[arg(long, value_enum, default_value = "lower")]
+    median: md4all_depth::metrics::MedianRule,
 }
 
 fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
@@ -344,6 +358,19 @@ fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
         if let Some(s) = a.seed {
             cfg.train.seed = s;
         }
+        if let Some(p) = a.noise {
+            cfg.train.noise.probability = p;
+        }
+        match a.daytime_stats.as_deref() {
+            Some("nuscenes") => {
+                cfg.train.daytime_stats = Some(md4all_dataset::normalize::DaytimeStats::nuscenes())
+            }
+            Some("robotcar") => {
+                cfg.train.daytime_stats = Some(md4all_dataset::normalize::DaytimeStats::robotcar())
+            }
+            Some(_) => cfg.train.daytime_stats = None,
+            None => {}
+        }
         Some(cfg)
     };
     let opts = TrainOptions { run, resume: a.resume, max_steps: a.max_steps, device, progress: true };
@@ -368,7 +395,7 @@ fn eval_cmd(rt: &RuntimeArgs, a: &EvalArgs) -> anyhow::Result<()> {
     let model = LoadedDepthNet::load(&ckpt, device)?;
     let name = format!("{} ({})", model.config.train.method.name(), ckpt.display());
     let predictor = Predictor::new(model, a.test_time_normalization == "on", device);
-    let run = eval::evaluate(&predictor, manifest, &name, a.batch, true, a.ground_truth)?;
+    let run = eval::evaluate(&predictor, manifest, &name, a.batch, true, a.ground_truth, a.median)?;
     let stem_name =
         manifest_path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or("eval".into());
     let out = match (&a.out, &a.run) {

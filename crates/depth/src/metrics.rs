@@ -38,6 +38,17 @@ pub fn cap_key(max_depth: f32) -> String {
     format!("{max_depth}")
 }
 
+/// Which value is the median of an even number of values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum MedianRule {
+    /// md4all's `torch.median`: the lower of the two middle values.
+    #[default]
+    Lower,
+    /// numpy's `median` (Monodepth2's evaluation): the mean of the two middle values.
+    Mean,
+}
+
 /// The protocol's fixed numbers.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct EvalProtocol {
@@ -47,12 +58,20 @@ pub struct EvalProtocol {
     pub max_depth: f32,
     /// Per-image median scaling, p ← p·median(g)/median(p) (spec §8.1 step 5; the `gt` modes).
     pub median_scaling: bool,
+    /// The median of median scaling. md4all: lower.
+    #[serde(default)]
+    pub median: MedianRule,
 }
 
 impl EvalProtocol {
-    /// min_depth 0.1 m with the given cap and scaling.
+    /// min_depth 0.1 m with the given cap and scaling, md4all's median.
     pub fn new(max_depth: f32, median_scaling: bool) -> Self {
-        Self { min_depth: 0.1, max_depth, median_scaling }
+        Self { min_depth: 0.1, max_depth, median_scaling, median: MedianRule::Lower }
+    }
+
+    /// The same protocol with another median rule.
+    pub fn with_median(self, median: MedianRule) -> Self {
+        Self { median, ..self }
     }
 
     /// nuScenes: 80 m cap, metric (spec §8.1).
@@ -145,8 +164,8 @@ pub struct ImageResult {
 ///
 /// 4. Valid mask: min_depth < g < max_depth.
 /// 5. If `median_scaling`: p ← p·median(g)/median(p) over the valid pixels, on the unclamped
-///    prediction (the ratio is reported). The median is numpy's: for an even count, the mean of
-///    the two middle values.
+///    prediction (the ratio is reported). For an even count the median is the lower middle value
+///    (md4all's `torch.median`) or the mean of the two ([`MedianRule`]).
 /// 6. Clamp p to [min_depth, max_depth].
 /// 7. The metrics of [`DepthMetrics`] (Monodepth2's `compute_errors`, AdaBins' log10 and SILog).
 ///
@@ -184,8 +203,8 @@ pub fn image_metrics(pred: &[f32], gt: &[f32], protocol: &EvalProtocol) -> Optio
 
     let median_ratio = protocol.median_scaling.then(|| {
         // median() reorders its input, so it works on copies: the pairs (g, p) must stay aligned.
-        let median_gt = median(&mut valid_gt.clone());
-        let median_pred = median(&mut valid_pred.clone());
+        let median_gt = median_by(&mut valid_gt.clone(), protocol.median);
+        let median_pred = median_by(&mut valid_pred.clone(), protocol.median);
         assert!(
             median_pred > 0.0,
             "image_metrics: median scaling needs a positive depth prediction, but the median over the \
@@ -229,8 +248,20 @@ fn clean_prediction(p: f64, min_depth: f64, max_depth: f64) -> f64 {
 /// # Panics
 /// On an empty slice.
 pub fn median(values: &mut [f64]) -> f64 {
+    median_by(values, MedianRule::Mean)
+}
+
+/// The median by `rule`: for an even count the lower middle value (torch.median) or the mean of
+/// the two middle values (numpy.median). Reorders `values`.
+///
+/// # Panics
+/// On an empty slice.
+pub fn median_by(values: &mut [f64], rule: MedianRule) -> f64 {
     assert!(!values.is_empty(), "median of an empty set of values");
     let n = values.len();
+    if rule == MedianRule::Lower {
+        return *values.select_nth_unstable_by((n - 1) / 2, f64::total_cmp).1;
+    }
     let (lower, &mut upper_middle, _) = values.select_nth_unstable_by(n / 2, f64::total_cmp);
     if n % 2 == 1 {
         upper_middle
@@ -520,7 +551,8 @@ mod tests {
 
     #[test]
     fn hand_worked_median_scaled() {
-        let result = image_metrics(&PRED, &GT, &EvalProtocol::new(80.0, true)).unwrap();
+        let protocol = EvalProtocol::new(80.0, true).with_median(MedianRule::Mean);
+        let result = image_metrics(&PRED, &GT, &protocol).unwrap();
         // The median uses the unclamped prediction: median(2, 4, 10, 50) = (4 + 10)/2 = 7 and
         // median(1, 4, 20, 100) = (4 + 20)/2 = 12, so the ratio is 7/12.
         assert_close(result.median_ratio.unwrap(), 7.0 / 12.0, "median_ratio");
@@ -538,6 +570,22 @@ mod tests {
         assert_eq!(median(&mut [4.0, 1.0, 3.0, 2.0]), 2.5);
         assert_eq!(median(&mut [5.0]), 5.0);
         assert_eq!(median(&mut [9.0, 9.0, 1.0, 1.0, 5.0, 7.0]), 6.0);
+    }
+
+    #[test]
+    fn lower_median_is_torchs() {
+        // torch.median([4, 1, 3, 2]) = 2, torch.median([9, 9, 1, 1, 5, 7]) = 5: the lower middle.
+        assert_eq!(median_by(&mut [4.0, 1.0, 3.0, 2.0], MedianRule::Lower), 2.0);
+        assert_eq!(median_by(&mut [9.0, 9.0, 1.0, 1.0, 5.0, 7.0], MedianRule::Lower), 5.0);
+        assert_eq!(median_by(&mut [3.0, 1.0, 2.0], MedianRule::Lower), 2.0);
+        assert_eq!(median_by(&mut [5.0], MedianRule::Lower), 5.0);
+        // Median scaling by the lower medians: gt (1, 4, 20, 100) → 4, pred (2, 4, 10, 50) → 4.
+        let gt = [1.0f32, 4.0, 20.0, 100.0];
+        let pred = [2.0f32, 4.0, 10.0, 50.0];
+        let r = image_metrics(&pred, &gt, &EvalProtocol::new(200.0, true)).unwrap();
+        assert_close(r.median_ratio.unwrap(), 1.0, "lower ratio");
+        let r = image_metrics(&pred, &gt, &EvalProtocol::new(200.0, true).with_median(MedianRule::Mean));
+        assert_close(r.unwrap().median_ratio.unwrap(), 12.0 / 7.0, "mean ratio");
     }
 
     #[derive(Deserialize)]
@@ -560,6 +608,8 @@ mod tests {
     struct FixtureCase {
         max_depth: f32,
         median_scaling: bool,
+        /// "mean" (numpy) or "lower" (torch.median).
+        median: String,
         per_image: Vec<Option<FixtureResult>>,
         mean: DepthMetrics,
         median_ratio_mean: Option<f64>,
@@ -589,7 +639,7 @@ mod tests {
     fn matches_numpy_fixture() {
         let fixture: Fixture = serde_json::from_str(include_str!("../tests/fixtures/metrics.json")).unwrap();
         assert_eq!(fixture.min_depth, f64::from(0.1f32));
-        assert_eq!(fixture.cases.len(), 4);
+        assert_eq!(fixture.cases.len(), 6);
         let images: Vec<(Vec<f32>, Vec<f32>)> = fixture
             .images
             .iter()
@@ -597,7 +647,12 @@ mod tests {
             .collect();
         assert!(images.iter().any(|(pred, _)| pred.iter().any(|p| p.is_nan())), "fixture lacks a NaN");
         for case in &fixture.cases {
-            let protocol = EvalProtocol::new(case.max_depth, case.median_scaling);
+            let rule = match case.median.as_str() {
+                "lower" => MedianRule::Lower,
+                "mean" => MedianRule::Mean,
+                other => panic!("fixture median rule {other}"),
+            };
+            let protocol = EvalProtocol::new(case.max_depth, case.median_scaling).with_median(rule);
             let mut aggregator = Aggregator::default();
             for (i, ((pred, gt), expected)) in images.iter().zip(&case.per_image).enumerate() {
                 assert_eq!(pred.len(), fixture.height * fixture.width);
@@ -697,7 +752,12 @@ mod tests {
         image_metrics(
             &[1.0],
             &[1.0],
-            &EvalProtocol { min_depth: 0.1, max_depth: 0.05, median_scaling: false },
+            &EvalProtocol {
+                min_depth: 0.1,
+                max_depth: 0.05,
+                median_scaling: false,
+                median: MedianRule::Lower,
+            },
         );
     }
 

@@ -4,7 +4,9 @@
 //! and a decoder group, one-cycle per iteration, gradient clipping. Both share the loader with
 //! the mixer, the loop, logs, depth grids, checkpoints and exact resume.
 use crate::adabins::AdaBins;
-use crate::config::{DepthConfig, DisparityUpsampling, Method};
+use crate::config::{
+    DepthConfig, DisparityUpsampling, FlipMode, Method, TeacherBatchNorm, TeacherNormalization,
+};
 use crate::geometry::{disp_to_depth, intrinsics_matrix, warp};
 use crate::losses::{
     bin_chamfer, day_distillation, min_reprojection, photometric, silog, smoothness, velocity,
@@ -15,6 +17,7 @@ use md4all_dataset::loader::{Batch, Loader, LoaderConfig};
 use md4all_dataset::manifest::Manifest;
 use md4all_dataset::mix::Mixer;
 use md4all_dataset::normalize::Normalization;
+use md4all_dataset::rng::{Purpose, SampleRng};
 use md4all_dataset::translations::{attach, TranslationSource};
 use md4all_dataset::Condition;
 use md4all_runtime::checkpoint::{named_variables, Checkpoint};
@@ -92,12 +95,15 @@ pub fn loader_config(cfg: &DepthConfig) -> LoaderConfig {
         neighbours: !matches!(t.method, Method::Dd | Method::Supervised),
         depth: t.method.supervised(),
         jitter: t.jitter,
-        flip_probability: t.flip_probability,
+        // md4all's flip happens in the trainer, once per batch (`DepthTrainer::flips`).
+        flip_probability: if t.flip == FlipMode::Sample { t.flip_probability } else { 0.0 },
+        intrinsics_scaling: t.intrinsics_scaling,
         noise: t.noise,
+        arithmetic: t.pixel_arithmetic,
         mix: t.mixes().then_some(Mixer { probability: t.mix_probability }),
         normalization: t.input_normalization(),
         shuffle: true,
-        drop_last: true,
+        drop_last: t.drop_last,
         repeat: t.epoch_repeat.max(1),
         workers: t.workers,
         ..LoaderConfig::default()
@@ -305,8 +311,21 @@ impl DepthTrainer {
         Ok(StepOutput { loss, losses, depth, reference_depth: Some(gt) })
     }
 
-    /// Forward pass and losses of one batch (train mode), without the update.
-    pub fn forward(&self, batch: &Batch) -> anyhow::Result<StepOutput> {
+    /// Whether step `step` flips its batch's depth input (md4all's per-batch flip, `FlipMode::
+    /// DepthInput`): one draw per step, fixed by the seed and the step, so a resumed run flips
+    /// the batches an unbroken one would.
+    pub fn flips(&self, step: u64) -> bool {
+        let t = &self.cfg.train;
+        t.flip == FlipMode::DepthInput
+            && !t.method.supervised()
+            && t.flip_probability > 0.0
+            && SampleRng::new(t.seed, 0, step, Purpose::Flip).uniform() < t.flip_probability
+    }
+
+    /// Forward pass and losses of one batch (train mode), without the update. With `flip` the
+    /// depth net sees its input mirrored and its outputs are mirrored back (md4all's
+    /// `depth_estimation`), so every loss compares in the original geometry.
+    pub fn forward(&self, batch: &Batch, flip: bool) -> anyhow::Result<StepOutput> {
         let (depth_net, pose, teacher) = match &self.nets {
             Networks::SelfSupervised { depth, pose, teacher } => (depth, pose, teacher),
             Networks::Supervised(net) => return self.supervised_forward(net, batch),
@@ -314,7 +333,12 @@ impl DepthTrainer {
         let dev = self.device;
         let lc = &self.cfg.loss;
         let mc = &self.cfg.model;
-        let sigmas = depth_net.forward_t(&batch.depth_input.to_device(dev), true);
+        let input = batch.depth_input.to_device(dev);
+        let sigmas = if flip {
+            depth_net.forward_t(&input.flip([3]), true).iter().map(|s| s.flip([3])).collect()
+        } else {
+            depth_net.forward_t(&input, true)
+        };
         let disps = depth_net.scaled_disparities(&sigmas);
         let (h, w) = (self.cfg.train.height as i64, self.cfg.train.width as i64);
         let full_depth = disps[0].reciprocal();
@@ -322,9 +346,14 @@ impl DepthTrainer {
         if self.cfg.train.method == Method::Dd {
             let teacher = teacher.as_ref().context("DD without a teacher")?;
             let tnet = teacher.net.monodepth().context("a self-supervised teacher")?;
-            let norm = teacher.config.train.input_normalization();
+            let tc = &self.cfg.train;
+            let norm = match tc.teacher_normalization {
+                TeacherNormalization::Student => tc.input_normalization(),
+                TeacherNormalization::Own => teacher.config.train.input_normalization(),
+            };
             let input = normalize_batch(&batch.color[0], &norm, &batch.condition).to_device(dev);
-            let teacher_disps = tch::no_grad(|| tnet.scaled_disparities(&tnet.forward_t(&input, false)));
+            let train_bn = tc.teacher_bn == TeacherBatchNorm::Train;
+            let teacher_disps = tch::no_grad(|| tnet.scaled_disparities(&tnet.forward_t(&input, train_bn)));
             let l = day_distillation(&disps, &teacher_disps);
             let loss = &l * lc.distillation_weight;
             let losses = Losses {
@@ -407,7 +436,7 @@ impl DepthTrainer {
         // Every random draw of a step (AdaBins' dropout) follows from the step alone, so a
         // resumed run draws what an unbroken one would.
         tch::manual_seed(md4all_runtime::device::step_seed(self.cfg.train.seed, step) as i64);
-        let out = self.forward(batch)?;
+        let out = self.forward(batch, self.flips(step))?;
         if !out.losses.total.is_finite() {
             bail!(
                 "step {step}: the loss is not finite ({:?}); the run stops before the update, the last good checkpoint is kept",

@@ -1,6 +1,7 @@
 //! ForkGAN's typed config (forkgan.md §9): every hyper-parameter a serde field, its default set
 //! by the preset. The resolved config is written into the run folder and every checkpoint, and
 //! `translate` and `--resume` read it back, so a checkpoint never runs with another architecture.
+use md4all_dataset::augment::Crop;
 use serde::{Deserialize, Serialize};
 
 /// How the residual blocks pad before their two 3×3 convs (forkgan.md §1.1). With dilation d:
@@ -97,6 +98,42 @@ pub enum EpochLength {
     Shorter,
 }
 
+/// Which decoder gets the latent noise (σ = `noise_std`, before and after its first residual block).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NoiseBranch {
+    /// The port (md4all): its `model_rec`, the translation decoder, in training and at inference
+    /// alike (the translations md4all trained its depth models on were made with it). So the
+    /// translations and the cycle images are noisy, the reconstructions and refinements clean.
+    Translation,
+    /// The TF original: the reconstruction decoder, so the reconstructions and refinements.
+    Reconstruction,
+}
+
+/// When the port's GradScaler updates its scale under `amp`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AmpUpdate {
+    /// The port: after each of its five optimizer steps (G, the three discriminator kinds, the
+    /// classifier), so an inf in one step lowers the scale for the next, and the growth interval
+    /// counts optimizer steps.
+    PerOptimizer,
+    /// Once per iteration, after all five steps.
+    PerIteration,
+}
+
+/// Serde defaults of the fields added for md4all parity: what checkpoints written before them were
+/// trained with, so their configs still read back (and resume) unchanged.
+mod earlier {
+    use super::*;
+    pub fn noise_branch() -> NoiseBranch {
+        NoiseBranch::Reconstruction
+    }
+    pub fn amp_update() -> AmpUpdate {
+        AmpUpdate::PerIteration
+    }
+}
+
 /// Defaults of the fields added after the first md4all checkpoints were written: the md4all
 /// preset's values, so those checkpoints' configs still read back (and compare) unchanged.
 mod md4all_default {
@@ -167,8 +204,17 @@ pub struct ForkGanConfig {
     /// Weight init of every network. md4all: normal, official: truncated_normal.
     #[serde(default = "md4all_default::init")]
     pub init: WeightInit,
-    /// Latent noise σ before and after the reconstruction decoder's first block (training only). 0.02.
+    /// Latent noise σ before and after the first residual block of the `noise_branch` decoder. 0.02.
     pub noise_std: f64,
+    /// Which decoder the latent noise goes into. md4all (the port): translation; official (TF):
+    /// reconstruction.
+    #[serde(default = "earlier::noise_branch")]
+    pub noise_branch: NoiseBranch,
+    /// With `noise_branch = "translation"`: translate at inference with the noise too, as the port
+    /// does (md4all's translated training sets were made so). Off: inference draws no random
+    /// numbers, the same input always gives the same translation. Default off.
+    #[serde(default)]
+    pub inference_noise: bool,
     /// Our departure from both references, off in every preset: the translation decoder
     /// predicts a change to its input image in tanh's pre-activation space,
     /// t = tanh(d + gain·atanh(0.99·x) + offset) instead of t = tanh(d), with a per-channel gain
@@ -241,6 +287,11 @@ pub struct ForkGanConfig {
     /// md4all: linear, official: tf_linear.
     #[serde(default = "md4all_default::lr_schedule")]
     pub lr_schedule: LrScheduleKind,
+    /// The port steps its scheduler at the start of every epoch, so the k-th epoch (from 1) runs
+    /// at the schedule's value for k and the last one at lr 0; false evaluates it at k − 1 (TF's
+    /// 0-based loop). md4all: true, official: false.
+    #[serde(default)]
+    pub lr_stepped_at_epoch_start: bool,
     /// Epochs at the constant rate, then epochs of decay. 10 + 10 (official: epoch_step 10, E 20).
     pub n_epochs: u64,
     pub n_epochs_decay: u64,
@@ -252,6 +303,11 @@ pub struct ForkGanConfig {
     pub pool_size: usize,
     pub batch_size: usize,
     pub flip_probability: f64,
+    /// Cut away from every training image before it is resized (md4all on RobotCar: the bottom
+    /// 20 %, the top 1280×768 of 1280×960 kept). `forkgan translate` cuts the same by default.
+    /// None by default.
+    #[serde(default)]
+    pub crop: Crop,
     /// Images are resized to `load_*`, then randomly cropped to the training size.
     pub load_height: u32,
     pub load_width: u32,
@@ -268,6 +324,9 @@ pub struct ForkGanConfig {
     /// optimizer's step, and a step with an inf/NaN gradient is skipped. CUDA only. Default off.
     #[serde(default)]
     pub amp: bool,
+    /// When the loss scale updates under `amp`. md4all (the port): per_optimizer.
+    #[serde(default = "earlier::amp_update")]
+    pub amp_update: AmpUpdate,
 }
 
 impl ForkGanConfig {
@@ -285,6 +344,8 @@ impl ForkGanConfig {
             norm: Norm::None,
             init: WeightInit::Normal,
             noise_std: 0.02,
+            noise_branch: NoiseBranch::Translation,
+            inference_noise: false,
             translation_residual: false,
             losses_on_noisy_latent: false,
             disc_scales: 3,
@@ -306,12 +367,14 @@ impl ForkGanConfig {
             beta2: 0.999,
             adam_eps: 1e-4,
             lr_schedule: LrScheduleKind::Linear,
+            lr_stepped_at_epoch_start: true,
             n_epochs: 10,
             n_epochs_decay: 10,
             epoch_length: EpochLength::Longer,
             pool_size: 50,
             batch_size: 1,
             flip_probability: 0.5,
+            crop: Crop::default(),
             load_height: 320,
             load_width: 576,
             height: 320,
@@ -321,6 +384,7 @@ impl ForkGanConfig {
             checkpoint_every: 2000,
             seed: 0,
             amp: false,
+            amp_update: AmpUpdate::PerOptimizer,
         }
     }
 
@@ -344,6 +408,7 @@ impl ForkGanConfig {
             upsample: Upsample::Transposed,
             norm: Norm::Instance,
             init: WeightInit::TruncatedNormal,
+            noise_branch: NoiseBranch::Reconstruction,
             losses_on_noisy_latent: true,
             disc_scales: 2,
             n_d: 2,
@@ -356,6 +421,7 @@ impl ForkGanConfig {
             lr: 2e-4,
             adam_eps: 1e-8,
             lr_schedule: LrScheduleKind::TfLinear,
+            lr_stepped_at_epoch_start: false,
             n_epochs: 10,
             n_epochs_decay: 10,
             epoch_length: EpochLength::Shorter,
@@ -479,6 +545,11 @@ impl ForkGanConfig {
         }
         if self.disc_scales < 1 {
             return Err(format!("disc_scales = {}: must be at least 1", self.disc_scales));
+        }
+        if self.inference_noise && self.noise_branch != NoiseBranch::Translation {
+            return Err("inference_noise = true needs noise_branch = \"translation\" (the port's noisy \
+                        translation decoder)"
+                .into());
         }
         Ok(())
     }

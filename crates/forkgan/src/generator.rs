@@ -13,7 +13,7 @@
 //! conv–norm–ReLU Sequentials give: stem 1/2, down 4/5 and 7/8, blocks `conv_block.1/.2` and
 //! `.5/.6`, up convs at the bilinear layout's conv index, norm one after); zero-padded
 //! dilation-1 residual blocks; 3×3 stride-2 transposed convs for up-sampling.
-use crate::config::{ForkGanConfig, Norm, ResPadding, Upsample, WeightInit};
+use crate::config::{ForkGanConfig, NoiseBranch, Norm, ResPadding, Upsample, WeightInit};
 use crate::layers::{self, Conv, ConvTranspose, InstanceNorm, Padding, INIT_STD};
 use tch::nn::{self, Init, Module};
 use tch::{Kind, Tensor};
@@ -261,13 +261,16 @@ pub struct Decoder {
     up2: Stage,
     head: Stage,
     upsample: Upsample,
-    /// σ of the latent noise before and after the first block, in training (reconstruction only).
+    /// σ of the latent noise before and after the first block (0 on the branch without it).
     noise_std: f64,
+    /// Whether the noise is also drawn outside training (the port's translation decoder).
+    noise_at_inference: bool,
 }
 
 impl Decoder {
     /// The translation decoder, port layout `model_rec`: noise slots at 0 and 2, blocks at 1 and
-    /// 3…, then the up-sampling stages; a final conv without bias.
+    /// 3…, then the up-sampling stages; a final conv without bias. It gets the latent noise with
+    /// `noise_branch = "translation"` (the port's).
     pub fn translation(p: &nn::Path, cfg: &ForkGanConfig) -> Self {
         let k = cfg.decoder_blocks();
         let g = cfg.ngf;
@@ -284,12 +287,14 @@ impl Decoder {
                 Stage::head(p, base + 11, cfg, g, false)
             },
             upsample: cfg.upsample,
-            noise_std: 0.0,
+            noise_std: if cfg.noise_branch == NoiseBranch::Translation { cfg.noise_std } else { 0.0 },
+            noise_at_inference: cfg.inference_noise,
         }
     }
 
     /// The reconstruction decoder, port layout `model_dec`: blocks at 0…, the up-sampling
-    /// stages, a final conv (the port's: plain with bias); latent noise in training (decision (b)).
+    /// stages, a final conv (the port's: plain with bias); the latent noise in training with
+    /// `noise_branch = "reconstruction"` (TF's).
     pub fn reconstruction(p: &nn::Path, cfg: &ForkGanConfig) -> Self {
         let k = cfg.decoder_blocks();
         let g = cfg.ngf;
@@ -300,12 +305,13 @@ impl Decoder {
             up2: Stage::up(p, k + 7, cfg, 2 * g, g),
             head: Stage::head(p, k + 11, cfg, g, true),
             upsample: cfg.upsample,
-            noise_std: cfg.noise_std,
+            noise_std: if cfg.noise_branch == NoiseBranch::Reconstruction { cfg.noise_std } else { 0.0 },
+            noise_at_inference: false,
         }
     }
 
     fn noise(&self, t: Tensor, train: bool) -> Tensor {
-        if train && self.noise_std > 0.0 {
+        if (train || self.noise_at_inference) && self.noise_std > 0.0 {
             &t + t.randn_like() * self.noise_std
         } else {
             t
@@ -440,7 +446,8 @@ impl Generator {
         }
     }
 
-    /// The translation of `x` (inference: no noise, deterministic).
+    /// The translation of `x` at inference: deterministic, unless the config's `inference_noise`
+    /// asks for the port's latent noise.
     /// Shapes: [B, 3, H, W] -> [B, 3, H, W], H and W multiples of 4.
     pub fn translate(&self, x: &Tensor) -> Tensor {
         self.translation_of(x, &self.encoder.forward(x), false)

@@ -182,9 +182,17 @@ struct TranslateArgs {
     /// I/N: translate every N-th input from the I-th (for job arrays).
     #[arg(long, default_value = "0/1")]
     shard: Shard,
-    /// Resize to the training size, translate, and resize back.
+    /// Translate at HxW, `train` (the translator's training size: md4all's network size) or
+    /// `native` (each input's own size after the crop). md4all writes at the network size.
+    #[arg(long, default_value = "train")]
+    size: md4all_forkgan::translate::TranslateSize,
+    /// Resize each translation back to its input's (cropped) size.
     #[arg(long)]
-    resize_to_train: bool,
+    resize_back: bool,
+    /// Cut from each input before resizing, as fractions (`bottom=0.2`: RobotCar's top 80 %;
+    /// `none`); default: the translator's training crop.
+    #[arg(long)]
+    crop: Option<String>,
     /// Skip (and count) inputs that fail to decode instead of stopping.
     #[arg(long)]
     skip_bad: bool,
@@ -260,7 +268,14 @@ fn translate_cmd(rt: &RuntimeArgs, a: &TranslateArgs) -> anyhow::Result<()> {
         condition,
         batch: a.batch,
         shard: a.shard,
-        resize_to_train: a.resize_to_train,
+        size: a.size,
+        resize_back: a.resize_back,
+        crop: a
+            .crop
+            .as_deref()
+            .map(md4all_dataset::augment::Crop::parse)
+            .transpose()
+            .map_err(anyhow::Error::msg)?,
         skip_bad: a.skip_bad,
     };
     let n = md4all_forkgan::translate::inputs(&a.input)?.0.len();

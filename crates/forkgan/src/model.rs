@@ -7,7 +7,7 @@
 //!
 //! X is the easy (day-clear) domain, Y the adverse one. Names follow the port: `netG_A` =
 //! G_{X→Y} (day→adverse, the translator `translate` uses), `netG_B` = G_{Y→X}.
-use crate::config::{ClassifierForm, ForkGanConfig, Reduction};
+use crate::config::{AmpUpdate, ClassifierForm, ForkGanConfig, Reduction};
 use crate::discriminator::{Discriminator, DomainClassifier};
 use crate::generator::Generator;
 use crate::losses::{self, CLASSIFIER_LABELS, GENERATOR_LABELS};
@@ -255,7 +255,7 @@ impl ForkGan {
         let fakes = [&fake_y, &fake_x, &rec_y, &rec_x, &refine_y, &refine_x];
         let scales = cfg.disc_scale_reduction;
         self.opt_g.zero_grad();
-        backward_step(&mut self.scaler, &mut self.opt_g, &g_total);
+        backward_step(&mut self.scaler, cfg.amp_update, &mut self.opt_g, &g_total);
         self.vs_d.unfreeze();
         self.vs_c.unfreeze();
 
@@ -274,7 +274,7 @@ impl ForkGan {
                 }
             }
             self.opt_d[k].zero_grad();
-            backward_step(&mut self.scaler, &mut self.opt_d[k], &loss);
+            backward_step(&mut self.scaler, cfg.amp_update, &mut self.opt_d[k], &loss);
             *d_loss = loss.double_value(&[]);
         }
 
@@ -288,8 +288,8 @@ impl ForkGan {
             }
         });
         self.opt_c.zero_grad();
-        backward_step(&mut self.scaler, &mut self.opt_c, &classifier);
-        if let Some(scaler) = &mut self.scaler {
+        backward_step(&mut self.scaler, cfg.amp_update, &mut self.opt_c, &classifier);
+        if let Some(scaler) = self.scaler.as_mut().filter(|_| cfg.amp_update == AmpUpdate::PerIteration) {
             scaler.update();
         }
 
@@ -327,7 +327,8 @@ impl ForkGan {
     /// refinements, and the generator losses (weighted). Runs under autocast with `cfg.amp`.
     fn generator_pass(&self, x: &Tensor, y: &Tensor) -> GeneratorPass {
         let cfg = &self.cfg;
-        // Forward, both directions. The reconstruction decoders also return their noisy input.
+        // Forward, both directions. The reconstruction decoders also return their input latent,
+        // noisy with TF's `noise_branch = "reconstruction"` (what TF's losses read).
         // Every output is kept before its tanh too, for the saturation guard.
         let z_x = self.g_xy.encoder.forward(x);
         let (a_fake_y, tone_y) = self.g_xy.translation_pre(x, &z_x, true);
@@ -523,12 +524,16 @@ struct GeneratorPass {
 }
 
 /// Backward and step: plain in fp32; under autocast the scaled loss, and the step skipped when
-/// the unscaled gradients are not finite.
-fn backward_step(scaler: &mut Option<GradScaler>, opt: &mut Adam, loss: &Tensor) {
+/// the unscaled gradients are not finite; with [`AmpUpdate::PerOptimizer`] the scale updates right
+/// after the step, as the port's `scaler.update()` after each of its optimizers.
+fn backward_step(scaler: &mut Option<GradScaler>, update: AmpUpdate, opt: &mut Adam, loss: &Tensor) {
     match scaler {
         Some(s) => {
             s.scale(loss).backward();
             s.step(opt);
+            if update == AmpUpdate::PerOptimizer {
+                s.update();
+            }
         }
         None => {
             loss.backward();
@@ -566,5 +571,48 @@ impl Translator {
         ck.load_into(&vs)?;
         let domain = ck.metadata.get("domain").and_then(|d| d.parse().ok());
         Ok(Self { cfg, domain, generator, device, _vs: vs })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Kind;
+
+    /// The scale each of one iteration's five optimizer steps multiplied its loss by, the scale
+    /// and growth tracker after it, when the second step's gradient is infinite.
+    fn iteration(update: AmpUpdate) -> (Vec<f64>, f64, u64) {
+        let vs = VarStore::new(Device::Cpu);
+        let w = vs.root().ones("w", &[2]);
+        let groups = vec![ParamGroup::from_var_store("g", &vs, 1.0, |_| true)];
+        let mut opt = Adam::new(AdamConfig::adam(1e-3, 0.5, 0.999), groups);
+        let mut s = GradScaler::default();
+        (s.scale, s.growth_interval) = (1024.0, 3);
+        let mut scaler = Some(s);
+        let mut seen = Vec::new();
+        for k in 0..5 {
+            opt.zero_grad();
+            let loss = if k == 1 { (&w * f64::INFINITY).sum(Kind::Float) } else { w.sum(Kind::Float) };
+            seen.push(scaler.as_ref().unwrap().scale);
+            backward_step(&mut scaler, update, &mut opt, &loss);
+        }
+        let mut s = scaler.unwrap();
+        if update == AmpUpdate::PerIteration {
+            s.update();
+        }
+        (seen, s.scale, s.growth_tracker)
+    }
+
+    /// The port calls `scaler.update()` after each of its five `scaler.step`s
+    /// (`fork_gan_model.py`, `optimize_parameters`): the inf of step 2 halves the scale for steps
+    /// 3–5, whose three clean updates then reach the growth interval (3) and double it again.
+    #[test]
+    fn the_ports_scaler_updates_after_every_optimizer_step() {
+        assert_eq!(
+            iteration(AmpUpdate::PerOptimizer),
+            (vec![1024.0, 1024.0, 512.0, 512.0, 512.0], 1024.0, 0)
+        );
+        // Once per iteration: every step at 1024, then one backoff for the inf.
+        assert_eq!(iteration(AmpUpdate::PerIteration), (vec![1024.0; 5], 512.0, 0));
     }
 }

@@ -82,6 +82,7 @@ fn loader_config(cfg: &ForkGanConfig) -> LoaderConfig {
         batch_size: cfg.batch_size,
         neighbours: false,
         depth: false,
+        crop: cfg.crop,
         jitter: None,
         flip_probability: cfg.flip_probability,
         noise: md4all_dataset::augment::NoiseConfig { probability: 0.0, ..Default::default() },
@@ -212,6 +213,12 @@ pub struct TrainReport {
     pub last_losses: BTreeMap<String, f64>,
 }
 
+/// The learning rate of the epoch `epoch` (from 0): the configured schedule at `epoch`, or at
+/// `epoch + 1` when it is stepped at each epoch's start (the port).
+pub fn epoch_lr(cfg: &ForkGanConfig, epoch: u64) -> f64 {
+    lr_schedule(cfg).lr(cfg.lr, epoch + cfg.lr_stepped_at_epoch_start as u64)
+}
+
 /// The configured schedule over `n_epochs` + `n_epochs_decay` epochs (TF: epoch_step = n_epochs).
 pub fn lr_schedule(cfg: &ForkGanConfig) -> LrSchedule {
     match cfg.lr_schedule {
@@ -311,7 +318,6 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
     }
     let mut xs = Stream::new(day, &cfg, cfg.seed ^ 0xD4, start)?;
     let mut ys = Stream::new(adverse, &cfg, cfg.seed ^ 0xAD, start)?;
-    let schedule = lr_schedule(&cfg);
     let bar = md4all_runtime::logging::progress(total, "forkgan");
     if !opts.progress {
         bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
@@ -327,7 +333,7 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
     let (mut data_s, mut step_s, mut io_s) = (0.0, 0.0, 0.0);
     for step in start..total {
         let epoch = step / steps_per_epoch;
-        let lr = schedule.lr(cfg.lr, epoch);
+        let lr = epoch_lr(&cfg, epoch);
         let t_data = std::time::Instant::now();
         let x = (xs.next()? * 2.0 - 1.0).to_device(opts.device);
         let y = (ys.next()? * 2.0 - 1.0).to_device(opts.device);
@@ -430,6 +436,24 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn training_images_are_cut_before_the_resize() {
+        // md4all's RobotCar translators saw the top 1280×768 of 1280×960, resized to 544×320.
+        let crop = md4all_dataset::augment::Crop { bottom: 0.2, ..Default::default() };
+        let cfg = ForkGanConfig {
+            crop,
+            load_height: 320,
+            load_width: 544,
+            height: 320,
+            width: 544,
+            ..ForkGanConfig::md4all()
+        };
+        let l = loader_config(&cfg);
+        assert_eq!((l.crop, l.height, l.width), (crop, 320, 544));
+        assert_eq!(l.crop.rect(1280, 960), (0, 0, 1280, 768));
+        assert_eq!(loader_config(&ForkGanConfig::md4all()).crop, md4all_dataset::augment::Crop::default());
+    }
 
     #[test]
     fn collapse_watch_stops_after_a_streak_of_constant_translations_only() {

@@ -1,8 +1,12 @@
 //! `forkgan translate`: a folder (recursively) or a manifest in, translations out under the same
 //! relative paths, plus a translations manifest for the depth trainer.
 //!
-//! - fully convolutional at any size (reflect-pad to multiples of 4, crop back), or
-//!   `--resize-to-train` (Lanczos to the training size, translate, Lanczos back);
+//! - as md4all's `translate_simple.py`: the translator's crop (RobotCar: the top 1280×768), a
+//!   Lanczos resize to the network size (by default the translator's training size, md4all's
+//!   576×320 or 544×320), translated and written at that size, which is what the depth loader
+//!   reads; `--size native` translates at the input's own (cropped) size, fully convolutionally
+//!   (reflect-pad to multiples of 4, crop back); `--resize-back` resizes the translation to the
+//!   input's (cropped) size;
 //! - `--shard I/N` takes every N-th input from the I-th (a job array covers each input once);
 //! - resumable: finished outputs are skipped; every write is atomic, so a killed run leaves no
 //!   partial file;
@@ -55,13 +59,42 @@ impl Shard {
     }
 }
 
+/// The size translations are made at.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TranslateSize {
+    /// The translator's training size (md4all: the depth network's).
+    Train,
+    /// `(height, width)`.
+    Fixed(u32, u32),
+    /// The input's own size after the crop.
+    Native,
+}
+
+impl std::str::FromStr for TranslateSize {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "train" => Ok(Self::Train),
+            "native" => Ok(Self::Native),
+            _ => md4all_runtime::cli::parse_hw(s)
+                .map(|(h, w)| Self::Fixed(h, w))
+                .map_err(|e| format!("--size '{s}': {e} (or `train`, `native`)")),
+        }
+    }
+}
+
 pub struct TranslateOptions {
     pub input: PathBuf,
     pub out: PathBuf,
     pub condition: Condition,
     pub batch: usize,
     pub shard: Shard,
-    pub resize_to_train: bool,
+    /// The size the inputs are resized to and translated at.
+    pub size: TranslateSize,
+    /// Resize each translation back to its input's (cropped) size before writing it.
+    pub resize_back: bool,
+    /// Cut from every input before the resize; None = the translator's training crop.
+    pub crop: Option<Crop>,
     pub skip_bad: bool,
 }
 
@@ -100,7 +133,8 @@ pub fn translate(
     let mine = opts.shard.take(&all);
     let mut report = TranslateReport { inputs: mine.len(), ..Default::default() };
     let t0 = std::time::Instant::now();
-    let (th, tw) = (tr.cfg.height, tr.cfg.width);
+    let crop = opts.crop.unwrap_or(tr.cfg.crop);
+    let (tw, th) = (tr.cfg.width, tr.cfg.height);
     let mut pending: Vec<Input> = Vec::new();
     for inp in &mine {
         if opts.out.join(&inp.rel).exists() {
@@ -120,8 +154,14 @@ pub fn translate(
                 let r = image::image_dimensions(&inp.path)
                     .map_err(|e| anyhow::anyhow!("{}: cannot read image: {e}", inp.path.display()))
                     .and_then(|(w, h)| {
-                        let (lw, lh) = if opts.resize_to_train { (tw, th) } else { (w, h) };
-                        augment::load(&inp.path, &Crop::default(), lw, lh).map_err(anyhow::Error::from)
+                        let (_, _, cw, ch) = crop.rect(w, h);
+                        let (lw, lh) = match opts.size {
+                            TranslateSize::Train => (tw, th),
+                            TranslateSize::Fixed(h, w) => (w, h),
+                            TranslateSize::Native => (cw, ch),
+                        };
+                        let (p, _) = augment::load(&inp.path, &crop, lw, lh)?;
+                        Ok((p, (cw, ch)))
                     });
                 (inp.clone(), r)
             })
@@ -153,12 +193,17 @@ pub fn translate(
             let batch =
                 Tensor::cat(&ok[i..j].iter().map(|(_, p, _)| planar_to_tensor(p)).collect::<Vec<_>>(), 0)
                     .to_device(tr.device);
+            if tr.cfg.inference_noise {
+                // The port's noise at inference: a draw fixed by the batch's first input, so a
+                // resumed or sharded run writes what an unbroken one would.
+                tch::manual_seed(md4all_runtime::device::step_seed(tr.cfg.seed, fnv1a(&ok[i].0.rel)) as i64);
+            }
             let out =
                 tch::no_grad(|| crate::generator::translate_any_size(&tr.generator, &(batch * 2.0 - 1.0)));
             let out = ((out + 1.0) / 2.0).clamp(0.0, 1.0).to_device(tch::Device::Cpu).to_kind(Kind::Float);
             for (k, (inp, _, (sw, sh))) in ok[i..j].iter().enumerate() {
                 let mut rgb = md4all_runtime::images::tensor_to_rgb(&out.get(k as i64));
-                if opts.resize_to_train && (rgb.width(), rgb.height()) != (*sw, *sh) {
+                if opts.resize_back && (rgb.width(), rgb.height()) != (*sw, *sh) {
                     rgb = image::imageops::resize(&rgb, *sw, *sh, image::imageops::FilterType::Lanczos3);
                 }
                 let dst = opts.out.join(&inp.rel);
@@ -185,6 +230,11 @@ pub fn translate(
     report.seconds = t0.elapsed().as_secs_f64();
     report.images_per_second = report.translated as f64 / report.seconds.max(1e-9);
     Ok(report)
+}
+
+/// FNV-1a of a path: a stable seed per input.
+fn fnv1a(s: &str) -> u64 {
+    s.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3))
 }
 
 #[cfg(test)]

@@ -5,7 +5,7 @@ mod common;
 use md4all_dataset::Condition;
 use md4all_forkgan::model::{ForkGan, Translator};
 use md4all_forkgan::train::train;
-use md4all_forkgan::translate::{translate, Shard, TranslateOptions};
+use md4all_forkgan::translate::{translate, Shard, TranslateOptions, TranslateSize};
 use md4all_forkgan::ForkGanConfig;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -86,7 +86,9 @@ fn translate_skips_finished_outputs_names_bad_inputs_and_shards() {
         condition: Condition::Night,
         batch: 3,
         shard,
-        resize_to_train: false,
+        size: TranslateSize::Native,
+        resize_back: false,
+        crop: None,
         skip_bad,
     };
     // One output finished before, and the temporary file of a killed write.

@@ -350,12 +350,17 @@ pub fn export(world_dir: &Path, out: &Path, version: &str) -> anyhow::Result<Exp
     let write_table = |name: &str, value: &dyn erased::Table| -> anyhow::Result<()> {
         write_file(&tables.join(format!("{name}.json")), &value.json())
     };
+    let map_file = format!("maps/{}.png", token(seed, K_MAP, 0, 0));
     let map = serde_json::json!([{
         "token": token(seed, K_MAP, 0, 0),
         "log_tokens": logs.iter().map(|l| l.token.clone()).collect::<Vec<_>>(),
         "category": "semantic_prior",
-        "filename": format!("maps/{}.png", token(seed, K_MAP, 0, 0)),
+        "filename": map_file,
     }]);
+    // The devkit's `NuScenes()` asserts that every map's mask file exists: a blank semantic prior.
+    let mut mask = std::io::Cursor::new(Vec::new());
+    image::GrayImage::new(16, 16).write_to(&mut mask, image::ImageFormat::Png)?;
+    write_file(&out.join(&map_file), mask.get_ref())?;
     let empty: Vec<serde_json::Value> = Vec::new();
     write_table("scene", &scenes)?;
     write_table("sample", &samples)?;

@@ -7,6 +7,7 @@ pub mod nuscenes;
 pub mod robotcar;
 
 use anyhow::Context;
+use serde::{Deserialize, Serialize};
 use std::path::{Component, Path, PathBuf};
 
 /// A rigid transform `p ↦ R·p + t` (f64; R row-major).
@@ -90,25 +91,76 @@ impl Rigid {
 /// nuScenes devkit's `min_dist`).
 pub const MIN_DEPTH: f64 = 1.0;
 
-/// Projects points given in the camera frame into a `width`×`height` depth map (z, m):
-/// nearest pixel, the nearest point wins, points nearer than [`MIN_DEPTH`] dropped.
-pub fn project(points_cam: &[[f64; 3]], k: [f64; 4], width: u32, height: u32) -> Vec<f32> {
+/// How points in the camera frame become a sparse depth map (z, m), docs/parity.md.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Rasterizer {
+    /// md4all on nuScenes: the devkit's `map_pointcloud_to_image` (depth > 1 m, 1 < u < W − 1,
+    /// 1 < v < H − 1, so a one-pixel border stays empty) and md4all's `generate_image_from_points`
+    /// (`astype(int32)`: truncated coordinates; a later point overwrites an earlier one).
+    NuscenesDevkit,
+    /// md4all on RobotCar: the SDK's `CameraModel.project` (z ≥ 0, 0.5 ≤ u ≤ W − 1,
+    /// 0.5 ≤ v ≤ H − 1) and md4all's rasterizer (`np.round`, ties to even; the nearest point wins).
+    RobotcarSdk,
+    /// The nearest pixel (ties away from zero) inside the image, depth ≥ 1 m, the nearest point
+    /// wins.
+    Nearest,
+}
+
+/// Projects points given in the camera frame into a `width`×`height` depth map (z, m) by the
+/// rules of `rasterizer`, in the points' order (which matters for [`Rasterizer::NuscenesDevkit`]).
+pub fn project(
+    points_cam: &[[f64; 3]],
+    k: [f64; 4],
+    width: u32,
+    height: u32,
+    rasterizer: Rasterizer,
+) -> Vec<f32> {
+    let (w, h) = (width as f64, height as f64);
     let mut d = vec![0.0f32; (width * height) as usize];
     for p in points_cam {
-        if p[2] < MIN_DEPTH {
-            continue;
-        }
-        let (u, v) = ((k[0] * p[0] / p[2] + k[2]).round(), (k[1] * p[1] / p[2] + k[3]).round());
-        if u < 0.0 || v < 0.0 || u >= width as f64 || v >= height as f64 {
-            continue;
-        }
-        let i = (v as u32 * width + u as u32) as usize;
+        let (u, v) = (k[0] * p[0] / p[2] + k[2], k[1] * p[1] / p[2] + k[3]);
+        let (pu, pv, nearest) = match rasterizer {
+            Rasterizer::NuscenesDevkit => {
+                if !(p[2] > MIN_DEPTH && u > 1.0 && u < w - 1.0 && v > 1.0 && v < h - 1.0) {
+                    continue;
+                }
+                (u.trunc(), v.trunc(), false)
+            }
+            Rasterizer::RobotcarSdk => {
+                if !(p[2] >= 0.0 && (0.5..=w - 1.0).contains(&u) && (0.5..=h - 1.0).contains(&v)) {
+                    continue;
+                }
+                (u.round_ties_even(), v.round_ties_even(), true)
+            }
+            Rasterizer::Nearest => {
+                let (u, v) = (u.round(), v.round());
+                if p[2] < MIN_DEPTH || !(u >= 0.0 && v >= 0.0 && u < w && v < h) {
+                    continue;
+                }
+                (u, v, true)
+            }
+        };
+        let i = (pv as u32 * width + pu as u32) as usize;
         let z = p[2] as f32;
-        if d[i] == 0.0 || z < d[i] {
+        if !nearest || d[i] == 0.0 || z < d[i] {
             d[i] = z;
         }
     }
     d
+}
+
+/// Which size a reader writes the ground truth at.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum GroundTruthSize {
+    /// The camera's native size (after the reader's crop), whatever size the images are
+    /// written at: md4all evaluates there, with the prediction upsampled (nuScenes 1600×900,
+    /// RobotCar 1280×768).
+    #[default]
+    Native,
+    /// The size the images are written at (projected with the resized intrinsics).
+    Images,
 }
 
 /// `target` relative to the folder `base` (both made absolute first), with `/` separators, as
@@ -232,9 +284,46 @@ mod tests {
     #[test]
     fn projection_drops_near_points_and_keeps_the_nearest() {
         let k = [10.0, 10.0, 2.0, 1.0];
-        let d = project(&[[0.0, 0.0, 5.0], [0.0, 0.0, 4.0], [0.0, 0.0, 0.9], [100.0, 0.0, 2.0]], k, 4, 3);
+        let pts = [[0.0, 0.0, 5.0], [0.0, 0.0, 4.0], [0.0, 0.0, 0.9], [100.0, 0.0, 2.0]];
+        let d = project(&pts, k, 4, 3, Rasterizer::Nearest);
         assert_eq!(d[4 + 2], 4.0);
         assert_eq!(d.iter().filter(|&&v| v > 0.0).count(), 1);
+    }
+
+    /// Hand-worked pixels of the three rules on a 6×5 image with K = (10, 10, 0, 0): a point
+    /// (x, y, z) lands at (u, v) = (10x/z, 10y/z).
+    #[test]
+    fn rasterizers_truncate_round_and_order_as_their_references() {
+        let k = [10.0, 10.0, 0.0, 0.0];
+        let at = |d: &[f32], u: usize, v: usize| d[v * 6 + u];
+        // (2.7, 3.5) at 2 m, then (2.2, 3.4) at 4 m: the devkit truncates both to (2, 3) and
+        // keeps the later point; the SDK rounds them to (3, 4) (3.5 → 4, ties to even) and
+        // (2, 3), the nearest rounding rule to (3, 4) and (2, 3).
+        let pts = [[0.54, 0.70, 2.0], [0.88, 1.36, 4.0]];
+        let devkit = project(&pts, k, 6, 5, Rasterizer::NuscenesDevkit);
+        assert_eq!(at(&devkit, 2, 3), 4.0);
+        assert_eq!(devkit.iter().filter(|&&v| v > 0.0).count(), 1);
+        let sdk = project(&pts, k, 6, 5, Rasterizer::RobotcarSdk);
+        assert_eq!((at(&sdk, 3, 4), at(&sdk, 2, 3)), (2.0, 4.0));
+        // Ties: u = 2.5 rounds to 2 in the SDK (half to even) and to 3 in ours.
+        let tie = [[1.25, 0.5, 5.0]];
+        assert_eq!(at(&project(&tie, k, 6, 5, Rasterizer::RobotcarSdk), 2, 1), 5.0);
+        assert_eq!(at(&project(&tie, k, 6, 5, Rasterizer::Nearest), 3, 1), 5.0);
+        // Two points on one devkit pixel: the later one wins even when it is farther.
+        let order = [[0.3, 0.3, 2.0], [0.6, 0.6, 4.0]];
+        assert_eq!(at(&project(&order, k, 6, 5, Rasterizer::NuscenesDevkit), 1, 1), 4.0);
+        assert_eq!(at(&project(&order, k, 6, 5, Rasterizer::RobotcarSdk), 2, 2), 2.0);
+        // Borders: u = 0.9 and u = 5.2 (W − 1 = 5) fall outside the devkit's (1, W − 1); the SDK
+        // keeps u = 0.5 and drops 5.2; the SDK keeps a point at 0.5 m, the others need ≥ 1 m.
+        let edge = [[0.09, 0.2, 1.0 + 1e-9], [0.52, 0.2, 1.0 + 1e-9], [0.025, 0.1, 0.5]];
+        assert!(project(&edge[..2], k, 6, 5, Rasterizer::NuscenesDevkit).iter().all(|&v| v == 0.0));
+        let sdk = project(&edge, k, 6, 5, Rasterizer::RobotcarSdk);
+        assert_eq!(sdk.iter().filter(|&&v| v > 0.0).count(), 2, "{sdk:?}");
+        assert_eq!((at(&sdk, 1, 2), at(&sdk, 0, 2)), (1.0, 0.5));
+        // z = 1 exactly: the devkit needs depth > 1 m, ours keeps it.
+        let one = [[0.25, 0.25, 1.0]];
+        assert!(project(&one, k, 6, 5, Rasterizer::NuscenesDevkit).iter().all(|&v| v == 0.0));
+        assert_eq!(at(&project(&one, k, 6, 5, Rasterizer::Nearest), 3, 3), 1.0);
     }
 
     #[test]

@@ -1,25 +1,31 @@
-//! nuScenes (datasets.md §4): the devkit's JSON tables → a manifest of CAM_FRONT keyframes.
+//! nuScenes (datasets.md §4): the devkit's JSON tables → a manifest of CAM_FRONT keyframes,
+//! by md4all's rules (`data/nuscenes_dataset.py` of github.com/md4all/md4all) unless an option
+//! says otherwise (docs/parity.md).
 //!
 //! - Samples: the CAM_FRONT key frame of every sample of the split's scenes; its neighbours are
 //!   the previous and next CAM_FRONT sample_data (the 12 Hz sweeps), as md4all uses them.
 //! - Scenes: the official split (`nuscenes_splits.txt`, the devkit's `splits.py`): `train` and
 //!   `val` of v1.0-trainval, `mini_train` and `mini_val` of v1.0-mini.
 //! - Condition: the scene description containing "night" and/or "rain".
-//! - Ego motion: the camera centre's displacement between frames, through the ego pose and the
-//!   calibrated sensor of each sample_data (the camera's translation is what the pose net
-//!   predicts; it differs from the ego origin's by the lever arm only when the car turns).
-//!   `speed` is the mean of the displacement/time to each neighbour.
-//! - Static filter (train): keyframes with a mean speed below 0.5 m/s are dropped, as are train
-//!   keyframes missing a neighbour.
+//! - Ego motion (the weak velocity supervision's target): the camera centre's displacement
+//!   between frames, through the ego pose and the calibrated sensor of each sample_data, as
+//!   md4all's `get_pose`.
+//! - Static filter (train): md4all's `is_velocity_above_thresh` drops keyframes whose mean speed
+//!   of the ego origin (the `ego_pose` translations) to the prev and next sample_data is below
+//!   0.5 m/s, and keyframes missing a neighbour; `--static-speed camera` measures the camera
+//!   centre instead (it differs from the ego origin by the lever arm when the car turns).
+//!   `speed` in the manifest is the speed the filter measured.
+//! - Intrinsics: each sample's own calibrated_sensor (md4all takes the first CAM_FRONT record
+//!   for every sample, `--calibration first`; the logs of different cars have different ones).
 //! - Ground truth: the sample's one LIDAR_TOP sweep (`.pcd.bin`, float32 x, y, z, intensity,
 //!   ring in the LiDAR frame) through LiDAR → ego (at the LiDAR's time) → global → ego (at the
-//!   camera's time) → camera, points nearer than 1 m dropped, each projected to its nearest
-//!   pixel (the nearest point wins a pixel), as a 16-bit depth PNG at the image's size.
+//!   camera's time) → camera, rasterized as the devkit and md4all do (`Rasterizer`), as a 16-bit
+//!   depth PNG at the camera's native size (md4all evaluates there), whatever `size` says.
 //! - `size`: images resized (Lanczos-3) to the training size, intrinsics scaled
-//!   (`crop_resize_intrinsics`), and the LiDAR projected at that size.
-use crate::augment::crop_resize_intrinsics;
+//!   (`scale_intrinsics`); `--gt-size images` projects the LiDAR at that size instead.
+use crate::augment::{scale_intrinsics, IntrinsicsScaling};
 use crate::manifest::{Manifest, Sample};
-use crate::real::{project, read_rgb, relative_path, write_resized, Rigid};
+use crate::real::{project, read_rgb, relative_path, write_resized, GroundTruthSize, Rasterizer, Rigid};
 use crate::Condition;
 use anyhow::{bail, Context};
 use rayon::prelude::*;
@@ -228,6 +234,56 @@ pub struct Options {
     pub conditions: Option<Vec<Condition>>,
     /// Drop static train keyframes (mean speed < 0.5 m/s). Default true.
     pub static_filter: bool,
+    /// Whose speed the static filter measures. md4all: the ego origin's.
+    pub static_speed: StaticSpeed,
+    /// Which CAM_FRONT calibration gives a sample's intrinsics. Default: its own.
+    pub calibration: Calibration,
+    /// How the intrinsics follow `size`. md4all: md4all.
+    pub intrinsics_scaling: IntrinsicsScaling,
+    /// The ground truth's size. md4all: native.
+    pub gt_size: GroundTruthSize,
+    /// How LiDAR points become the depth map. md4all: the devkit's.
+    pub rasterizer: Rasterizer,
+}
+
+impl Options {
+    /// md4all's rules (with each sample's own calibration, docs/parity.md) for `split` of
+    /// `version` under `root`, written to `out` at the native size.
+    pub fn new(root: &Path, version: &str, split: &str, out: &Path) -> Self {
+        Self {
+            root: root.into(),
+            version: version.into(),
+            split: split.into(),
+            out: out.into(),
+            size: None,
+            conditions: None,
+            static_filter: true,
+            static_speed: StaticSpeed::Ego,
+            calibration: Calibration::Own,
+            intrinsics_scaling: IntrinsicsScaling::Md4all,
+            gt_size: GroundTruthSize::Native,
+            rasterizer: Rasterizer::NuscenesDevkit,
+        }
+    }
+}
+
+/// Whose mean speed to the neighbours the static filter thresholds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum StaticSpeed {
+    /// md4all's `is_velocity_above_thresh`: the ego origin (`ego_pose` translations).
+    Ego,
+    /// The camera centre (ego pose composed with the calibrated sensor).
+    Camera,
+}
+
+/// Which CAM_FRONT calibration gives a sample's intrinsics.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Calibration {
+    /// The sample's own calibrated_sensor record (the one its image was taken with).
+    Own,
+    /// md4all's `get_cam_intrinsics`: the first CAM_FRONT record of `calibrated_sensor.json`,
+    /// for every sample.
+    First,
 }
 
 /// What the reader found and kept.
@@ -414,15 +470,27 @@ pub fn read(opts: &Options) -> anyhow::Result<(Manifest, Report)> {
                 continue;
             }
             let cam_pose = pose_of(cam)?;
-            let motion = |n: Option<&SampleData>| -> anyhow::Result<Option<(f64, f64)>> {
+            let ego_of = |sd: &SampleData| -> anyhow::Result<[f64; 3]> {
+                let from = || format!("{sd_table}: sample_data {} ({})", sd.token, sd.filename);
+                Ok(lookup(&poses, &sd.ego_pose_token, "ego_pose", &from)?.translation)
+            };
+            let cam_ego = ego_of(cam)?;
+            // The camera centre's displacement (the velocity target) and the filter's: the
+            // camera's or, as md4all, the ego origin's.
+            let motion = |n: Option<&SampleData>| -> anyhow::Result<Option<(f64, f64, f64)>> {
                 let Some(n) = n else { return Ok(None) };
-                let p = pose_of(n)?;
-                let d = (0..3).map(|i| (p.t[i] - cam_pose.t[i]).powi(2)).sum::<f64>().sqrt();
-                Ok(Some((d, (n.timestamp - cam.timestamp).abs() as f64 * 1e-6)))
+                let dist =
+                    |a: [f64; 3], b: [f64; 3]| (0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>().sqrt();
+                let d = dist(pose_of(n)?.t, cam_pose.t);
+                let filtered = match opts.static_speed {
+                    StaticSpeed::Camera => d,
+                    StaticSpeed::Ego => dist(ego_of(n)?, cam_ego),
+                };
+                Ok(Some((d, filtered, (n.timestamp - cam.timestamp).abs() as f64 * 1e-6)))
             };
             let (mp, mn) = (motion(prev)?, motion(next)?);
             let rates: Vec<f64> =
-                [mp, mn].into_iter().flatten().filter(|(_, dt)| *dt > 0.0).map(|(d, dt)| d / dt).collect();
+                [mp, mn].into_iter().flatten().filter(|m| m.2 > 0.0).map(|(_, d, dt)| d / dt).collect();
             let speed = (!rates.is_empty()).then(|| rates.iter().sum::<f64>() / rates.len() as f64);
             if train && opts.static_filter && speed.unwrap_or(0.0) < STATIC_SPEED {
                 report.dropped_static += 1;
@@ -445,6 +513,31 @@ pub fn read(opts: &Options) -> anyhow::Result<(Manifest, Report)> {
         }
     }
 
+    // md4all's `get_cam_intrinsics`: the first sensor named CAM_FRONT, its first calibration.
+    let first_calibration = match opts.calibration {
+        Calibration::Own => None,
+        Calibration::First => {
+            let sensor =
+                tables.sensor.iter().find(|s| s.channel == CAMERA).with_context(|| {
+                    format!("{}: no sensor is {CAMERA}", dir.join("sensor.json").display())
+                })?;
+            let cs = tables.calibrated_sensor.iter().find(|c| c.sensor_token == sensor.token).with_context(
+                || format!("{}: no record of sensor {CAMERA}", dir.join("calibrated_sensor.json").display()),
+            )?;
+            Some(cs)
+        }
+    };
+    let intrinsics_of = |cs: &CalibratedSensor| -> anyhow::Result<[f64; 4]> {
+        let m = &cs.camera_intrinsic;
+        if m.len() != 3 || m.iter().any(|r| r.len() != 3) {
+            bail!(
+                "{}: calibrated_sensor {} of {CAMERA} has no 3×3 camera_intrinsic",
+                dir.join("calibrated_sensor.json").display(),
+                cs.token
+            );
+        }
+        Ok([m[0][0], m[1][1], m[0][2], m[1][2]])
+    };
     std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
     let image_of = |sd: &SampleData| -> anyhow::Result<(PathBuf, String)> {
         let path = opts.root.join(&sd.filename);
@@ -463,18 +556,23 @@ pub fn read(opts: &Options) -> anyhow::Result<(Manifest, Report)> {
             let (native_w, native_h) = (kf.cam.width, kf.cam.height);
             let from = || format!("{sd_table}: sample_data {} ({})", kf.cam.token, kf.cam.filename);
             let cs = lookup(&calibs, &kf.cam.calibrated_sensor_token, "calibrated_sensor", &from)?;
-            let m = &cs.camera_intrinsic;
-            if m.len() != 3 || m.iter().any(|r| r.len() != 3) {
-                bail!(
-                    "{}: calibrated_sensor {} of {CAMERA} has no 3×3 camera_intrinsic",
-                    dir.join("calibrated_sensor.json").display(),
-                    cs.token
-                );
-            }
-            let native_k = [m[0][0], m[1][1], m[0][2], m[1][2]];
+            // The devkit projects with the image's own calibration; the manifest's intrinsics
+            // may come from md4all's first record.
+            let own_k = intrinsics_of(cs)?;
+            let native_k = match first_calibration {
+                Some(first) => intrinsics_of(first)?,
+                None => own_k,
+            };
+            let rect = (0, 0, native_w, native_h);
+            let scale =
+                |k, w, h| scale_intrinsics(k, rect, (native_w, native_h), w, h, opts.intrinsics_scaling);
             let (w, h, k) = match opts.size {
                 None => (native_w, native_h, native_k),
-                Some((h, w)) => (w, h, crop_resize_intrinsics(native_k, (0, 0, native_w, native_h), w, h)),
+                Some((h, w)) => (w, h, scale(native_k, w, h)),
+            };
+            let (gw, gh, gk) = match opts.gt_size {
+                GroundTruthSize::Native => (native_w, native_h, own_k),
+                GroundTruthSize::Images => (w, h, scale(own_k, w, h)),
             };
             let (image_path, image) = image_of(kf.cam)?;
             let prev = kf.prev.map(image_of).transpose()?;
@@ -497,13 +595,13 @@ pub fn read(opts: &Options) -> anyhow::Result<(Manifest, Report)> {
             let points = read_points(&pcd, &kf.lidar.token)?;
             let cam_points: Vec<[f64; 3]> =
                 points.iter().map(|p| lidar_to_cam.apply([p[0] as f64, p[1] as f64, p[2] as f64])).collect();
-            let depth = project(&cam_points, k, w, h);
+            let depth = project(&cam_points, gk, gw, gh, opts.rasterizer);
             let depth_rel = format!("depth/{}/{}.png", kf.scene.name, kf.cam.token);
             let depth_path = opts.out.join(&depth_rel);
             if let Some(d) = depth_path.parent() {
                 std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
             }
-            crate::depth_png::write(&depth_path, w, h, &depth)
+            crate::depth_png::write(&depth_path, gw, gh, &depth)
                 .with_context(|| format!("writing {}", depth_path.display()))?;
             Ok((
                 Sample {

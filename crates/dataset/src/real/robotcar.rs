@@ -13,20 +13,24 @@
 //!   kernels, reflected borders; values rounded, where the SDK truncates), the camera model's
 //!   undistortion LUT (bilinear, 0 outside, as `map_coordinates(order=1)`), the bottom 20 %
 //!   cut (1280×960 → the top 1280×768, dropping the bonnet), resized (Lanczos-3) to the
-//!   training size, 320×544 by default; intrinsics through `crop_resize_intrinsics`, so fy and
-//!   cy scale by 320/768 (the reference scales by 320/960).
+//!   training size, 320×544 by default; intrinsics by `scale_intrinsics`: md4all's rule scales
+//!   fy and cy by 320/960 (the uncropped height), `--intrinsics-scaling pixel-centre` by the
+//!   crop's 320/768 (docs/parity.md).
 //! - Triplets: each image with the one before and after it in `stereo.timestamps` (or only the
 //!   keyframes a WSGD-style split file names).
 //! - Ego motion: VO poses accumulated along `vo.csv` (each row the source frame's pose in the
 //!   destination frame) and interpolated (linear translation, slerp rotation) at any time.
 //! - Ground truth: every LMS-front scan within ±4 s of the keyframe, through the VO poses into
-//!   the keyframe's camera, points nearer than 1 m dropped, nearest point per pixel
-//!   (`crate::real::project`).
+//!   the keyframe's camera (stored as float32, as md4all's `precompute_depth_gt.py` does), then
+//!   projected by the camera model at the native 1280×960 and rasterized as md4all does (the
+//!   SDK's bounds, rounded pixels, the nearest point wins; `crate::real::Rasterizer`) and cut to
+//!   the same top 1280×768 as the images: md4all evaluates there. `--gt-size images` projects
+//!   at the images' size instead.
 //! - Filters: triplets with a translation below 1e-3 m to either neighbour (static), with a
 //!   keyframe mean ≥ 0.9 or a neighbour mean differing from it by more than 0.05 (md4all).
-use crate::augment::{crop_resize_intrinsics, Crop};
+use crate::augment::{scale_intrinsics, Crop, IntrinsicsScaling};
 use crate::manifest::{Manifest, Sample};
-use crate::real::{project, write_resized, Rigid};
+use crate::real::{project, write_resized, GroundTruthSize, Rasterizer, Rigid};
 use crate::Condition;
 use anyhow::{bail, Context};
 use rayon::prelude::*;
@@ -313,6 +317,14 @@ impl Trajectory {
         Ok(Self { timestamps, poses })
     }
 
+    /// The pose of the last VO row at or before `t`, the last row's after the end; `None` before
+    /// the start. This is what the SDK's `interpolate_poses` returns for a time between two rows:
+    /// its interpolation fraction is an integer division (`//`), so it is 0.
+    pub fn at_floor(&self, t: i64) -> Option<Rigid> {
+        let k = self.timestamps.partition_point(|&s| s <= t);
+        (k > 0).then(|| self.poses[k - 1])
+    }
+
     /// The pose at `t` (linear in translation, slerp in rotation); `None` outside the trajectory.
     pub fn at(&self, t: i64) -> Option<Rigid> {
         let k = self.timestamps.partition_point(|&s| s < t);
@@ -401,6 +413,49 @@ pub struct Options {
     /// The traversal's condition; `None`: known for md4all's two traversals.
     pub condition: Option<Condition>,
     pub split_file: Option<PathBuf>,
+    /// How the intrinsics follow the crop and resize. md4all: md4all (fy, cy × 320/960).
+    pub intrinsics_scaling: IntrinsicsScaling,
+    /// The ground truth's size. md4all: native (the top 1280×768 of the camera's 1280×960).
+    pub gt_size: GroundTruthSize,
+    /// How LiDAR points become the depth map. md4all: the SDK's.
+    pub rasterizer: Rasterizer,
+    /// Which pose moves each LMS scan into the keyframe. md4all: the SDK's.
+    pub scan_poses: ScanPoses,
+}
+
+/// Which pose moves each LMS scan of the ±4 s window into the keyframe's camera.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ScanPoses {
+    /// What md4all's ground truth got from the SDK's `build_pointcloud`: `interpolate_poses`
+    /// inserts the keyframe time at the front of the caller's own list of scan times, so the
+    /// scan loop reads the file of the keyframe time (skipped when no scan has that time) with the
+    /// first scan's pose and each scan t(i−1) with the pose of t(i); the last scan is never read.
+    /// And the poses are not interpolated: the SDK's fraction is an integer division, so a scan
+    /// gets the pose of the last VO row at or before its time (`Trajectory::at_floor`).
+    Sdk,
+    /// Each scan with the VO pose interpolated at its own time.
+    Interpolated,
+}
+
+impl Options {
+    /// md4all's rules for the traversal `root` with the SDK's `models/` and `extrinsics/` beside
+    /// it, written to `out` at `size` (height, width).
+    pub fn new(root: &Path, out: &Path, size: (u32, u32)) -> Self {
+        let parent = root.parent().map(Path::to_path_buf).unwrap_or_default();
+        Self {
+            root: root.into(),
+            models: parent.join("models"),
+            extrinsics: parent.join("extrinsics"),
+            out: out.into(),
+            size,
+            condition: None,
+            split_file: None,
+            intrinsics_scaling: IntrinsicsScaling::Md4all,
+            gt_size: GroundTruthSize::Native,
+            rasterizer: Rasterizer::RobotcarSdk,
+            scan_poses: ScanPoses::Sdk,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Default, Serialize)]
@@ -517,8 +572,13 @@ pub fn read(opts: &Options) -> anyhow::Result<(Manifest, Report)> {
             format!("reading the size of the images in {}", opts.root.join("stereo/left").display())
         })?;
     let rect = Crop { bottom: 0.2, ..Crop::default() }.rect(native.0, native.1);
-    let k = crop_resize_intrinsics(model.intrinsics(), rect, w, h);
+    let k = scale_intrinsics(model.intrinsics(), rect, native, w, h, opts.intrinsics_scaling);
     let image_of_camera = model.g_camera_image.inverse();
+    // Where the ground truth is projected: the native image (then cut to `rect`) or the output.
+    let (gt_k, gt_size) = match opts.gt_size {
+        GroundTruthSize::Native => (model.intrinsics(), native),
+        GroundTruthSize::Images => (k, (w, h)),
+    };
     let kept: Vec<&(usize, f64, f64)> = triplets
         .iter()
         .filter(|(i, _, _)| {
@@ -536,28 +596,63 @@ pub fn read(opts: &Options) -> anyhow::Result<(Manifest, Report)> {
         .par_iter()
         .map(|&&(i, dp, dn)| {
             let t = stamps[i];
-            let to_key = pose(t)?.inverse();
             let lo = scans.partition_point(|&s| s < t - SCAN_WINDOW_US);
             let hi = scans.partition_point(|&s| s <= t + SCAN_WINDOW_US);
+            // (the scan file to read, the time of its pose), as `ScanPoses` says.
+            let (to_key, pairs): (Rigid, Vec<(i64, i64)>) = match opts.scan_poses {
+                ScanPoses::Interpolated => {
+                    (pose(t)?.inverse(), scans[lo..hi].iter().map(|&s| (s, s)).collect())
+                }
+                ScanPoses::Sdk => {
+                    let key = vo.at_floor(t).with_context(|| {
+                        format!(
+                            "{}: timestamp {t} lies before the VO trajectory",
+                            opts.root.join("vo/vo.csv").display()
+                        )
+                    })?;
+                    let files = std::iter::once(t).chain(scans[lo..hi].iter().copied());
+                    (key.inverse(), files.zip(scans[lo..hi].iter().copied()).collect())
+                }
+            };
+            let pose_at = |s: i64| match opts.scan_poses {
+                ScanPoses::Interpolated => vo.at(s),
+                ScanPoses::Sdk => vo.at_floor(s),
+            };
             let mut points = Vec::new();
             let mut used = 0;
-            for &s in &scans[lo..hi] {
-                let Some(ps) = vo.at(s) else { continue };
+            for (k, &(file, at)) in pairs.iter().enumerate() {
+                let Some(ps) = pose_at(at) else { continue };
+                let path = opts.root.join(format!("lms_front/{file}.bin"));
+                // The SDK skips a scan file that does not exist; only the keyframe time's may be
+                // missing here, every listed scan must be read.
+                if opts.scan_poses == ScanPoses::Sdk && k == 0 && !path.is_file() {
+                    continue;
+                }
                 used += 1;
-                let scan = read_scan(&opts.root.join(format!("lms_front/{s}.bin")))?;
-                let laser_to_image = image_of_camera
-                    .compose(&g_camera_vehicle)
-                    .compose(&to_key.compose(&ps))
-                    .compose(&g_vehicle_laser);
-                points.extend(scan.iter().map(|p| laser_to_image.apply([p[0], p[1], 0.0])));
+                let scan = read_scan(&path)?;
+                let laser_to_camera =
+                    g_camera_vehicle.compose(&to_key.compose(&ps)).compose(&g_vehicle_laser);
+                // md4all stores the camera-frame cloud as float32 before projecting it.
+                points.extend(scan.iter().map(|p| {
+                    let c = laser_to_camera.apply([p[0], p[1], 0.0]).map(|v| v as f32 as f64);
+                    image_of_camera.apply(c)
+                }));
             }
-            let depth = project(&points, k, w, h);
+            let mut depth = project(&points, gt_k, gt_size.0, gt_size.1, opts.rasterizer);
+            let (mut dw, mut dh) = gt_size;
+            if opts.gt_size == GroundTruthSize::Native {
+                let (l, top, cw, ch) = rect;
+                depth = (top..top + ch)
+                    .flat_map(|y| depth[(y * dw + l) as usize..(y * dw + l + cw) as usize].to_vec())
+                    .collect();
+                (dw, dh) = (cw, ch);
+            }
             let rel = format!("depth/{traversal}/{t}.png");
             let path = opts.out.join(&rel);
             if let Some(d) = path.parent() {
                 std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
             }
-            crate::depth_png::write(&path, w, h, &depth)
+            crate::depth_png::write(&path, dw, dh, &depth)
                 .with_context(|| format!("writing {}", path.display()))?;
             let dt = |j: usize| (stamps[j] - t).abs() as f64 * 1e-6;
             Ok((
