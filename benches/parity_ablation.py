@@ -2,13 +2,13 @@
 """What md4all parity changes on the synthetic world (docs/parity.md, "Measured"): the baseline and
 md4all-DD trained with the faithful `md4all` rules (the demo preset's narrow networks at 96×320 on
 the `small` world, the synthetic reproduction's step counts: baseline 800, DD 500 with the world's
-oracle translations at x = 0.66) against the same runs with the earlier behaviour, and against
+oracle translations at x = 0.66) against the same runs with the other behaviour, and against
 each change alone, plus two more seeds of the faithful runs for the spread.
 
     python3 benches/parity_ablation.py [OUT] [--only NAME,NAME] [--seeds 0,1,2]
 
 Needs the release binaries (`make release`). Every run skips itself when its evaluation exists, so
-a killed script resumes. The earlier behaviour runs with the same three seeds. Prints the table (LiDAR ground truth, 80 m cap, absRel, median-scaled
+a killed script resumes. The other behaviour runs with the same three seeds. Prints the table (LiDAR ground truth, 80 m cap, absRel, median-scaled
 and metric) and writes it to OUT/results.md.
 """
 import json
@@ -31,8 +31,8 @@ for i, a in enumerate(sys.argv):
 CONDITIONS = ["day-clear", "night", "day-rain", "night-rain", "fog", "snow"]
 STEPS = {"baseline": 800, "dd": 500}
 
-# The earlier behaviour of each field (what a config without it reads back as).
-EARLIER = {
+# The other behaviour of each field (what a config without it reads back as).
+OTHER = {
     "noise": {"noise": {"probability": 0.5, "kind": "uniform"}},
     "noise-form": {"noise": {"kind": "uniform"}},
     "jitter-order": {"jitter": {"order": "random"}},
@@ -45,7 +45,7 @@ EARLIER = {
 }
 BASELINE_OLD = ["noise", "jitter-order", "flip", "arithmetic", "intrinsics", "drop-last"]
 DD_OLD = ["noise-form", "jitter-order", "flip", "arithmetic", "drop-last", "teacher-bn", "teacher-norm"]
-# Changes that cannot act on this world, run only as part of the whole earlier behaviour: its
+# Changes that cannot act on this world, run only as part of the whole other behaviour: its
 # frames are rendered at the network size (the intrinsics are not rescaled) and its 228 training
 # samples fill 57 batches of 4 (no last, smaller batch).
 NO_OP_HERE = {"intrinsics", "drop-last"}
@@ -134,7 +134,7 @@ def train_and_eval(name, cfg, w):
 def variant(base, changes, seed=None, teacher=None):
     cfg = json.loads(json.dumps(base))
     for c in changes:
-        merge(cfg["train"], EARLIER[c])
+        merge(cfg["train"], OTHER[c])
     if seed is not None:
         cfg["train"]["seed"] = seed
     if teacher is not None:
@@ -156,29 +156,29 @@ def main():
     rows = []  # (name, run folder)
     base = resolved("baseline", None, w)
     runs = {}
-    plan = [("baseline", []), ("baseline, earlier", BASELINE_OLD)]
-    plan += [(f"baseline, earlier {c}", [c]) for c in BASELINE_OLD if c not in NO_OP_HERE]
+    plan = [("baseline", []), ("baseline, other", BASELINE_OLD)]
+    plan += [(f"baseline, other {c}", [c]) for c in BASELINE_OLD if c not in NO_OP_HERE]
     for name, changes in plan:
-        if wanted(name) or name in ("baseline", "baseline, earlier"):
+        if wanted(name) or name in ("baseline", "baseline, other"):
             runs[name] = train_and_eval(name.replace(", ", "-").replace(" ", "-"), variant(base, changes), w)
             rows.append((name, runs[name]))
     for s in SEEDS[1:]:
         for name, changes, slug in [(f"baseline, seed {s}", [], f"baseline-seed-{s}"),
-                                    (f"baseline, earlier, seed {s}", BASELINE_OLD, f"baseline-earlier-seed-{s}")]:
+                                    (f"baseline, other, seed {s}", BASELINE_OLD, f"baseline-other-seed-{s}")]:
             if wanted(name):
                 rows.append((name, train_and_eval(slug, variant(base, changes, seed=s), w)))
-    teacher, teacher_old = latest(runs["baseline"]), latest(runs["baseline, earlier"])
+    teacher, teacher_old = latest(runs["baseline"]), latest(runs["baseline, other"])
     dd = resolved("dd", teacher, w)
-    plan = [("md4all-DD", [], teacher), ("md4all-DD, earlier", DD_OLD, teacher_old),
-            ("md4all-DD, earlier teacher", [], teacher_old)]
-    plan += [(f"md4all-DD, earlier {c}", [c], teacher) for c in DD_OLD if c not in NO_OP_HERE]
+    plan = [("md4all-DD", [], teacher), ("md4all-DD, other", DD_OLD, teacher_old),
+            ("md4all-DD, other teacher", [], teacher_old)]
+    plan += [(f"md4all-DD, other {c}", [c], teacher) for c in DD_OLD if c not in NO_OP_HERE]
     for name, changes, t in plan:
-        if wanted(name) or name in ("md4all-DD", "md4all-DD, earlier"):
+        if wanted(name) or name in ("md4all-DD", "md4all-DD, other"):
             r = train_and_eval(name.replace(", ", "-").replace(" ", "-"), variant(dd, changes, teacher=t), w)
             rows.append((name, r))
     for s in SEEDS[1:]:
         for name, changes, t, slug in [(f"md4all-DD, seed {s}", [], teacher, f"dd-seed-{s}"),
-                                       (f"md4all-DD, earlier, seed {s}", DD_OLD, teacher_old, f"dd-earlier-seed-{s}")]:
+                                       (f"md4all-DD, other, seed {s}", DD_OLD, teacher_old, f"dd-other-seed-{s}")]:
             if wanted(name):
                 rows.append((name, train_and_eval(slug, variant(dd, changes, seed=s, teacher=t), w)))
 
@@ -192,8 +192,8 @@ def main():
             rep = json.load(open(os.path.join(r, "eval", "test.json")))["report"]["results"][mode]["80"]
             values[name] = [rep[c]["metrics"]["abs_rel"] for c in CONDITIONS]
             lines.append(f"| {name} | " + " | ".join(f"{v:.3f}" for v in values[name]) + " |")
-        # Mean and population std over the seeds of the faithful and the earlier runs.
-        for first in ["baseline", "baseline, earlier", "md4all-DD", "md4all-DD, earlier"]:
+        # Mean and population std over the seeds of the faithful and the other runs.
+        for first in ["baseline", "baseline, other", "md4all-DD", "md4all-DD, other"]:
             group = [values[first]] + [values[f"{first}, seed {s}"] for s in SEEDS[1:] if f"{first}, seed {s}" in values]
             if len(group) < 2:
                 continue
