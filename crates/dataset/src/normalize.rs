@@ -3,7 +3,8 @@
 //! - `dataset`: 0.45 / 0.225 for every image (the baseline);
 //! - `daytime`: md4all's time-dependent statistics, day or night by the input's condition label
 //!   (a translated night input gets night statistics, translated rain day statistics);
-//! - `image`: per-image standardization over all pixels and channels, for unknown conditions;
+//! - `image`: per-image standardization over all pixels and channels (unbiased std, as md4all's
+//!   `Image` mode), for unknown conditions;
 //! - `none`: the raw [0, 1] image (inference can switch normalization off).
 //!
 //! `md4all-data stats` computes the daytime statistics of a training set.
@@ -95,8 +96,9 @@ impl Normalization {
                 (s.mean, s.std)
             }
             Self::Image => {
+                // md4all's `img.std()`: torch's unbiased (n − 1) std.
                 let s = Accumulator::of(pixels);
-                (s.mean(), s.std().max(1e-6))
+                (s.mean(), s.sample_std().max(1e-6))
             }
         };
         let (mean, inv) = (mean as f32, 1.0 / std as f32);
@@ -144,6 +146,14 @@ impl Accumulator {
         let m = self.mean();
         (self.sum_sq / self.n.max(1) as f64 - m * m).max(0.0).sqrt()
     }
+    /// The unbiased std √(Σ(x − mean)²/(n − 1)), torch's default.
+    pub fn sample_std(&self) -> f64 {
+        let n = self.n as f64;
+        if self.n < 2 {
+            return 0.0;
+        }
+        self.std() * (n / (n - 1.0)).sqrt()
+    }
     pub fn mean_std(&self) -> MeanStd {
         MeanStd { mean: self.mean(), std: self.std(), images: self.images }
     }
@@ -176,7 +186,9 @@ mod tests {
         assert!(day[0].abs() < 1e-6 && (night[0] - 1.0).abs() < 1e-5);
         let mut img = two.clone();
         Normalization::Image.apply(&mut img, Condition::Fog);
-        assert_eq!(img[..2], [-1.0, 1.0]);
+        // 0, 1, 0, 1, …: mean 0.5, unbiased std 0.5·√(8/7), so ∓√(7/8).
+        let h = (7.0f32 / 8.0).sqrt();
+        assert!((img[0] + h).abs() < 1e-6 && (img[1] - h).abs() < 1e-6, "{img:?}");
         let mut raw = two.clone();
         Normalization::None.apply(&mut raw, Condition::Night);
         assert_eq!(raw, two);

@@ -207,6 +207,9 @@ pub enum NormalizationMode {
     Daytime,
     /// ImageNet's per-channel statistics (AdaBins, §9.1).
     Imagenet,
+    /// Each image by its own mean and (unbiased) std over all pixels and channels: md4all's
+    /// `Image` mode, which its `test_simple.py` uses where the daytime is unknown.
+    Image,
 }
 
 /// Where the horizontal flip augmentation happens.
@@ -391,6 +394,7 @@ impl TrainConfig {
             (NormalizationMode::Daytime, None) => Normalization::Daytime { stats: DaytimeStats::nuscenes() },
             (NormalizationMode::Dataset, _) => Normalization::Dataset,
             (NormalizationMode::Imagenet, _) => Normalization::Imagenet,
+            (NormalizationMode::Image, _) => Normalization::Image,
         }
     }
 

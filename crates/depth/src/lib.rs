@@ -8,6 +8,7 @@
 //! - [`losses`]: SSIM, photometric, min-reprojection, smoothness, velocity, distillation;
 //! - [`config`]: the typed run configuration and its presets;
 //! - [`model`]: the depth and pose nets, checkpoints, torchvision weights;
+//! - [`md4all_checkpoint`]: md4all's released checkpoints, to and from this toolkit's;
 //! - [`train`]: the trainer of all three methods;
 //! - [`metrics`], [`eval`]: the evaluation protocol and its report.
 pub mod adabins;
@@ -18,6 +19,7 @@ pub mod eval;
 pub mod export;
 pub mod geometry;
 pub mod losses;
+pub mod md4all_checkpoint;
 pub mod metrics;
 pub mod model;
 pub mod picture;

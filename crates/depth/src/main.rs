@@ -41,6 +41,76 @@ enum Command {
     Picture(PictureArgs),
     /// Run a whole pipeline file (data, ForkGAN, translation, depth runs, eval, tables, picture).
     Pipeline(PipelineArgs),
+    /// md4all's checkpoints to and from this toolkit's (the tensor half of
+    /// scripts/convert_md4all_checkpoint.py, which reads and writes the .ckpt).
+    #[command(subcommand)]
+    Convert(ConvertCommand),
+}
+
+#[derive(Debug, Subcommand)]
+enum ConvertCommand {
+    /// md4all's state_dict in safetensors (format md4all-lightning) -> a checkpoint here; an
+    /// md4all-DD file's teacher goes to OUT's .teacher.safetensors sibling.
+    FromMd4all {
+        input: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Default: from md4all's config in the file (DD with a supervised weight, AD with
+        /// translations, else the baseline).
+        #[arg(long, value_enum)]
+        method: Option<Method>,
+        /// Default: md4all's NORMALIZE.MODE in the file.
+        #[arg(long, value_enum)]
+        normalization: Option<md4all_depth::config::NormalizationMode>,
+        /// The network input HxW. Default: md4all's RESIZE in the file, else 320x576.
+        #[arg(long, value_parser = cli::parse_hw)]
+        size: Option<(u32, u32)>,
+    },
+    /// A checkpoint here -> md4all's complete state_dict in safetensors, for
+    /// scripts/convert_md4all_checkpoint.py to save as a Lightning .ckpt.
+    ToMd4all {
+        input: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// md4all-DD's teacher checkpoint (default: the one its config names).
+        #[arg(long)]
+        teacher: Option<PathBuf>,
+    },
+}
+
+fn convert_cmd(c: &ConvertCommand) -> anyhow::Result<()> {
+    use md4all_depth::md4all_checkpoint as m;
+    match c {
+        ConvertCommand::FromMd4all { input, out, method, normalization, size } => {
+            let opts = m::ImportOptions { method: *method, normalization: *normalization, size: *size };
+            let r = m::import(input, out, &opts)?;
+            let t = &r.config.train;
+            println!(
+                "wrote {}: {} tensors, step {}, {} ResNet-{} at {}x{}, {:?} normalization, depth {}-{} m",
+                out.display(),
+                r.tensors,
+                r.step,
+                t.method.name(),
+                r.config.model.encoder.layers,
+                t.height,
+                t.width,
+                t.normalization,
+                r.config.model.min_depth,
+                r.config.model.max_depth
+            );
+            if let Some(teacher) = r.teacher {
+                println!("wrote {}: the md4all-DD teacher", teacher.display());
+            }
+        }
+        ConvertCommand::ToMd4all { input, out, teacher } => {
+            let r = m::export(input, out, teacher.as_deref())?;
+            for note in &r.notes {
+                println!("note: {note}");
+            }
+            println!("wrote {}: {} tensors in md4all's layout", out.display(), r.tensors);
+        }
+    }
+    Ok(())
 }
 
 #[derive(Debug, clap::Args)]
@@ -536,6 +606,7 @@ fn main() {
             Command::Bench(a) => bench_cmd(&args.runtime, a),
             Command::Table(a) => table_cmd(a),
             Command::Picture(a) => picture_cmd(&args.runtime, a),
+            Command::Convert(c) => convert_cmd(c),
             Command::Pipeline(a) => {
                 let p = md4all_depth::pipeline::Pipeline::read(&a.file)?;
                 let tables = md4all_depth::pipeline::execute(&p)?;

@@ -128,7 +128,8 @@ pub fn normalize_batch(x: &Tensor, normalization: &Normalization, conditions: &[
         }
         Normalization::Image => {
             let mean = x.mean_dim([1i64, 2, 3].as_slice(), true, Kind::Float);
-            let std = x.std_dim([1i64, 2, 3].as_slice(), false, true).clamp_min(1e-6);
+            // md4all's `(img - img.mean()) / img.std()` (data/transforms.py): torch's unbiased std.
+            let std = x.std_dim([1i64, 2, 3].as_slice(), true, true).clamp_min(1e-6);
             (x - mean) / std
         }
         Normalization::Daytime { stats }

@@ -81,6 +81,60 @@ pub fn tensor_bytes(t: &Tensor) -> Vec<u8> {
     buf
 }
 
+/// Every tensor of a safetensors file (on the CPU, in its own dtype) and its header metadata,
+/// whatever wrote it: a checkpoint of this toolkit or another tool's file.
+pub fn read_safetensors(
+    path: &Path,
+) -> Result<(BTreeMap<String, String>, BTreeMap<String, Tensor>), CheckpointError> {
+    let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io { path: path.into(), source })?;
+    let corrupt = |cause: String| CheckpointError::Corrupt { path: path.into(), cause };
+    let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| corrupt(e.to_string()))?;
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| corrupt(e.to_string()))?;
+    let metadata: BTreeMap<String, String> =
+        header.metadata().clone().unwrap_or_default().into_iter().collect();
+    let mut tensors = BTreeMap::new();
+    for (name, view) in st.tensors() {
+        let kind = kind_of(view.dtype()).ok_or_else(|| CheckpointError::UnsupportedDtype {
+            path: path.into(),
+            name: name.clone(),
+            found: format!("{:?}", view.dtype()),
+        })?;
+        let shape: Vec<i64> = view.shape().iter().map(|&d| d as i64).collect();
+        let t = Tensor::f_from_data_size(view.data(), &shape, kind).map_err(|e| corrupt(e.to_string()))?;
+        tensors.insert(name, t);
+    }
+    Ok((metadata, tensors))
+}
+
+/// Writes `tensors` and `metadata` as a safetensors file, atomically (temporary file, then
+/// rename), creating the parent folder.
+pub fn write_safetensors(
+    path: &Path,
+    metadata: HashMap<String, String>,
+    tensors: &[(String, Tensor)],
+) -> Result<(), CheckpointError> {
+    let mut raw = Vec::with_capacity(tensors.len());
+    for (name, t) in tensors {
+        let dtype = dtype_of(t.kind())
+            .ok_or_else(|| CheckpointError::UnsupportedKind { name: name.clone(), kind: t.kind() })?;
+        let shape: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
+        raw.push((name.clone(), dtype, shape, tensor_bytes(t)));
+    }
+    let views = raw.iter().map(|(name, dtype, shape, bytes)| {
+        let view = TensorView::new(*dtype, shape.clone(), bytes).expect("shape matches bytes");
+        (name.clone(), view)
+    });
+    let bytes = safetensors::serialize(views, Some(metadata)).map_err(|e| CheckpointError::Write {
+        path: path.into(),
+        source: std::io::Error::other(e.to_string()),
+    })?;
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)
+            .map_err(|source| CheckpointError::Write { path: path.into(), source })?;
+    }
+    write_atomic(path, &bytes).map_err(|source| CheckpointError::Write { path: path.into(), source })
+}
+
 /// A loaded checkpoint: its tensors (on the CPU) and its metadata.
 #[derive(Debug)]
 pub struct Checkpoint {
@@ -109,37 +163,12 @@ impl Checkpoint {
         metadata.insert(KEY_KIND.into(), kind.into());
         metadata.insert(KEY_STEP.into(), step.to_string());
         metadata.insert(KEY_CONFIG.into(), config.into());
-        let mut raw = Vec::with_capacity(tensors.len());
-        for (name, t) in tensors {
-            let dtype = dtype_of(t.kind())
-                .ok_or_else(|| CheckpointError::UnsupportedKind { name: name.clone(), kind: t.kind() })?;
-            let shape: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
-            raw.push((name.clone(), dtype, shape, tensor_bytes(t)));
-        }
-        let views = raw.iter().map(|(name, dtype, shape, bytes)| {
-            let view = TensorView::new(*dtype, shape.clone(), bytes).expect("shape matches bytes");
-            (name.clone(), view)
-        });
-        let bytes = safetensors::serialize(views, Some(metadata)).map_err(|e| CheckpointError::Write {
-            path: path.into(),
-            source: std::io::Error::other(e.to_string()),
-        })?;
-        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir)
-                .map_err(|source| CheckpointError::Write { path: path.into(), source })?;
-        }
-        write_atomic(path, &bytes).map_err(|source| CheckpointError::Write { path: path.into(), source })
+        write_safetensors(path, metadata, tensors)
     }
 
     /// Reads a checkpoint; `expected_kind` (if given) must match the saved model kind.
     pub fn load(path: &Path, expected_kind: Option<&str>) -> Result<Self, CheckpointError> {
-        let bytes =
-            std::fs::read(path).map_err(|source| CheckpointError::Io { path: path.into(), source })?;
-        let corrupt = |cause: String| CheckpointError::Corrupt { path: path.into(), cause };
-        let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| corrupt(e.to_string()))?;
-        let st = SafeTensors::deserialize(&bytes).map_err(|e| corrupt(e.to_string()))?;
-        let metadata: BTreeMap<String, String> =
-            header.metadata().clone().unwrap_or_default().into_iter().collect();
+        let (metadata, tensors) = read_safetensors(path)?;
         if metadata.get(KEY_FORMAT).map(String::as_str) != Some(FORMAT) {
             return Err(CheckpointError::Foreign { path: path.into() });
         }
@@ -164,18 +193,6 @@ impl Checkpoint {
             })?
             .unwrap_or(0);
         let config = metadata.get(KEY_CONFIG).cloned().unwrap_or_default();
-        let mut tensors = BTreeMap::new();
-        for (name, view) in st.tensors() {
-            let kind = kind_of(view.dtype()).ok_or_else(|| CheckpointError::UnsupportedDtype {
-                path: path.into(),
-                name: name.clone(),
-                found: format!("{:?}", view.dtype()),
-            })?;
-            let shape: Vec<i64> = view.shape().iter().map(|&d| d as i64).collect();
-            let t =
-                Tensor::f_from_data_size(view.data(), &shape, kind).map_err(|e| corrupt(e.to_string()))?;
-            tensors.insert(name, t);
-        }
         Ok(Self { path: path.into(), kind, step, config, metadata, tensors })
     }
 
