@@ -36,6 +36,21 @@ impl Predictor {
         Self { model, normalization, device }
     }
 
+    /// With the normalization `mode` (the model's statistics) instead of the model's own; None:
+    /// the model's own (what [`Predictor::new`] with test-time normalization on uses).
+    pub fn with_mode(
+        model: LoadedDepthNet,
+        mode: Option<crate::config::NormalizationMode>,
+        device: Device,
+    ) -> Self {
+        let mut train = model.config.train.clone();
+        if let Some(m) = mode {
+            train.normalization = m;
+        }
+        let normalization = train.input_normalization();
+        Self { model, normalization, device }
+    }
+
     /// The network input size (height, width).
     pub fn size(&self) -> (u32, u32) {
         (self.model.config.train.height, self.model.config.train.width)

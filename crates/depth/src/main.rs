@@ -179,6 +179,14 @@ struct PredictArgs {
     /// Test-time normalization by the condition label; off = dataset statistics.
     #[arg(long, default_value = "on", value_parser = ["on", "off"])]
     test_time_normalization: String,
+    /// The input normalization instead of the checkpoint's own (`image`: md4all's test_simple.py,
+    /// for images whose daytime is unknown); overrides --test-time-normalization.
+    #[arg(long, value_enum)]
+    normalization: Option<md4all_depth::config::NormalizationMode>,
+    /// png: 16-bit depth and coloured depth at the input's size; md4all: test_simple.py's
+    /// <name>_depth.npy and <name>_inv_depth.jpg at the network size.
+    #[arg(long, value_enum, default_value = "png")]
+    format: md4all_depth::predict::OutputFormat,
     /// Flip post-processing.
     #[arg(long)]
     post_process: bool,
@@ -335,6 +343,11 @@ struct EvalArgs {
     /// Test-time normalization by the condition label (md4all); off = dataset statistics.
     #[arg(long, default_value = "on", value_parser = ["on", "off"])]
     test_time_normalization: String,
+    /// The input normalization instead of the checkpoint's own (md4all's eval configs:
+    /// `eval_md4allDDa_*` = the checkpoint's daytime by the condition label, the default;
+    /// `*_wo_daytime_norm_*` = dataset); overrides --test-time-normalization.
+    #[arg(long, value_enum)]
+    normalization: Option<md4all_depth::config::NormalizationMode>,
     /// Report path stem (writes STEM.json and STEM.md); default <run>/eval/<manifest name>.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -464,7 +477,7 @@ fn eval_cmd(rt: &RuntimeArgs, a: &EvalArgs) -> anyhow::Result<()> {
     let manifest = Manifest::read(&manifest_path)?;
     let model = LoadedDepthNet::load(&ckpt, device)?;
     let name = format!("{} ({})", model.config.train.method.name(), ckpt.display());
-    let predictor = Predictor::new(model, a.test_time_normalization == "on", device);
+    let predictor = predictor(model, a.normalization, &a.test_time_normalization, device);
     let run = eval::evaluate(&predictor, manifest, &name, a.batch, true, a.ground_truth, a.median)?;
     let stem_name =
         manifest_path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or("eval".into());
@@ -485,13 +498,28 @@ fn eval_cmd(rt: &RuntimeArgs, a: &EvalArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `--normalization` if given, else the checkpoint's own (`--test-time-normalization on`) or the
+/// dataset statistics (`off`).
+fn predictor(
+    model: LoadedDepthNet,
+    mode: Option<md4all_depth::config::NormalizationMode>,
+    test_time: &str,
+    device: tch::Device,
+) -> Predictor {
+    match mode {
+        Some(m) => Predictor::with_mode(model, Some(m), device),
+        None => Predictor::new(model, test_time == "on", device),
+    }
+}
+
 fn predict_cmd(rt: &RuntimeArgs, a: &PredictArgs) -> anyhow::Result<()> {
     let device = rt.device()?;
     let ckpt = resolve_checkpoint(&a.checkpoint, &a.run)?;
     let model = LoadedDepthNet::load(&ckpt, device)?;
-    let predictor = Predictor::new(model, a.test_time_normalization == "on", device);
+    let predictor = predictor(model, a.normalization, &a.test_time_normalization, device);
     let opts = md4all_depth::predict::PredictOptions {
         input: a.input.clone(),
+        format: a.format,
         out: a.out.clone(),
         condition: a.condition.parse()?,
         post_process: a.post_process,

@@ -5,6 +5,12 @@
 //! - `<stem>_depth_color.png`: the depth coloured by inverse depth, with a labelled colour bar;
 //! - `<stem>_side.png` (with `--side-by-side`): the input beside the coloured depth.
 //!
+//! With `--format md4all`, what md4all's `test_simple.py` writes (`trainer.py`, `predict_step`;
+//! <https://github.com/md4all/md4all>): `<name>_depth.npy`, the depth (1 / scaled disparity) at the
+//! network size as float32 `[1, H, W]`, and `<name>_inv_depth.jpg`, the inverse depth divided by
+//! its 95th percentile and coloured (magma here, plasma there), `<name>` being the file name up to
+//! its first dot.
+//!
 //! Finished images are skipped (resumable), every write is atomic, and `--out` may not lie
 //! inside the input folder.
 use crate::eval::{upsample_depth, Predictor};
@@ -18,8 +24,19 @@ use serde::Serialize;
 use std::path::{Path, PathBuf};
 use tch::{Device, Tensor};
 
+/// What `predict` writes per image.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum OutputFormat {
+    /// 16-bit depth PNG at the input's size and the coloured depth with its colour bar.
+    #[default]
+    Png,
+    /// md4all's `test_simple.py`: `<name>_depth.npy` at the network size and `<name>_inv_depth.jpg`.
+    Md4all,
+}
+
 pub struct PredictOptions {
     pub input: PathBuf,
+    pub format: OutputFormat,
     pub out: PathBuf,
     /// The condition label of folder inputs (manifests carry their own).
     pub condition: Condition,
@@ -50,6 +67,49 @@ pub fn output_paths(out: &Path, rel: &str) -> (PathBuf, PathBuf, PathBuf) {
     )
 }
 
+/// md4all's output paths of one input: (`<name>_depth.npy`, `<name>_inv_depth.jpg`), `<name>`
+/// being the file name up to its first dot (`os.path.basename(p).split('.')[0]`).
+pub fn md4all_output_paths(out: &Path, rel: &str) -> (PathBuf, PathBuf) {
+    let rel = Path::new(rel);
+    let file = rel.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = file.split('.').next().unwrap_or_default().to_string();
+    let dir = out.join(rel.parent().unwrap_or(Path::new("")));
+    (dir.join(format!("{name}_depth.npy")), dir.join(format!("{name}_inv_depth.jpg")))
+}
+
+/// A float32 array as NumPy's `.npy` (format 1.0, little endian, C order).
+pub fn npy_bytes(shape: &[usize], data: &[f32]) -> Vec<u8> {
+    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
+    let dims = if dims.len() == 1 { format!("{},", dims[0]) } else { dims.join(", ") };
+    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': ({dims}), }}");
+    // Magic (6) + version (2) + length (2) + header + '\n', padded to a multiple of 64.
+    let total = 10 + header.len() + 1;
+    header.push_str(&" ".repeat((64 - total % 64) % 64));
+    header.push('\n');
+    let mut out = b"\x93NUMPY\x01\x00".to_vec();
+    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    out.extend_from_slice(header.as_bytes());
+    for v in data {
+        out.extend_from_slice(&v.to_le_bytes());
+    }
+    out
+}
+
+/// md4all's `viz_inv_depth`: the inverse depth over its 95th percentile (numpy's linear
+/// interpolation), clipped to [0, 1], coloured.
+pub fn md4all_inv_depth_image(disparity: &[f32], width: u32, height: u32) -> image::RgbImage {
+    let mut sorted: Vec<f32> = disparity.to_vec();
+    sorted.sort_by(f32::total_cmp);
+    let pos = 0.95 * (sorted.len().max(1) - 1) as f64;
+    let (lo, frac) = (pos.floor() as usize, pos - pos.floor());
+    let hi = (lo + 1).min(sorted.len() - 1);
+    let p95 = sorted[lo] as f64 + frac * (sorted[hi] as f64 - sorted[lo] as f64);
+    image::RgbImage::from_fn(width, height, |x, y| {
+        let v = disparity[(y * width + x) as usize] as f64 / (p95 + 1e-6);
+        image::Rgb(md4all_runtime::images::magma(v.clamp(0.0, 1.0) as f32))
+    })
+}
+
 fn write_png(path: &Path, img: &image::RgbImage) -> anyhow::Result<()> {
     if let Some(d) = path.parent() {
         std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
@@ -78,9 +138,15 @@ pub fn predict(predictor: &Predictor, opts: &PredictOptions) -> anyhow::Result<P
     check_outside(&root, &opts.out)?;
     let todo: Vec<&Input> = all
         .iter()
-        .filter(|i| {
-            let (d, c, s) = output_paths(&opts.out, &i.rel);
-            !(d.exists() && c.exists() && (!opts.side_by_side || s.exists()))
+        .filter(|i| match opts.format {
+            OutputFormat::Png => {
+                let (d, c, s) = output_paths(&opts.out, &i.rel);
+                !(d.exists() && c.exists() && (!opts.side_by_side || s.exists()))
+            }
+            OutputFormat::Md4all => {
+                let (n, j) = md4all_output_paths(&opts.out, &i.rel);
+                !(n.exists() && j.exists())
+            }
         })
         .collect();
     let (h, w) = predictor.size();
@@ -102,6 +168,25 @@ pub fn predict(predictor: &Predictor, opts: &PredictOptions) -> anyhow::Result<P
             chunk.iter().map(|i| i.condition.unwrap_or(opts.condition)).collect();
         let disp = predictor.disparity(&x, &conditions, opts.post_process).to_device(Device::Cpu);
         for (k, i) in chunk.iter().enumerate() {
+            if opts.format == OutputFormat::Md4all {
+                let d = disp.get(k as i64);
+                let (dh, dw) = (d.size()[1] as usize, d.size()[2] as usize);
+                let inv: Vec<f32> = Vec::try_from(d.flatten(0, -1))?;
+                let depth: Vec<f32> = inv.iter().map(|v| 1.0 / v).collect();
+                let (np, jp) = md4all_output_paths(&opts.out, &i.rel);
+                if let Some(dir) = np.parent() {
+                    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+                }
+                write_atomic(&np, &npy_bytes(&[1, dh, dw], &depth))
+                    .with_context(|| format!("writing {}", np.display()))?;
+                let img = md4all_inv_depth_image(&inv, dw as u32, dh as u32);
+                let mut jpg = Vec::new();
+                image::DynamicImage::ImageRgb8(img)
+                    .write_to(&mut std::io::Cursor::new(&mut jpg), image::ImageFormat::Jpeg)?;
+                write_atomic(&jp, &jpg).with_context(|| format!("writing {}", jp.display()))?;
+                bar.inc(1);
+                continue;
+            }
             let (sw, sh) = sizes[k];
             let depth = upsample_depth(&disp.get(k as i64).unsqueeze(0).reciprocal(), sh as i64, sw as i64);
             let values: Vec<f32> = Vec::try_from(depth.flatten(0, -1))?;

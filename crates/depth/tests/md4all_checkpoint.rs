@@ -371,3 +371,135 @@ fn a_model_md4alls_code_cannot_build_is_refused_on_the_way_back() {
     let err = export(&ours, &out, None).unwrap_err().to_string();
     assert!(err.contains("needs its teacher") && err.contains("--teacher"), "{err}");
 }
+
+fn md4all_depth(args: &[&str]) -> String {
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_md4all-depth")).args(args).output().unwrap();
+    let (out, err) = (String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(o.status.success(), "md4all-depth {args:?} failed:\n{out}\n{err}");
+    out.into_owned()
+}
+
+/// Reads a float32 `.npy` written by `predict --format md4all`: (shape, values).
+fn read_npy(path: &Path) -> (Vec<i64>, Vec<f32>) {
+    let b = std::fs::read(path).unwrap();
+    assert_eq!(&b[..8], b"\x93NUMPY\x01\x00");
+    let n = u16::from_le_bytes([b[8], b[9]]) as usize;
+    let header = std::str::from_utf8(&b[10..10 + n]).unwrap();
+    assert!(header.contains("'descr': '<f4'") && header.ends_with('\n') && (10 + n) % 64 == 0, "{header}");
+    let dims = header.split("'shape': (").nth(1).unwrap().split(')').next().unwrap();
+    let shape = dims.split(',').filter(|d| !d.trim().is_empty()).map(|d| d.trim().parse().unwrap()).collect();
+    let data = b[10 + n..].chunks(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    (shape, data)
+}
+
+#[test]
+fn md4alls_test_simple_is_predict_with_image_normalization_and_md4alls_format() {
+    let c = converted();
+    let dir = tmp("test_simple");
+    let images = dir.join("images");
+    std::fs::create_dir_all(&images).unwrap();
+    let ts = &fixture()["test_simple"];
+    let name = ts["image"].as_str().unwrap();
+    std::fs::copy(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name), images.join(name))
+        .unwrap();
+    let out = dir.join("depth");
+    let (ck, i, o) = (c.ours.to_str().unwrap(), images.to_str().unwrap(), out.to_str().unwrap());
+    md4all_depth(&[
+        "predict",
+        "--checkpoint",
+        ck,
+        "--in",
+        i,
+        "--out",
+        o,
+        "--format",
+        "md4all",
+        "--normalization",
+        "image",
+    ]);
+    let stem = name.split('.').next().unwrap();
+    let (shape, depth) = read_npy(&out.join(format!("{stem}_depth.npy")));
+    assert_eq!(shape, [1, 320, 576], "md4all writes the network size");
+    assert!(out.join(format!("{stem}_inv_depth.jpg")).exists());
+    // md4all's depth from the same image. The Lanczos resize here and Pillow's may round a pixel
+    // to the neighbouring 8-bit level; measured: mean 5e-7, first values 2e-5 apart (relative).
+    let got = Tensor::from_slice(&depth).view([1, 320, 576]);
+    let want = &ts["depth_npy"];
+    let mean = got.mean(Kind::Double).double_value(&[]);
+    let wmean = want["mean"].as_f64().unwrap();
+    assert!((mean - wmean).abs() < 1e-5 * wmean, "mean depth {mean} vs md4all's {wmean}");
+    let (std, wstd) = (got.std(false).double_value(&[]), want["std"].as_f64().unwrap());
+    assert!((std - wstd).abs() < 1e-2 * wstd, "depth std {std} vs md4all's {wstd}");
+    let head: Vec<f64> = want["head"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    for (k, w) in head.iter().enumerate() {
+        let g = depth[k] as f64;
+        assert!((g - w).abs() < 1e-4 * w, "depth[{k}] {g} vs md4all's {w}");
+    }
+}
+
+#[test]
+fn a_converted_checkpoint_evaluates_on_a_nuscenes_format_export() {
+    use md4all_dataset::real::nuscenes::{read, Options};
+    use md4all_dataset::synth::{self, SynthConfig};
+    let c = converted();
+    let dir = tmp("eval_nuscenes");
+    let cfg = SynthConfig {
+        train_sequences: 1,
+        train_frames: 4,
+        gan_sequences: 0,
+        gan_frames: 0,
+        val_sequences: 1,
+        val_frames: 6,
+        supersample: 1,
+        ..SynthConfig::sized(40, 120)
+    };
+    synth::generate(&dir.join("world"), &cfg, 3, &|| {}).unwrap();
+    md4all_dataset::export::nuscenes::export(&dir.join("world"), &dir.join("nuscenes"), "v1.0-trainval")
+        .unwrap();
+    let (manifest, _) =
+        read(&Options::new(&dir.join("nuscenes"), "v1.0-trainval", "val", &dir.join("val"))).unwrap();
+    let val = dir.join("val/val.jsonl");
+    let stem = dir.join("eval/val");
+    let table = md4all_depth(&[
+        "eval",
+        "--checkpoint",
+        c.ours.to_str().unwrap(),
+        "--manifest",
+        val.to_str().unwrap(),
+        "--out",
+        stem.to_str().unwrap(),
+    ]);
+    assert!(table.contains("| all |"), "{table}");
+    let conditions: std::collections::BTreeSet<String> =
+        manifest.samples.iter().map(|s| s.condition.to_string()).collect();
+    for cond in &conditions {
+        assert!(table.contains(&format!("| {cond} |")), "{cond} row missing:\n{table}");
+    }
+    let report: Value =
+        serde_json::from_str(&std::fs::read_to_string(stem.with_extension("json")).unwrap()).unwrap();
+    assert_eq!(report["report"]["images"].as_u64().unwrap() as usize, manifest.samples.len(), "{report}");
+}
+
+#[test]
+fn md4alls_teacher_teaches_our_dd() {
+    use md4all_depth::train::{train, TrainOptions};
+    let c = converted();
+    let run = tmp("dd_with_md4alls_teacher").join("run");
+    let mut dd = DepthConfig::tiny().with_method(Method::Dd);
+    dd.data.train = common::world().join("train.jsonl");
+    dd.data.translations = vec!["oracle".into()];
+    dd.data.teacher = Some(teacher_path(&c.ours));
+    let r = train(
+        Some(dd),
+        &TrainOptions {
+            run: run.clone(),
+            resume: false,
+            max_steps: Some(2),
+            device: Device::Cpu,
+            progress: false,
+        },
+    )
+    .unwrap();
+    assert!(r.first_losses.distillation > 0.0 && r.first_losses.distillation.is_finite(), "{r:?}");
+    assert!(run.join("checkpoints/step-00000002.safetensors").exists());
+}

@@ -176,6 +176,7 @@ fn eval_predict_and_export_work_for_adabins() {
     let out = tempfile::tempdir().unwrap();
     let o = md4all_depth::predict::PredictOptions {
         input: world().join("test.jsonl"),
+        format: md4all_depth::predict::OutputFormat::Png,
         out: out.path().join("pred"),
         condition: Condition::DayClear,
         post_process: false,

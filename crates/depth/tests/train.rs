@@ -160,6 +160,7 @@ fn predict_writes_depth_pngs_resumes_and_export_reproduces_the_model() {
     let out = tempfile::tempdir().unwrap();
     let o = PredictOptions {
         input: world().join("test.jsonl"),
+        format: md4all_depth::predict::OutputFormat::Png,
         out: out.path().join("pred"),
         condition: md4all_dataset::Condition::DayClear,
         post_process: true,
