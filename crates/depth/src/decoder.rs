@@ -106,8 +106,9 @@ impl DepthDecoder {
         for (n, (up0, up1)) in self.upconvs.iter().enumerate() {
             let i = 4 - n;
             x = up0.forward(&x);
-            let (h, w) = (x.size()[2], x.size()[3]);
-            x = x.upsample_nearest2d([h * 2, w * 2], None, None);
+            // Monodepth2's `F.interpolate(x, scale_factor=2, mode="nearest")`: by the factor, so a
+            // traced net runs at any input size.
+            x = x.upsample_nearest2d_vec(None::<&[i64]>, [2.0, 2.0].as_slice());
             if i > 0 {
                 x = Tensor::cat(&[&x, &taps[i - 1]], 1);
             }

@@ -385,7 +385,10 @@ fn read_npy(path: &Path) -> (Vec<i64>, Vec<f32>) {
     assert_eq!(&b[..8], b"\x93NUMPY\x01\x00");
     let n = u16::from_le_bytes([b[8], b[9]]) as usize;
     let header = std::str::from_utf8(&b[10..10 + n]).unwrap();
-    assert!(header.contains("'descr': '<f4'") && header.ends_with('\n') && (10 + n) % 64 == 0, "{header}");
+    assert!(
+        header.contains("'descr': '<f4'") && header.ends_with('\n') && (10 + n).is_multiple_of(64),
+        "{header}"
+    );
     let dims = header.split("'shape': (").nth(1).unwrap().split(')').next().unwrap();
     let shape = dims.split(',').filter(|d| !d.trim().is_empty()).map(|d| d.trim().parse().unwrap()).collect();
     let data = b[10 + n..].chunks(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
@@ -502,4 +505,46 @@ fn md4alls_teacher_teaches_our_dd() {
     .unwrap();
     assert!(r.first_losses.distillation > 0.0 && r.first_losses.distillation.is_finite(), "{r:?}");
     assert!(run.join("checkpoints/step-00000002.safetensors").exists());
+}
+
+#[test]
+fn convert_torchvision_resnets_output_loads_into_both_md4all_encoders() {
+    use md4all_depth::model::{load_torchvision_encoder, DepthNet, DEPTH_PREFIX};
+    let dir = tmp("torchvision");
+    let names: Vec<(String, Vec<i64>)> = fixture()["torchvision_resnet18"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|k| {
+            assert_eq!(k["dtype"], "F32");
+            let shape = k["shape"].as_array().unwrap().iter().map(|d| d.as_i64().unwrap()).collect();
+            (k["name"].as_str().unwrap().to_string(), shape)
+        })
+        .collect();
+    let tensors: Vec<(String, Tensor)> = names.iter().map(|(n, s)| (n.clone(), formula(n, s, 3.0))).collect();
+    let file = dir.join("resnet18.safetensors");
+    write_safetensors(&file, HashMap::new(), &tensors).unwrap();
+    let cfg = DepthConfig::md4all();
+    let vs = VarStore::new(Device::Cpu);
+    DepthNet::new(&(vs.root() / DEPTH_PREFIX), &cfg.model).unwrap();
+    PoseNet::new(&(vs.root() / POSE_PREFIX), &cfg.model).unwrap();
+    let depth_enc = format!("{DEPTH_PREFIX}.encoder.encoder");
+    let pose_enc = format!("{POSE_PREFIX}.encoder.encoder");
+    assert_eq!(load_torchvision_encoder(&file, &vs, &depth_enc).unwrap(), names.len());
+    assert_eq!(load_torchvision_encoder(&file, &vs, &pose_enc).unwrap(), names.len());
+    let vars = vs.variables();
+    for (name, t) in &tensors {
+        assert!(vars[&format!("{depth_enc}.{name}")].equal(t), "depth encoder {name}");
+        let pose = &vars[&format!("{pose_enc}.{name}")];
+        if name == "conv1.weight" {
+            // md4all's resnet_multiimage_input: torch.cat([w] * 2, 1) / 2.
+            let want = Tensor::cat(&[t, t], 1) / 2.0;
+            assert!(
+                pose.allclose(&want, 0.0, 0.0, false),
+                "the pose conv1 is the RGB filters repeated and halved"
+            );
+        } else {
+            assert!(pose.equal(t), "pose encoder {name}");
+        }
+    }
 }

@@ -200,8 +200,11 @@ fn eval_predict_and_export_work_for_adabins() {
     let x = Tensor::rand([2, 3, 64, 96], (Kind::Float, Device::Cpu));
     let ours = predictor.disparity(&x, &[Condition::DayClear; 2], false).reciprocal();
     let ours = md4all_depth::eval::upsample_depth(&ours, 64, 96);
-    let traced = module.forward_ts(&[x]).unwrap();
+    let (traced, disp) =
+        md4all_depth::export::run(&module, &x, &Tensor::zeros([2], (tch::Kind::Float, tch::Device::Cpu)))
+            .unwrap();
     assert_eq!(traced.size(), [2, 1, 64, 96]);
+    assert!(disp.allclose(&traced.reciprocal(), 1e-5, 1e-7, false));
     let err = ((&traced - &ours).abs() / &ours).max().double_value(&[]);
     assert!(err < 1e-5, "traced vs library depth, relative {err}: {traced} {ours}");
 }

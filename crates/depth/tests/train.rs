@@ -184,16 +184,27 @@ fn predict_writes_depth_pngs_resumes_and_export_reproduces_the_model() {
     let inside = PredictOptions { input: world().to_path_buf(), out: world().join("pred"), ..o };
     assert!(predict(&predictor, &inside).unwrap_err().to_string().contains("inside the input folder"));
 
-    // Export: the traced module gives the same depth as the library.
+    // Export: the traced module gives the library's depth and disparity, at the training size and
+    // at another, by day and by night.
     let model = LoadedDepthNet::load(&ck, Device::Cpu).unwrap();
     let pt = out.path().join("depth.pt");
     md4all_depth::export::export(&model, &pt).unwrap();
     let module = tch::CModule::load(&pt).unwrap();
-    let x = Tensor::rand([2, 3, 64, 96], (Kind::Float, Device::Cpu));
-    let ours = predictor.disparity(&x, &[md4all_dataset::Condition::DayClear; 2], false);
-    let depth = module.forward_ts(&[x]).unwrap();
-    let err = ((depth - ours.reciprocal()).abs() / ours.reciprocal()).max().double_value(&[]);
-    assert!(err < 1e-5, "traced vs library depth, relative {err}");
+    for (h, w) in [(64, 96), (128, 160)] {
+        let x = Tensor::rand([2, 3, h, w], (Kind::Float, Device::Cpu));
+        for (night, cond) in
+            [(0.0, md4all_dataset::Condition::DayClear), (1.0, md4all_dataset::Condition::Night)]
+        {
+            let ours = predictor.disparity(&x, &[cond; 2], false);
+            let (depth, disp) =
+                md4all_depth::export::run(&module, &x, &Tensor::full([2], night, (Kind::Float, Device::Cpu)))
+                    .unwrap();
+            let err = ((&depth - ours.reciprocal()).abs() / ours.reciprocal()).max().double_value(&[]);
+            assert!(err < 1e-5, "{h}x{w} {cond:?}: traced vs library depth, relative {err}");
+            let err = ((&disp - &ours).abs() / &ours).max().double_value(&[]);
+            assert!(err < 1e-5, "{h}x{w} {cond:?}: traced vs library disparity, relative {err}");
+        }
+    }
 }
 
 #[test]
@@ -263,8 +274,24 @@ fn export_of_a_daytime_normalized_model_reproduces_it() {
     let module = md4all_depth::export::trace(&model).unwrap();
     let predictor = Predictor::new(model, true, Device::Cpu);
     let x = Tensor::rand([2, 3, 64, 96], (Kind::Float, Device::Cpu));
-    let ours = predictor.disparity(&x, &[md4all_dataset::Condition::DayClear; 2], false).reciprocal();
-    let traced = module.forward_ts(&[x]).unwrap();
+    use md4all_dataset::Condition::{DayClear, Night};
+    // Per image: the first by day, the second by night.
+    let ours = Tensor::cat(
+        &[
+            predictor.disparity(&x.narrow(0, 0, 1), &[DayClear], false),
+            predictor.disparity(&x.narrow(0, 1, 1), &[Night], false),
+        ],
+        0,
+    )
+    .reciprocal();
+    let night = Tensor::from_slice(&[0.0f32, 1.0]);
+    let (traced, _) = md4all_depth::export::run(&module, &x, &night).unwrap();
     let err = ((&traced - &ours).abs() / &ours).max().double_value(&[]);
     assert!(err < 1e-5, "traced vs library depth, relative {err}");
+    let day_only =
+        md4all_depth::export::run(&module, &x, &Tensor::zeros([2], (Kind::Float, Device::Cpu))).unwrap().0;
+    assert!(
+        !day_only.get(1).allclose(&traced.get(1), 1e-4, 1e-6, false),
+        "the night statistics change the input"
+    );
 }

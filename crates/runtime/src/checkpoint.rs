@@ -81,11 +81,12 @@ pub fn tensor_bytes(t: &Tensor) -> Vec<u8> {
     buf
 }
 
+/// A safetensors file's header metadata and its tensors by name.
+pub type SafetensorsContent = (BTreeMap<String, String>, BTreeMap<String, Tensor>);
+
 /// Every tensor of a safetensors file (on the CPU, in its own dtype) and its header metadata,
 /// whatever wrote it: a checkpoint of this toolkit or another tool's file.
-pub fn read_safetensors(
-    path: &Path,
-) -> Result<(BTreeMap<String, String>, BTreeMap<String, Tensor>), CheckpointError> {
+pub fn read_safetensors(path: &Path) -> Result<SafetensorsContent, CheckpointError> {
     let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io { path: path.into(), source })?;
     let corrupt = |cause: String| CheckpointError::Corrupt { path: path.into(), cause };
     let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| corrupt(e.to_string()))?;
