@@ -47,6 +47,8 @@ fn baseline_trains_and_resumes_exactly() {
         assert_eq!(na, nb);
         assert!(x.equal(y), "{na} differs after stop + resume");
     }
+    let bytes = |r: &std::path::Path| std::fs::read(r.join("checkpoints/step-00000004.safetensors")).unwrap();
+    assert!(bytes(&a) == bytes(&b), "the resumed run's checkpoint is the same file, byte for byte");
     let metrics = std::fs::read_to_string(a.join("metrics.jsonl")).unwrap();
     assert_eq!(metrics.lines().count(), 4, "one line per step (log_every 1)");
     assert!(metrics.contains("loss/velocity") && metrics.contains("train/automask_share"));

@@ -4,7 +4,7 @@
 //! config. Writes are atomic; loading refuses a truncated or foreign file, a checkpoint of
 //! another model kind, a missing tensor and a wrong shape, each with an error naming it.
 use crate::fsutil::write_atomic;
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use safetensors::tensor::{Dtype, SafeTensors};
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use tch::{Kind, Tensor};
@@ -107,28 +107,58 @@ pub fn read_safetensors(path: &Path) -> Result<SafetensorsContent, CheckpointErr
     Ok((metadata, tensors))
 }
 
-/// Writes `tensors` and `metadata` as a safetensors file, atomically (temporary file, then
-/// rename), creating the parent folder.
-pub fn write_safetensors(
-    path: &Path,
-    metadata: HashMap<String, String>,
+/// The safetensors bytes of `tensors` and `metadata`, the same bytes for the same content: the
+/// header lists the metadata and the tensors in sorted order (the `safetensors` crate's writer
+/// takes a HashMap, whose order varies from run to run). Tensors are laid out by decreasing
+/// element size, then by name, so each stays aligned to its element size, as that writer does.
+pub fn safetensors_bytes(
+    metadata: &HashMap<String, String>,
     tensors: &[(String, Tensor)],
-) -> Result<(), CheckpointError> {
+) -> Result<Vec<u8>, CheckpointError> {
     let mut raw = Vec::with_capacity(tensors.len());
     for (name, t) in tensors {
         let dtype = dtype_of(t.kind())
             .ok_or_else(|| CheckpointError::UnsupportedKind { name: name.clone(), kind: t.kind() })?;
         let shape: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
-        raw.push((name.clone(), dtype, shape, tensor_bytes(t)));
+        raw.push((name.as_str(), dtype, shape, tensor_bytes(t)));
     }
-    let views = raw.iter().map(|(name, dtype, shape, bytes)| {
-        let view = TensorView::new(*dtype, shape.clone(), bytes).expect("shape matches bytes");
-        (name.clone(), view)
-    });
-    let bytes = safetensors::serialize(views, Some(metadata)).map_err(|e| CheckpointError::Write {
-        path: path.into(),
-        source: std::io::Error::other(e.to_string()),
-    })?;
+    raw.sort_by(|a, b| b.1.bitsize().cmp(&a.1.bitsize()).then(a.0.cmp(b.0)));
+    let mut header = serde_json::Map::new();
+    if !metadata.is_empty() {
+        let sorted: BTreeMap<&String, &String> = metadata.iter().collect();
+        header.insert("__metadata__".into(), serde_json::json!(sorted));
+    }
+    let mut offset = 0usize;
+    for (name, dtype, shape, bytes) in &raw {
+        let entry = serde_json::json!({"dtype": dtype, "shape": shape, "data_offsets": [offset, offset + bytes.len()]});
+        if header.insert(name.to_string(), entry).is_some() {
+            return Err(CheckpointError::Corrupt {
+                path: PathBuf::new(),
+                cause: format!("tensor '{name}' given twice"),
+            });
+        }
+        offset += bytes.len();
+    }
+    let mut json =
+        serde_json::to_vec(&serde_json::Value::Object(header)).expect("JSON of strings and numbers");
+    json.resize(json.len().div_ceil(8) * 8, b' ');
+    let mut out = Vec::with_capacity(8 + json.len() + offset);
+    out.extend_from_slice(&(json.len() as u64).to_le_bytes());
+    out.extend_from_slice(&json);
+    for (_, _, _, bytes) in &raw {
+        out.extend_from_slice(bytes);
+    }
+    Ok(out)
+}
+
+/// Writes `tensors` and `metadata` as a safetensors file ([`safetensors_bytes`]), atomically
+/// (temporary file, then rename), creating the parent folder.
+pub fn write_safetensors(
+    path: &Path,
+    metadata: HashMap<String, String>,
+    tensors: &[(String, Tensor)],
+) -> Result<(), CheckpointError> {
+    let bytes = safetensors_bytes(&metadata, tensors)?;
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir)
             .map_err(|source| CheckpointError::Write { path: path.into(), source })?;
@@ -304,6 +334,31 @@ mod tests {
         for (name, t) in named_variables(&vs) {
             assert!(t.equal(&vs2.variables()[&name]), "{name} differs");
         }
+    }
+
+    #[test]
+    fn equal_checkpoints_are_equal_bytes() {
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let _m = model(&vs.root());
+        let tensors = named_variables(&vs);
+        let mut reversed = tensors.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect::<Vec<_>>();
+        reversed.reverse();
+        let meta = |keys: &[&str]| keys.iter().map(|k| (k.to_string(), format!("value of {k}"))).collect();
+        // Twenty HashMaps of the same content iterate in different orders; the bytes do not change.
+        let first = safetensors_bytes(&meta(&["a", "b", "c", "d", "e", "f"]), &tensors).unwrap();
+        for _ in 0..20 {
+            assert_eq!(safetensors_bytes(&meta(&["f", "e", "d", "c", "b", "a"]), &reversed).unwrap(), first);
+        }
+        // What the safetensors crate reads back: every tensor and the metadata.
+        let st = SafeTensors::deserialize(&first).unwrap();
+        assert_eq!(st.len(), tensors.len());
+        let (_, header) = SafeTensors::read_metadata(&first).unwrap();
+        assert_eq!(header.metadata().as_ref().unwrap()["c"], "value of c");
+        for (name, t) in &tensors {
+            let v = st.tensor(name).unwrap();
+            assert_eq!(v.data(), tensor_bytes(t).as_slice(), "{name}");
+        }
+        assert_eq!(u64::from_le_bytes(first[..8].try_into().unwrap()) % 8, 0, "header padded to 8 bytes");
     }
 
     #[test]
