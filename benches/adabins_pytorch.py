@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """The PyTorch reference of one supervised AdaBins training step, to time against the Rust (tch)
 implementation (`md4all-depth bench --method supervised`) on the same CPU. Same model and losses
-(depth.md §9):
+(docs/design/depth.md §1.6, §1.7, §2.7):
 
   * UnetAdaptiveBins exactly as `scripts/fixtures/adabins_reference.py` builds it (imported from
     there, the oracle our tests compare against): torchvision ResNet-18 taps, DecoderBN

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """The PyTorch reference of one md4all self-supervised depth training step (the md4all
 "baseline": Monodepth2 networks + PackNet-style warping + weak velocity supervision), to time
-against the Rust (tch) implementation on the same CPU. It follows the depth spec (depth.md) §1–§3 and
+against the Rust (tch) implementation on the same CPU. It follows docs/design/depth.md §1–§2 and
 the public md4all code (`models/{depth_net,pose_net}.py`, `models/md2/*`, `utils/camera.py`,
 `utils/pose_utils.py`, `losses/{MultiViewPhotometricLoss,SmoothnessLoss,VelocityLoss,
 TotalLoss}.py`):

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The issue-6 benchmark on the synthetic world (small preset, 96×320): the day-trained baseline,
+# The self-supervised benchmark on the synthetic world (docs/experiments/depth-synthetic.md) (small preset, 96×320): the day-trained baseline,
 # md4all-AD and md4all-DD with the world's oracle translations (night + day-rain, x = 0.66),
 # each evaluated per condition on the test split. About 20 minutes on a 2-core CPU with the defaults.
 #   benches/depth_synthetic.sh [OUT_DIR] [BASELINE_STEPS] [AD_STEPS] [DD_STEPS]

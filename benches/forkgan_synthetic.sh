@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
-# The issue-5 quality benchmark on the synthetic world: a day→night translator trained on the
-# `demo` world's sequences rendered at 128×384 (benches/forkgan-world.toml), then `forkgan eval`
-# against the world's oracle night twins, next to the untranslated day image and a per-channel
-# histogram match. The model is the narrow `demo` preset (ngf/ndf 16, 2 discriminator scales)
-# with the overrides in CONFIG (the schedule's length sets the run's time):
+# The ForkGAN quality benchmark on the synthetic world (docs/design/forkgan.md §8): a day→night
+# translator trained on the `demo` world's sequences rendered at 128×384
+# (benches/forkgan-world.toml), then `forkgan eval` against the world's oracle night twins, next
+# to the untranslated day image and a per-channel histogram match. The model is the narrow `demo`
+# preset (ngf/ndf 16, 2 discriminator scales) with the overrides in CONFIG (the schedule's length
+# sets the run's time):
 #   benches/forkgan-128x384-residual.toml  full frames, the residual translation, 3 epochs (684)
 #   benches/forkgan-128x384.toml       full 128×384 frames, identity 0.5, 3 epochs (684 steps)
 #   benches/forkgan-128x384-crop.toml  random 64×192 crops of them, identity 0.5, 10 epochs (2280)

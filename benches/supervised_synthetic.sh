@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The issue-7 benchmark on the synthetic world (small preset, 96×320, the narrow demo preset):
+# The supervised benchmark on the synthetic world (docs/experiments/depth-synthetic.md) (small preset, 96×320, the narrow demo preset):
 # supervised AdaBins trained on day-clear only, on day-clear + day-rain (whose LiDAR carries the
 # rain artifacts: false far returns through the wet road, drop-outs), and supervised md4all-AD
 # (day-clear inputs or their oracle rain translations with p = 0.5, always the day-clear LiDAR).

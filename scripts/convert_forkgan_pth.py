@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """Convert ForkGAN checkpoints between the PyTorch port md4all used (seawee1/ForkGAN-pytorch,
-`--norm none --netD msN`) and our `forkgan` checkpoint (forkgan.md §1.5, §9 "parameter names").
+`--norm none --netD msN`) and our `forkgan` checkpoint (docs/design/forkgan.md §1.4, §9).
 
     # port .pth files -> our checkpoint (kind "forkgan", step 0, the preset's resolved config)
     python3 scripts/convert_forkgan_pth.py --port-dir DIR --domain night --out ck.safetensors \\
@@ -27,14 +27,11 @@ port's MultiscaleDiscriminator stores each scale's Sequential directly as `layer
 is refused with the file and key named.
 
 The config: our checkpoints carry the resolved ForkGanConfig as TOML, exactly as Rust's
-`toml::to_string` writes it. The forkgan binary has no command that only prints a config, so
-this script runs `forkgan train --preset P [--size S] [--config F] --domain D` on two empty
-image folders in a temporary run folder: `train` writes the run's `config.toml` (`[model]` =
-the resolved config, `[data].domain` = the canonical domain) before it stops at "holds no
-images", and the `[model]` section is taken from it. Build the binary first
-(`cargo build --release -p md4all-forkgan`; the newer of target/{release,debug}/forkgan is
-used, `--forkgan-bin` picks another), or pass
-`--config-toml FILE` (a run's config.toml, or a flat ForkGanConfig TOML) instead.
+`toml::to_string` writes it. This script takes it from `forkgan config --preset P [--size S]
+[--config F]`, which prints the resolved config as `train` would resolve it. Build the binary
+first (`cargo build --release -p md4all-forkgan`; the newer of target/{release,debug}/forkgan is
+used, `--forkgan-bin` picks another), or pass `--config-toml FILE` (a run's config.toml, whose
+`[model]` section is used, or a flat ForkGanConfig TOML) instead.
 
 Needs torch and safetensors (`pip install torch safetensors`), for this script only; the
 toolkit itself never reads .pth files.

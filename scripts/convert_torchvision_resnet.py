@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """Convert a torchvision ResNet state dict to the safetensors file `md4all-depth train
---encoder-weights FILE` loads (depth.md §1.1): torchvision names unchanged, `fc.*` and
+--encoder-weights FILE` loads (docs/design/depth.md §1.1): torchvision names unchanged, `fc.*` and
 `num_batches_tracked` dropped, float32.
 
     # from a downloaded torchvision checkpoint (e.g. resnet18-f37072fd.pth):

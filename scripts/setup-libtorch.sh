@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Provisions libtorch 2.11.0 for this checkout from the package registries only (PyPI):
 # the wheel torch==2.11.0 (no dependencies) plus two small CUDA runtime wheels whose libraries
-# libtorch_cpu.so needs even on CPU. See ../shared/spec/libtorch.md §3.
+# libtorch_cpu.so needs even on CPU. See docs/design/libtorch.md §3.
 #
 # The trimmed libtorch is cached outside the checkout, versioned, and shared by every clone on
 # the machine: ${MD4ALL_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/md4all}/libtorch-2.11.0-cpu.
@@ -53,7 +53,8 @@ import glob, os, sys, zipfile
 work = sys.argv[1]
 out = os.path.join(work, "libtorch")
 os.makedirs(os.path.join(out, "lib"))
-# libtorch_cuda.so stays out on purpose: torch-sys links it whenever it is present (libtorch.md §3).
+# libtorch_cuda.so stays out on purpose: torch-sys links it whenever it is present
+# (docs/design/libtorch.md §3.2).
 keep_libs = {"libtorch_cpu.so", "libtorch.so", "libc10.so", "libgomp.so.1"}
 keep_cuda = {"libcudart.so.13", "libcupti.so.13"}
 def extract(zf, member, target):

@@ -50,7 +50,7 @@ pub fn bin_path(name: &str) -> PathBuf {
 /// A command for binary `name` with the library path cleared, as a user's shell would have it
 /// (the binaries find libtorch through their rpath). With `cuda-tests` it is kept: on a GPU
 /// machine the binaries find that machine's CUDA libtorch only through `LD_LIBRARY_PATH`
-/// (benches/gpu_check.sh sets it; libtorch.md §4).
+/// (benches/gpu_check.sh sets it; docs/design/libtorch.md §6).
 pub fn command(name: &str) -> Command {
     let mut c = Command::new(bin_path(name));
     if !cfg!(feature = "cuda-tests") {

@@ -66,6 +66,18 @@ fn train_eval_table_predict_export_from_the_command_line() {
     let o = run("md4all-depth", &[&["train", "--method", "ad", "--run", &d("ad")][..], &common].concat());
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("--translations"), "{}", stderr(&o));
+    // `train --mix 0.66` alone is md4all-AD (which then asks for its translations), never a
+    // baseline that ignores the mix; the baseline with a mix is refused.
+    let o = run("md4all-depth", &[&["train", "--mix", "0.66", "--run", &d("mix")][..], &common].concat());
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("--translations"), "{}", stderr(&o));
+    let o = run(
+        "md4all-depth",
+        &[&["train", "--method", "baseline", "--mix", "0.5", "--run", &d("bm")][..], &common].concat(),
+    );
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("--mix: the baseline trains on the easy images alone"), "{}", stderr(&o));
+    assert!(!dir.path().join("bm/config.toml").exists());
 }
 
 #[test]

@@ -1,5 +1,5 @@
-//! Input normalization (depth.md §6): one scalar mean and std for all three channels of RGB in
-//! [0, 1].
+//! Input normalization (docs/design/depth.md §4): one scalar mean and std for all three channels of
+//! RGB in [0, 1].
 //! - `dataset`: 0.45 / 0.225 for every image (the baseline);
 //! - `daytime`: md4all's time-dependent statistics, day or night by the input's condition label
 //!   (a translated night input gets night statistics, translated rain day statistics);
@@ -68,7 +68,7 @@ pub enum Normalization {
     /// Per-image (x − mean)/std over all pixels and channels.
     Image,
     /// ImageNet's per-channel mean (0.485, 0.456, 0.406) and std (0.229, 0.224, 0.225) on planar
-    /// RGB (AdaBins, depth.md §9.1).
+    /// RGB (AdaBins, docs/design/depth.md §4.1).
     Imagenet,
     /// No normalization.
     None,

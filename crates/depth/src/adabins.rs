@@ -1,28 +1,30 @@
-//! AdaBins (depth.md §9; Bhat et al., "AdaBins: Depth Estimation using Adaptive Bins", CVPR 2021):
+//! AdaBins (docs/design/depth.md §1.6–§1.7, §2.7, §3.5; Bhat et al., "AdaBins: Depth Estimation
+//! using Adaptive Bins", CVPR 2021, <https://arxiv.org/abs/2011.14141>):
 //! an encoder, the UNet-style `DecoderBN` to H/2, the mini-ViT that predicts adaptive bin widths
 //! from its first output token and range-attention maps from the next `n_queries`, and the hybrid
 //! regression D = Σ softmax(conv(R))·centres at H/2.
 //!
 //! The state-dict layout is the reference's (`models/unet_adaptive_bins.py`, `models/miniViT.py`,
 //! `models/layers.py`): `encoder.<torchvision ResNet names>` (the reference's EfficientNet would
-//! sit under `encoder.original_model.*`; our option is the ResNet of §1.1), `decoder.conv2`,
-//! `decoder.up{1..4}._net.{0,1,3,4}`, `decoder.conv3`,
+//! sit under `encoder.original_model.*`; ours is the ResNet of docs/design/depth.md §1.1, see
+//! §6.1), `decoder.conv2`, `decoder.up{1..4}._net.{0,1,3,4}`, `decoder.conv3`,
 //! `adaptive_bins_layer.patch_transformer.{embedding_convPxP, positional_encodings,
 //! transformer_encoder.layers.<k>.{self_attn.in_proj_weight, self_attn.in_proj_bias,
 //! self_attn.out_proj, linear1, linear2, norm1, norm2}}`, `adaptive_bins_layer.conv3x3`,
 //! `adaptive_bins_layer.regressor.{0,2,4}`, `conv_out.0`.
 //!
-//! Our decision 3 (§11): the learned L×E positional table is kept; with S ≤ L tokens its first S
-//! rows are added exactly as the reference does, with S > L it is resampled linearly (align
-//! corners) along the token axis to S rows, so any input size works. S < n_queries + 1 is refused
-//! with a clear message (the reference would fail inside a convolution).
+//! The positional table (docs/design/depth.md §1.7, §6.2): the learned L×E table is kept; with
+//! S ≤ L tokens its first S rows are added exactly as the reference does, with S > L it is
+//! resampled linearly (align corners) along the token axis to S rows, so any input size works.
+//! S < n_queries + 1 is refused with a clear message (the reference would fail inside a
+//! convolution).
 use crate::decoder::torch_conv;
 use crate::resnet::{batch_norm, ResNet, ResNetConfig};
 use serde::{Deserialize, Serialize};
 use tch::nn;
 use tch::{Kind, Tensor};
 
-/// How the regressor's output becomes normalized bin widths (§9.3).
+/// How the regressor's output becomes normalized bin widths (docs/design/depth.md §1.7).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum BinNorm {
@@ -160,7 +162,7 @@ impl UpSampleBn {
     }
 }
 
-/// `DecoderBN` (§9.2) on the taps f0…f4 (H/2 … H/32).
+/// `DecoderBN` (docs/design/depth.md §1.6) on the taps f0…f4 (H/2 … H/32).
 #[derive(Debug)]
 pub struct DecoderBn {
     conv2: nn::Conv2D,
@@ -285,7 +287,7 @@ impl PatchTransformer {
         Self { embedding, positional_encodings, layers }
     }
 
-    /// The positional rows for `s` tokens [S, E] (decision 3).
+    /// The positional rows for `s` tokens [S, E] (docs/design/depth.md §1.7, §6.2).
     fn positions(&self, s: i64) -> Tensor {
         let l = self.positional_encodings.size()[0];
         if s <= l {
@@ -393,7 +395,7 @@ pub struct AdaBinsOutput {
 }
 
 /// Edges and centres of the bins of normalized widths `widths` [N, n_bins] over [min, max]
-/// (§9.3): e₀ = min, eᵢ = min + Σ_{j≤i} (max − min)·bⱼ, cᵢ = (eᵢ₋₁ + eᵢ)/2.
+/// (docs/design/depth.md §1.7): e₀ = min, eᵢ = min + Σ_{j≤i} (max − min)·bⱼ, cᵢ = (eᵢ₋₁ + eᵢ)/2.
 pub fn bins(widths: &Tensor, min_depth: f64, max_depth: f64) -> (Tensor, Tensor) {
     let nb = widths.size()[1];
     let w = widths * (max_depth - min_depth);

@@ -1,8 +1,8 @@
-//! The typed configuration of a depth run: every hyperparameter is a field with md4all's value
-//! as its default (depth.md §3, §11), written into the run's `config.toml` and reloaded with the
-//! checkpoint. Presets: [`DepthConfig::md4all`] (the paper: ResNet-18 at 320×576, batch 16,
-//! 20 epochs — GPU work), [`DepthConfig::demo`] and [`DepthConfig::tiny`] (narrow CPU presets,
-//! compute-budget.md).
+//! The typed configuration of a depth run: every hyperparameter is a field with md4all's value as
+//! its default (docs/design/depth.md §3; the deliberate departures are §6), written into the run's
+//! `config.toml` and reloaded with the checkpoint. Presets: [`DepthConfig::md4all`] (the paper:
+//! ResNet-18 at 320×576, batch 16, 20 epochs — GPU work), [`DepthConfig::demo`] and
+//! [`DepthConfig::tiny`] (narrow CPU presets, docs/design/depth.md §3.7).
 use crate::adabins::AdaBinsConfig;
 use crate::decoder::DecoderChannels;
 use crate::geometry::{Padding, PoseParameterization};
@@ -13,7 +13,7 @@ use md4all_dataset::Condition;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 
-/// Which model and objective a run trains (depth.md §2, §4, §5).
+/// Which model and objective a run trains (docs/design/depth.md §3).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum Method {
@@ -25,8 +25,9 @@ pub enum Method {
     /// md4all-DD: a frozen day-trained teacher on the original image supervises the student on
     /// the mixed one; absRel between their depths is the only loss.
     Dd,
-    /// AdaBins on sparse ground truth (§9); with `--mix x` supervised md4all-AD (§10): the input
-    /// is the easy image or its translation, the target always the easy sample's ground truth.
+    /// AdaBins on sparse ground truth (docs/design/depth.md §3.5); with `--mix x` supervised
+    /// md4all-AD (§3.6): the input is the easy image or its translation, the target always the easy
+    /// sample's ground truth.
     Supervised,
 }
 
@@ -50,7 +51,7 @@ impl Method {
     }
 }
 
-/// How the disparity of scale s reaches the full resolution (§2.4).
+/// How the disparity of scale s reaches the full resolution (docs/design/depth.md §2.4).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum DisparityUpsampling {
@@ -61,7 +62,7 @@ pub enum DisparityUpsampling {
     Bilinear,
 }
 
-/// The networks (§1).
+/// The networks (docs/design/depth.md §1).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelConfig {
@@ -107,7 +108,8 @@ impl Default for ModelConfig {
     }
 }
 
-/// Loss weights and the conventions where the references differ (§2, §11 decision 11).
+/// Loss weights and the conventions where the references differ (docs/design/depth.md §2; each
+/// difference is a field whose default is md4all's, §6.10).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LossConfig {
@@ -124,12 +126,12 @@ pub struct LossConfig {
     pub padding: Padding,
     /// Epsilon added to the projected z. md4all: 0; Monodepth2: 1e-7.
     pub projection_eps: f64,
-    /// The supervised losses (§9.4).
+    /// The supervised losses (docs/design/depth.md §2.7).
     #[serde(default)]
     pub supervised: SupervisedLoss,
 }
 
-/// AdaBins' objective: L = SILog + w_chamfer·chamfer (§9.4).
+/// AdaBins' objective: L = SILog + w_chamfer·chamfer (docs/design/depth.md §2.7).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SupervisedLoss {
@@ -146,14 +148,15 @@ impl Default for SupervisedLoss {
     }
 }
 
-/// AdaBins' optimisation (§9.5, decision 4): AdamW, one-cycle per iteration with β₁ cycling,
-/// real encoder/decoder parameter groups, gradient-norm clipping.
+/// AdaBins' optimisation (docs/design/depth.md §3.5, §6.3): AdamW, one-cycle per iteration with β₁
+/// cycling, real encoder/decoder parameter groups, gradient-norm clipping.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SupervisedTraining {
     /// AdamW's decoupled weight decay. 0.1.
     pub weight_decay: f64,
-    /// The encoder's max lr = factor × `lr` (decision 4; 1.0 = what the reference ran). 0.1.
+    /// The encoder's max lr = factor × `lr` (docs/design/depth.md §6.3; 1.0 = what the reference
+    /// ran). 0.1.
     pub encoder_lr_factor: f64,
     /// One-cycle: warm-up share, start = max/div_factor, end = start/final_div_factor. 0.3, 25, 100.
     pub pct_start: f64,
@@ -196,8 +199,9 @@ impl Default for LossConfig {
     }
 }
 
-/// How the depth input is normalized (§6). The statistics of `daytime` come from the training
-/// set (`md4all-data stats`) and are written into the run's config.
+/// How the depth input is normalized (docs/design/depth.md §4). The statistics of `daytime` are
+/// md4all's fixed values or computed from the training set (`md4all-data stats`), and are
+/// written into the run's config.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum NormalizationMode {
@@ -205,7 +209,7 @@ pub enum NormalizationMode {
     Dataset,
     /// Day or night statistics by the (target) condition label (md4all-AD/-DD).
     Daytime,
-    /// ImageNet's per-channel statistics (AdaBins, §9.1).
+    /// ImageNet's per-channel statistics (AdaBins, docs/design/depth.md §4.1).
     Imagenet,
     /// Each image by its own mean and (unbiased) std over all pixels and channels: md4all's
     /// `Image` mode, which its `test_simple.py` uses where the daytime is unknown.
@@ -271,7 +275,7 @@ mod earlier {
     }
 }
 
-/// The training recipe (§3).
+/// The training recipe (docs/design/depth.md §3.1).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrainConfig {
@@ -387,7 +391,7 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
-    /// The normalization of the network inputs (§6).
+    /// The normalization of the network inputs (docs/design/depth.md §4).
     pub fn input_normalization(&self) -> Normalization {
         match (self.normalization, self.daytime_stats) {
             (NormalizationMode::Daytime, Some(stats)) => Normalization::Daytime { stats },
@@ -534,8 +538,9 @@ impl DepthConfig {
                 self.loss.distillation_weight = 1.0;
             }
             Method::Supervised => {
-                // AdaBins (§9.5, §9.1; decision 2: no noise for supervised models); no mixing
-                // unless `--mix` asks for supervised md4all-AD, which translates to rain (§10).
+                // AdaBins (docs/design/depth.md §3.5: ImageNet normalization, no noise for
+                // supervised models); no mixing unless `--mix` asks for supervised md4all-AD,
+                // which translates to rain (§3.6).
                 self.train.normalization = NormalizationMode::Imagenet;
                 self.train.noise.probability = 0.0;
                 // AdaBins flips the image and its ground truth together.

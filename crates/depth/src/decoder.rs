@@ -1,7 +1,8 @@
-//! The Monodepth2 depth decoder and pose decoder (depth.md §1.2, §1.4; Godard et al., "Digging
-//! Into Self-Supervised Monocular Depth Estimation", ICCV 2019), identical in md4all, with the
-//! reference `state_dict` layout: `decoder.{0..9}.conv.conv` (the upconvs (4,0), (4,1), (3,0) …
-//! (0,1)), `decoder.{10..13}.conv` (dispconv 0…3); pose `net.{0..3}`.
+//! The Monodepth2 depth decoder and pose decoder (docs/design/depth.md §1.2, §1.4; Godard et al.,
+//! "Digging Into Self-Supervised Monocular Depth Estimation", ICCV 2019,
+//! <https://arxiv.org/abs/1806.01260>), identical in md4all, with the reference `state_dict`
+//! layout: `decoder.{0..9}.conv.conv` (the upconvs (4,0), (4,1), (3,0) … (0,1)),
+//! `decoder.{10..13}.conv` (dispconv 0…3); pose `net.{0..3}`.
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
 use tch::Tensor;

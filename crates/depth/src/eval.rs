@@ -1,8 +1,8 @@
-//! `md4all-depth eval`: the evaluation protocol of depth.md §8.1 on a manifest with ground truth
-//! — predict (test-time normalization by the condition label, or `dataset` statistics when it is
-//! off), optional flip post-processing on inverse depth, bilinear (align corners) upsampling of
-//! depth to the GT resolution, then [`crate::metrics`] per image and per condition bucket, for
-//! every mode (raw, pp, gt = median-scaled, pp_gt) and cap (40/50/60/80 m).
+//! `md4all-depth eval`: the evaluation protocol of docs/design/depth.md §5 on a manifest with
+//! ground truth — predict (test-time normalization by the condition label, or `dataset` statistics
+//! when it is off), optional flip post-processing on inverse depth, bilinear (align corners)
+//! upsampling of depth to the GT resolution, then [`crate::metrics`] per image and per condition
+//! bucket, for every mode (raw, pp, gt = median-scaled, pp_gt) and cap (40/50/60/80 m).
 use crate::metrics::{
     cap_key, image_metrics, mode_name, Aggregator, EvalProtocol, EvalReport, MedianRule, CAPS,
 };
@@ -81,7 +81,8 @@ impl Predictor {
     }
 }
 
-/// Depth [B, 1, h, w] to `height`×`width`, bilinear with align corners (§8.1 step 3).
+/// Depth [B, 1, h, w] to `height`×`width`, bilinear with align corners (docs/design/depth.md §5.1
+/// step 3).
 pub fn upsample_depth(depth: &Tensor, height: i64, width: i64) -> Tensor {
     depth.upsample_bilinear2d([height, width], true, None, None)
 }

@@ -1,14 +1,15 @@
-//! Geometry of self-supervised depth (depth.md §1.3–§1.5): disparity to depth, the pose
+//! Geometry of self-supervised depth (docs/design/depth.md §1.3–§1.5): disparity to depth, the pose
 //! network's 6-vector to a 4×4 camera transform, back-projection, projection and bilinear
 //! warping.
 //!
-//! Convention (§11 decision 7): pixel u runs over columns 0…W−1, v over rows 0…H−1; projected
-//! pixels are normalized with align-corners-true (g = 2u/(W−1) − 1) **and** sampled with
+//! Convention (docs/design/depth.md §1.5): pixel u runs over columns 0…W−1, v over rows 0…H−1;
+//! projected pixels are normalized with align-corners-true (g = 2u/(W−1) − 1) **and** sampled with
 //! align-corners-true, so a pixel that projects onto itself samples itself exactly.
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 
-/// `grid_sampler` codes (libtorch.md §5).
+/// The integer codes of libtorch's `grid_sampler` (docs/design/libtorch.md §7): interpolation
+/// 0 = bilinear; padding 0 = zeros, 1 = border.
 const BILINEAR: i64 = 0;
 const PADDING_ZEROS: i64 = 0;
 const PADDING_BORDER: i64 = 1;
@@ -17,7 +18,8 @@ const PADDING_BORDER: i64 = 1;
 pub const MIN_DEPTH: f64 = 0.1;
 pub const MAX_DEPTH: f64 = 80.0;
 
-/// d = 1/d_max + (1/d_min − 1/d_max)·σ and D = 1/d (§1.3). Returns (scaled disparity d, depth D).
+/// d = 1/d_max + (1/d_min − 1/d_max)·σ and D = 1/d (docs/design/depth.md §1.3). Returns (scaled
+/// disparity d, depth D).
 pub fn disp_to_depth(sigma: &Tensor, min_depth: f64, max_depth: f64) -> (Tensor, Tensor) {
     let (min_disp, max_disp) = (1.0 / max_depth, 1.0 / min_depth);
     let scaled = sigma * (max_disp - min_disp) + min_disp;
@@ -25,7 +27,7 @@ pub fn disp_to_depth(sigma: &Tensor, min_depth: f64, max_depth: f64) -> (Tensor,
     (scaled, depth)
 }
 
-/// How the pose net's rotation channels 0–2 are read (§1.4).
+/// How the pose net's rotation channels 0–2 are read (docs/design/depth.md §1.4).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum PoseParameterization {
@@ -179,7 +181,7 @@ pub fn project(points: &Tensor, k: &Tensor, m: &Tensor, h: i64, w: i64, eps: f64
     g.view([b, 2, h, w]).permute([0, 2, 3, 1])
 }
 
-/// What a sample that projects outside the source image reads (§1.5).
+/// What a sample that projects outside the source image reads (docs/design/depth.md §1.5).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Padding {
@@ -207,7 +209,8 @@ pub fn warp(source: &Tensor, depth: &Tensor, k: &Tensor, m: &Tensor, padding: Pa
     sample(source, &grid, padding)
 }
 
-/// Flip post-processing on inverse depth (§8.1 step 2; Monodepth2 `batch_post_process_disparity`):
+/// Flip post-processing on inverse depth (docs/design/depth.md §5.1 step 2; Monodepth2
+/// `batch_post_process_disparity`):
 /// d_pp = m̂·d + m·d̂ + (1 − m − m̂)·½(d + d̂), with m(ξ) = 1 − clamp(20(ξ − 0.05), 0, 1) over the
 /// column coordinate ξ ∈ [0, 1] and m̂ its mirror. `d_hat` is the prediction on the flipped
 /// image, already flipped back. Shapes: [..., W] -> [..., W].

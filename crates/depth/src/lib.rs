@@ -1,16 +1,24 @@
 //! md4all depth estimation (Gasperini, Morbitzer et al., "Robust Monocular Depth Estimation
 //! under Challenging Conditions", ICCV 2023): the scale-aware self-supervised baseline
 //! (Monodepth2 + weak velocity supervision), md4all-AD and md4all-DD, evaluation per condition,
-//! prediction and TorchScript export. The spec is `shared/spec/depth.md`.
+//! prediction and TorchScript export; and supervised AdaBins, with its md4all-AD variant. The
+//! design, with every deliberate departure from the references, is `docs/design/depth.md`.
 //!
 //! - [`resnet`], [`decoder`]: the networks, with the reference parameter names;
+//! - [`adabins`]: the supervised AdaBins network (encoder, `DecoderBN`, mini-ViT, bins);
 //! - [`geometry`]: disparity to depth, poses, back-projection, projection, warping;
-//! - [`losses`]: SSIM, photometric, min-reprojection, smoothness, velocity, distillation;
+//! - [`losses`]: SSIM, photometric, min-reprojection, smoothness, velocity, distillation, SILog,
+//!   bin-centre chamfer;
 //! - [`config`]: the typed run configuration and its presets;
 //! - [`model`]: the depth and pose nets, checkpoints, torchvision weights;
 //! - [`md4all_checkpoint`]: md4all's released checkpoints, to and from this toolkit's;
-//! - [`train`]: the trainer of all three methods;
-//! - [`metrics`], [`eval`]: the evaluation protocol and its report.
+//! - [`train`]: the trainer of every method (baseline, md4all-AD, md4all-DD, supervised);
+//! - [`metrics`], [`eval`]: the evaluation protocol and its report;
+//! - [`predict`]: `md4all-depth predict`, depth maps of a folder or manifest;
+//! - [`export`]: `md4all-depth export`, the depth net as TorchScript;
+//! - [`pipeline`]: `md4all-depth pipeline`, the whole md4all pipeline from one TOML file;
+//! - [`picture`]: the README's comparison picture;
+//! - [`bench`](mod@bench): `md4all-depth bench`, training throughput and memory.
 pub mod adabins;
 pub mod bench;
 pub mod config;

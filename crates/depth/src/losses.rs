@@ -1,12 +1,13 @@
-//! The self-supervised losses (depth.md §2) and md4all-DD's distillation loss (§5), each a named
-//! function over tensors, tested against PyTorch values (`tests/fixtures/depth_reference.json`).
+//! The self-supervised losses and md4all-DD's distillation loss (docs/design/depth.md §2), each a
+//! named function over tensors, tested against PyTorch values
+//! (`tests/fixtures/depth_reference.json`).
 use tch::{Kind, Tensor};
 
 const C1: f64 = 0.01 * 0.01;
 const C2: f64 = 0.03 * 0.03;
 
-/// SSIM dissimilarity clamp((1 − SSIM)/2, 0, 1) per channel (§2.1): reflection pad 1, 3×3 average
-/// pooling, C1 = 0.01², C2 = 0.03². Shapes: [B, C, H, W] ×2 -> [B, C, H, W].
+/// SSIM dissimilarity clamp((1 − SSIM)/2, 0, 1) per channel (docs/design/depth.md §2.1): reflection
+/// pad 1, 3×3 average pooling, C1 = 0.01², C2 = 0.03². Shapes: [B, C, H, W] ×2 -> [B, C, H, W].
 pub fn ssim(x: &Tensor, y: &Tensor) -> Tensor {
     let pool = |t: &Tensor| t.avg_pool2d([3, 3], [1, 1], [0, 0], false, true, None::<i64>);
     let x = x.reflection_pad2d([1, 1, 1, 1]);
@@ -22,7 +23,8 @@ pub fn ssim(x: &Tensor, y: &Tensor) -> Tensor {
     dssim.clamp(0.0, 1.0)
 }
 
-/// Photometric error pe(I, Î) = 0.85·mean_c[(1 − SSIM)/2] + 0.15·mean_c|I − Î| (§2.2).
+/// Photometric error pe(I, Î) = 0.85·mean_c[(1 − SSIM)/2] + 0.15·mean_c|I − Î|
+/// (docs/design/depth.md §2.2).
 /// Shapes: [B, 3, H, W] ×2 -> [B, 1, H, W].
 pub fn photometric(pred: &Tensor, target: &Tensor) -> Tensor {
     let l1 = (target - pred).abs().mean_dim([1i64].as_slice(), true, Kind::Float);
@@ -30,10 +32,10 @@ pub fn photometric(pred: &Tensor, target: &Tensor) -> Tensor {
     s * 0.85 + l1 * 0.15
 }
 
-/// Per-pixel minimum reprojection with the identity automask (§2.2): the minimum over the
-/// stacked errors (md4all order: warp(−1), identity(−1), warp(+1), identity(+1)). A pixel whose
-/// minimum is an identity term — static, or moving with the camera — gets that error, which has
-/// no gradient: the mask is implicit in the minimum. The mean runs over all pixels.
+/// Per-pixel minimum reprojection with the identity automask (docs/design/depth.md §2.2): the
+/// minimum over the stacked errors (md4all order: warp(−1), identity(−1), warp(+1), identity(+1)).
+/// A pixel whose minimum is an identity term — static, or moving with the camera — gets that error,
+/// which has no gradient: the mask is implicit in the minimum. The mean runs over all pixels.
 /// Returns (loss, the per-pixel minimum [B, 1, H, W], the argmin [B, 1, H, W] as i64).
 pub fn min_reprojection(errors: &[Tensor]) -> (Tensor, Tensor, Tensor) {
     let stacked = Tensor::cat(errors, 1);
@@ -41,7 +43,8 @@ pub fn min_reprojection(errors: &[Tensor]) -> (Tensor, Tensor, Tensor) {
     (min.mean(Kind::Float), min, argmin)
 }
 
-/// Edge-aware smoothness (§2.3): mean|∂_x d*|·e^{−mean_c|∂_x I|} + mean|∂_y d*|·e^{−mean_c|∂_y I|}
+/// Edge-aware smoothness (docs/design/depth.md §2.3):
+/// mean|∂_x d*|·e^{−mean_c|∂_x I|} + mean|∂_y d*|·e^{−mean_c|∂_y I|}
 /// with d* = d/(mean_{h,w} d + 1e-7). Shapes: disp [B, 1, H, W], image [B, 3, H, W] -> scalar.
 pub fn smoothness(disp: &Tensor, image: &Tensor) -> Tensor {
     let mean = disp.mean_dim([2i64, 3].as_slice(), true, Kind::Float);
@@ -54,7 +57,8 @@ pub fn smoothness(disp: &Tensor, image: &Tensor) -> Tensor {
     (dx(&d) * (-ix).exp()).mean(Kind::Float) + (dy(&d) * (-iy).exp()).mean(Kind::Float)
 }
 
-/// Weak velocity supervision (§2.5, PackNet): L_v = (1/|C|) Σ_c mean_batch |‖t̂_c‖₂ − ‖t_c‖₂|.
+/// Weak velocity supervision (docs/design/depth.md §2.5; PackNet-SfM,
+/// <https://arxiv.org/abs/1905.02693>): L_v = (1/|C|) Σ_c mean_batch |‖t̂_c‖₂ − ‖t_c‖₂|.
 /// `predicted` holds one [B, 3] translation per source frame c; `target_norm` is [B, |C|]
 /// (NaN where the ego translation is unknown: those terms are left out of the mean).
 pub fn velocity(predicted: &[Tensor], target_norm: &Tensor) -> Tensor {
@@ -70,9 +74,10 @@ pub fn velocity(predicted: &[Tensor], target_norm: &Tensor) -> Tensor {
     total / predicted.len() as f64
 }
 
-/// md4all-DD's distillation loss (§5): L_DD = (1/S) Σ_s mean(|d_s − d_s^T| / d_s) over the
-/// student's and teacher's scaled inverse depths at each native scale — the absRel of the
-/// student depth against the teacher depth (|D^T − D|/D^T), with no mask and no scale alignment.
+/// md4all-DD's distillation loss (docs/design/depth.md §2.6):
+/// L_DD = (1/S) Σ_s mean(|d_s − d_s^T| / d_s) over the student's and teacher's scaled inverse
+/// depths at each native scale — the absRel of the student depth against the teacher depth
+/// (|D^T − D|/D^T), with no mask and no scale alignment.
 pub fn day_distillation(student: &[Tensor], teacher: &[Tensor]) -> Tensor {
     assert_eq!(student.len(), teacher.len(), "one teacher disparity per student scale");
     let terms: Vec<Tensor> =
@@ -80,11 +85,12 @@ pub fn day_distillation(student: &[Tensor], teacher: &[Tensor]) -> Tensor {
     Tensor::stack(&terms, 0).mean(Kind::Float)
 }
 
-/// AdaBins' scale-invariant log loss (§9.4, with decision 8's guards): the prediction
-/// [B, 1, h, w] is upsampled bilinearly (align corners) to the ground truth [B, 1, H, W]; over
-/// the pixels with g > `min_depth`, jointly over the batch, gₑ = ln max(p, min_depth) − ln g and
-/// L = α·√(Var(gₑ) + (1 − λ)·mean(gₑ)²) with the unbiased variance (α 10, λ 0.85).
-/// Fewer than two valid pixels give 0 (still attached to the graph): there is nothing to fit.
+/// AdaBins' scale-invariant log loss (docs/design/depth.md §2.7, with the guards of §2.8): the
+/// prediction [B, 1, h, w] is upsampled bilinearly (align corners) to the ground truth
+/// [B, 1, H, W]; over the pixels with g > `min_depth`, jointly over the batch,
+/// gₑ = ln max(p, min_depth) − ln g and L = α·√(Var(gₑ) + (1 − λ)·mean(gₑ)²) with the unbiased
+/// variance (α 10, λ 0.85). Fewer than two valid pixels give 0 (still attached to the graph):
+/// there is nothing to fit.
 pub fn silog(pred: &Tensor, gt: &Tensor, min_depth: f64, alpha: f64, lambda: f64) -> Tensor {
     let (h, w) = (gt.size()[2], gt.size()[3]);
     let up = pred.upsample_bilinear2d([h, w], true, None, None);
@@ -117,9 +123,9 @@ fn nearest_sq(x: &Tensor, sorted: &Tensor) -> Tensor {
     d_hi.minimum(&d_lo)
 }
 
-/// AdaBins' bin-centre loss (§9.4): per image, the 1-D bidirectional chamfer distance with
-/// squared distances between the bin centres `centres` [B, n_bins] and the image's valid ground
-/// truth depths (g ≥ `threshold`, any count) of `gt` [B, 1, H, W]:
+/// AdaBins' bin-centre loss (docs/design/depth.md §2.7): per image, the 1-D bidirectional chamfer
+/// distance with squared distances between the bin centres `centres` [B, n_bins] and the image's
+/// valid ground truth depths (g ≥ `threshold`, any count) of `gt` [B, 1, H, W]:
 /// mean_c min_g (c − g)² + mean_g min_c (c − g)², averaged over the images that have ground truth
 /// (0, attached to the graph, when none has).
 pub fn bin_chamfer(centres: &Tensor, gt: &Tensor, threshold: f64) -> Tensor {

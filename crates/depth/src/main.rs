@@ -235,8 +235,8 @@ struct BenchArgs {
 #[derive(Debug, clap::Args)]
 struct TrainArgs {
     /// baseline (day-clear, Monodepth2 + velocity), ad (md4all-AD), dd (md4all-DD) or
-    /// supervised (AdaBins on ground truth; with --mix, supervised md4all-AD). Default baseline,
-    /// or the method of --config.
+    /// supervised (AdaBins on ground truth; with --mix, supervised md4all-AD). Default: the
+    /// method of --config; else dd with --teacher, ad with --mix or --translations, else baseline.
     #[arg(long, value_enum)]
     method: Option<Method>,
     /// Probability x that the depth input is a translation (AD, DD; supervised md4all-AD).
@@ -366,10 +366,24 @@ struct EvalArgs {
     median: md4all_depth::metrics::MedianRule,
 }
 
+/// The method the flags ask for: `--method`, else md4all-DD with a teacher, md4all-AD with a mix
+/// or translations (`md4all-depth train --mix 0.66` is md4all-AD), else none (the config's or the
+/// baseline).
+fn implied_method(a: &TrainArgs) -> Option<Method> {
+    a.method.or(if a.teacher.is_some() {
+        Some(Method::Dd)
+    } else if a.mix.is_some() || !a.translations.is_empty() {
+        Some(Method::Ad)
+    } else {
+        None
+    })
+}
+
 fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
     let device = rt.device()?;
+    let method = implied_method(a);
     let run = a.run.clone().unwrap_or_else(|| {
-        PathBuf::from(format!("runs/depth-{:?}", a.method.unwrap_or(Method::Baseline)).to_lowercase())
+        PathBuf::from(format!("runs/depth-{:?}", method.unwrap_or(Method::Baseline)).to_lowercase())
     });
     let config = if a.resume {
         None
@@ -390,10 +404,16 @@ fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
         };
         // A config file keeps its own method and data unless a flag names others; a preset takes
         // the flags' (or their defaults).
-        match a.method {
+        match method {
             Some(m) if !from_file || m != cfg.train.method => cfg = cfg.with_method(m),
             None if !from_file => cfg = cfg.with_method(Method::Baseline),
             _ => {}
+        }
+        if cfg.train.method == Method::Baseline && a.mix.is_some() {
+            anyhow::bail!(
+                "--mix: the baseline trains on the easy images alone; mixing is md4all-AD \
+                 (--method ad), md4all-DD (--method dd) or supervised md4all-AD (--method supervised)"
+            );
         }
         match &a.data {
             Some(d) => cfg.data.train = d.clone(),

@@ -1,10 +1,11 @@
-//! Depth-evaluation metrics: the md4all protocol (spec `depth.md` §8.1, steps 4-7).
+//! Depth-evaluation metrics: the md4all protocol (docs/design/depth.md §5.1, steps 4-7).
 //!
 //! Per image: the valid mask min_depth < g < max_depth, optional per-image median scaling, the clamp
 //! to [min_depth, max_depth], then Monodepth2's `compute_errors` (absRel, sqRel, RMSE, RMSElog,
 //! δ1..δ3) with AdaBins' log10 and SILog. Per condition bucket: the mean over images. The report
 //! holds every eval mode (raw, `pp`, `gt`, `pp_gt`) at every cap, because which mode md4all's tables
-//! use is not published (spec §12, md4all #8, #27).
+//! use is not published (docs/design/depth.md §5.2; <https://github.com/md4all/md4all/issues/8>,
+//! <https://github.com/md4all/md4all/issues/27>).
 //!
 //! Pure Rust on plain slices, so the numbers can be checked without libtorch; sums are in f64.
 
@@ -13,17 +14,18 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 
 /// The condition buckets, in table order. An image belongs to `all` and to every other bucket whose
-/// name is a substring of its condition label, so `night` includes `night-rain` (spec §8.1).
+/// name is a substring of its condition label, so `night` includes `night-rain`
+/// (docs/design/depth.md §5.3).
 pub const BUCKETS: [&str; 7] = ["all", "day-clear", "night", "day-rain", "night-rain", "fog", "snow"];
 
 /// The eval modes, as in md4all's CSV: raw (metric), flip post-processed, median-scaled ("gt"), both.
 pub const MODES: [&str; 4] = ["raw", "pp", "gt", "pp_gt"];
 
-/// The depth caps of the protocol, in metres (spec §8.1).
+/// The depth caps of the protocol, in metres (docs/design/depth.md §5.2).
 pub const CAPS: [f32; 4] = [40.0, 50.0, 60.0, 80.0];
 
-/// The name of an eval mode: `raw`, `pp` (flip post-processing, spec §8.1 step 2), `gt` (median
-/// scaling, step 5) or `pp_gt` (both).
+/// The name of an eval mode: `raw`, `pp` (flip post-processing, docs/design/depth.md §5.1 step 2),
+/// `gt` (median scaling, step 5) or `pp_gt` (both).
 pub fn mode_name(post_process: bool, median_scaling: bool) -> &'static str {
     match (post_process, median_scaling) {
         (false, false) => "raw",
@@ -56,7 +58,8 @@ pub struct EvalProtocol {
     pub min_depth: f32,
     /// The cap: GT at or beyond it is invalid; predictions are clamped down to it (40, 50, 60, 80 m).
     pub max_depth: f32,
-    /// Per-image median scaling, p ← p·median(g)/median(p) (spec §8.1 step 5; the `gt` modes).
+    /// Per-image median scaling, p ← p·median(g)/median(p) (docs/design/depth.md §5.1 step 5; the
+    /// `gt` modes).
     pub median_scaling: bool,
     /// The median of median scaling. md4all: lower.
     #[serde(default)]
@@ -74,17 +77,18 @@ impl EvalProtocol {
         Self { median, ..self }
     }
 
-    /// nuScenes: 80 m cap, metric (spec §8.1).
+    /// nuScenes: 80 m cap, metric (docs/design/depth.md §5.2).
     pub fn nuscenes() -> Self {
         Self::new(80.0, false)
     }
 
-    /// RobotCar: 50 m cap, metric (spec §8.1).
+    /// RobotCar: 50 m cap, metric (docs/design/depth.md §5.2).
     pub fn robotcar() -> Self {
         Self::new(50.0, false)
     }
 
-    /// Whether the depth `g` is valid ground truth: min_depth < g < max_depth (spec §8.1 step 4).
+    /// Whether the depth `g` is valid ground truth: min_depth < g < max_depth
+    /// (docs/design/depth.md §5.1 step 4).
     /// NaN is invalid.
     pub fn is_valid_gt(&self, g: f32) -> bool {
         self.min_depth < g && g < self.max_depth
@@ -103,7 +107,8 @@ impl EvalProtocol {
     }
 }
 
-/// The per-image metrics of spec §8.1 step 7 (δ as fractions in [0, 1], SILog ×100 as AdaBins).
+/// The per-image metrics of docs/design/depth.md §5.1 step 7 (δ as fractions in [0, 1], SILog
+/// ×100 as AdaBins).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct DepthMetrics {
     /// absRel = mean(|g − p|/g)
@@ -157,7 +162,7 @@ pub struct ImageResult {
     pub median_ratio: Option<f64>,
 }
 
-/// The metrics of one image (spec §8.1 steps 4-7).
+/// The metrics of one image (docs/design/depth.md §5.1 steps 4-7).
 ///
 /// `pred` and `gt` are depths in metres of the same size (pred already upsampled to the GT
 /// resolution, step 3), row-major; a GT of 0 means no measurement.
@@ -169,8 +174,9 @@ pub struct ImageResult {
 /// 6. Clamp p to [min_depth, max_depth].
 /// 7. The metrics of [`DepthMetrics`] (Monodepth2's `compute_errors`, AdaBins' log10 and SILog).
 ///
-/// Non-finite predictions get AdaBins' cleanup (spec §8.3) before step 5: NaN → min_depth,
-/// +∞ → max_depth, −∞ → min_depth, so one bad pixel cannot turn a bucket's mean into NaN.
+/// Non-finite predictions get AdaBins' cleanup before step 5 (docs/design/depth.md §5.1 step 5):
+/// NaN → min_depth, +∞ → max_depth, −∞ → min_depth, so one bad pixel cannot turn a bucket's mean
+/// into NaN.
 ///
 /// Returns `None` when no pixel is valid (the image is skipped, step 4).
 ///
@@ -182,7 +188,7 @@ pub fn image_metrics(pred: &[f32], gt: &[f32], protocol: &EvalProtocol) -> Optio
         pred.len(),
         gt.len(),
         "image_metrics: the prediction has {} pixels but the GT has {}; upsample the prediction to the \
-         GT resolution first (spec §8.1 step 3)",
+         GT resolution first (docs/design/depth.md §5.1 step 3)",
         pred.len(),
         gt.len()
     );
@@ -227,7 +233,7 @@ pub fn image_metrics(pred: &[f32], gt: &[f32], protocol: &EvalProtocol) -> Optio
     })
 }
 
-/// AdaBins' cleanup (spec §8.3): NaN → min_depth, ±∞ → the nearer bound.
+/// AdaBins' cleanup (docs/design/depth.md §5.1 step 5): NaN → min_depth, ±∞ → the nearer bound.
 fn clean_prediction(p: f64, min_depth: f64, max_depth: f64) -> f64 {
     if p.is_nan() {
         min_depth
@@ -272,7 +278,7 @@ pub fn median_by(values: &mut [f64], rule: MedianRule) -> f64 {
     }
 }
 
-/// Spec §8.1 step 7 on paired valid depths, both > 0: Monodepth2's `compute_errors`
+/// docs/design/depth.md §5.1 step 7 on paired valid depths, both > 0: Monodepth2's `compute_errors`
 /// (`evaluate_depth.py`) and AdaBins' log10 and SILog (`utils.py`), in one pass with f64 sums.
 fn compute_errors(gt: &[f64], pred: &[f64]) -> DepthMetrics {
     debug_assert_eq!(gt.len(), pred.len());
@@ -305,12 +311,13 @@ fn compute_errors(gt: &[f64], pred: &[f64]) -> DepthMetrics {
         a3: a3 as f64 / n,
         log10: log10 / n,
         // A constant log error gives mean(e²) − mean(e)² = 0 up to rounding, which may fall just below
-        // zero; max(0) keeps SILog at 0 instead of NaN (decision 8: no NaN from the metrics).
+        // zero; max(0) keeps SILog at 0 instead of NaN (no NaN from the metrics,
+        // docs/design/depth.md §2.8).
         silog: 100.0 * (log_sq / n - mean_log_error * mean_log_error).max(0.0).sqrt(),
     }
 }
 
-/// One bucket of a report: the mean over its evaluated images (spec §8.1 step 7).
+/// One bucket of a report: the mean over its evaluated images (docs/design/depth.md §5.1 step 7).
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 pub struct BucketSummary {
     /// Images evaluated (with at least one valid pixel).
@@ -400,7 +407,7 @@ fn mean_and_std(values: &[f64]) -> Option<(f64, f64)> {
     Some((mean, variance.sqrt()))
 }
 
-/// An eval report: every mode at every cap (spec §11 "eval writes all four modes").
+/// An eval report: every mode at every cap (docs/design/depth.md §5.2, §6.8).
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 pub struct EvalReport {
     pub model: String,
@@ -632,9 +639,9 @@ mod tests {
         }
     }
 
-    /// Against numpy: Monodepth2's `compute_errors` + AdaBins' log10/SILog with the spec's mask,
-    /// median and clamp, on 4 random 7×9 images at caps 40 and 80, with and without median scaling
-    /// (scripts/fixtures/depth_metrics.py).
+    /// Against numpy: Monodepth2's `compute_errors` + AdaBins' log10/SILog with the protocol's
+    /// mask, median and clamp, on 4 random 7×9 images at caps 40 and 80, with and without median
+    /// scaling (scripts/fixtures/depth_metrics.py).
     #[test]
     fn matches_numpy_fixture() {
         let fixture: Fixture = serde_json::from_str(include_str!("../tests/fixtures/metrics.json")).unwrap();

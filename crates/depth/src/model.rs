@@ -1,5 +1,5 @@
 //! The depth and pose networks and their checkpoints. Names follow md4all's Lightning
-//! checkpoints (depth.md §1.2): `depth_model.encoder.encoder.<torchvision name>`,
+//! checkpoints (docs/design/depth.md §1.2): `depth_model.encoder.encoder.<torchvision name>`,
 //! `depth_model.decoder.decoder.<k>…`, `pose_model.encoder.encoder.…`, `pose_model.decoder.net.<k>…`;
 //! the supervised AdaBins model keeps the reference's own layout at the root (`encoder.*`,
 //! `decoder.*`, `adaptive_bins_layer.*`, `conv_out.*`; see [`crate::adabins`]).
@@ -123,7 +123,8 @@ impl DepthModel {
     }
 
     /// Combines the disparity `d` of an image with `flipped`, the flipped-back disparity of its
-    /// mirror: md4all/Monodepth2's ramped blend, or AdaBins' plain average of the depths (§8.3).
+    /// mirror: md4all/Monodepth2's ramped blend, or AdaBins' plain average of the depths
+    /// (docs/design/depth.md §5.1 step 2, §5.4).
     pub fn post_process(&self, d: &Tensor, flipped: &Tensor) -> Tensor {
         match self {
             Self::Monodepth(_) => crate::geometry::flip_post_process(d, flipped),
@@ -188,10 +189,10 @@ pub enum WeightsError {
 }
 
 /// Loads a torchvision ResNet state dict (safetensors, torchvision names, `fc.*` and
-/// `num_batches_tracked` ignored) into the encoder variables of `vs` under `prefix`
-/// (e.g. `depth_model.encoder.encoder`). A 6-channel `conv1` (the pose encoder) gets the RGB
-/// filters repeated along the input channels and divided by 2 (§1.1), so two identical frames
-/// respond like one. Returns how many tensors were loaded.
+/// `num_batches_tracked` ignored) into the encoder variables of `vs` under `prefix` (e.g.
+/// `depth_model.encoder.encoder`). A 6-channel `conv1` (the pose encoder) gets the RGB filters
+/// repeated along the input channels and divided by 2 (docs/design/depth.md §1.1), so two identical
+/// frames respond like one. Returns how many tensors were loaded.
 pub fn load_torchvision_encoder(path: &Path, vs: &VarStore, prefix: &str) -> Result<usize, WeightsError> {
     let shown = path.display().to_string();
     let bytes =

@@ -1,8 +1,8 @@
-//! The ResNet encoder of Monodepth2 and md4all (depth.md §1.1; He et al., "Deep Residual Learning
-//! for Image Recognition", CVPR 2016), with torchvision's parameter names (`conv1`, `bn1`,
-//! `layer{1..4}.{i}.{conv1,bn1,conv2,bn2[,conv3,bn3]}`, `layer{k}.0.downsample.{0,1}`), so a
-//! converted torchvision checkpoint loads unchanged. `fc` is dropped; the forward returns the five
-//! feature taps f0…f4 at H/2 … H/32.
+//! The ResNet encoder of Monodepth2 and md4all (docs/design/depth.md §1.1; He et al., "Deep
+//! Residual Learning for Image Recognition", CVPR 2016), with torchvision's parameter names
+//! (`conv1`, `bn1`, `layer{1..4}.{i}.{conv1,bn1,conv2,bn2[,conv3,bn3]}`,
+//! `layer{k}.0.downsample.{0,1}`), so a converted torchvision checkpoint loads unchanged. `fc` is
+//! dropped; the forward returns the five feature taps f0…f4 at H/2 … H/32.
 //!
 //! `width` scales every stage (64 = torchvision); narrower encoders are the CPU presets.
 //! `in_channels` is 3 for the depth net and 6 for the pose net (two stacked frames).

@@ -1,8 +1,8 @@
 //! `md4all-depth train`: one trainer for the baseline (Monodepth2 + weak velocity supervision),
-//! md4all-AD and md4all-DD (depth.md §2–§5) — Adam with a depth and a pose group, StepLR at epoch
-//! ends — and for supervised AdaBins and supervised md4all-AD (§9, §10) — AdamW with an encoder
-//! and a decoder group, one-cycle per iteration, gradient clipping. Both share the loader with
-//! the mixer, the loop, logs, depth grids, checkpoints and exact resume.
+//! md4all-AD and md4all-DD (docs/design/depth.md §2, §3.1–§3.4) — Adam with a depth and a pose
+//! group, StepLR at epoch ends — and for supervised AdaBins and supervised md4all-AD (§3.5, §3.6) —
+//! AdamW with an encoder and a decoder group, one-cycle per iteration, gradient clipping. Both
+//! share the loader with the mixer, the loop, logs, depth grids, checkpoints and exact resume.
 use crate::adabins::AdaBins;
 use crate::config::{
     DepthConfig, DisparityUpsampling, FlipMode, Method, TeacherBatchNorm, TeacherNormalization,
@@ -207,8 +207,8 @@ pub struct StepOutput {
 /// The trained networks of a run.
 #[allow(clippy::large_enum_variant)] // one per run: the size does not matter
 pub enum Networks {
-    /// Baseline, AD, DD. The pose net is None in DD, where no loss uses it (depth.md §11
-    /// proposal: skip it); the teacher is DD's.
+    /// Baseline, AD, DD. The pose net is None in DD, where no loss uses it
+    /// (docs/design/depth.md §6.6); the teacher is DD's.
     SelfSupervised { depth: DepthNet, pose: Option<PoseNet>, teacher: Option<LoadedDepthNet> },
     /// AdaBins (supervised, supervised md4all-AD).
     Supervised(AdaBins),
@@ -270,8 +270,8 @@ impl DepthTrainer {
         Ok(Self { cfg: cfg.clone(), vs, nets, opt, device })
     }
 
-    /// AdaBins with AdamW over an encoder group (lr × `encoder_lr_factor`, decision 4) and a
-    /// group of everything else.
+    /// AdaBins with AdamW over an encoder group (lr × `encoder_lr_factor`, docs/design/depth.md
+    /// §6.3) and a group of everything else.
     fn supervised(cfg: &DepthConfig, device: Device) -> anyhow::Result<Self> {
         let vs = VarStore::new(device);
         let net = AdaBins::new(&vs.root(), &cfg.model.adabins).map_err(anyhow::Error::msg)?;
@@ -432,7 +432,7 @@ impl DepthTrainer {
     }
 
     /// One training step at learning rate `lr`. A loss or gradient that is not finite stops it
-    /// before the update, naming `step` (depth.md §11 decision 8): the weights stay as they were.
+    /// before the update, naming `step` (docs/design/depth.md §2.8): the weights stay as they were.
     pub fn step(&mut self, batch: &Batch, lr: f64, step: u64) -> anyhow::Result<StepOutput> {
         // Every random draw of a step (AdaBins' dropout) follows from the step alone, so a
         // resumed run draws what an unbroken one would.

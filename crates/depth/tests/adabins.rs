@@ -100,7 +100,8 @@ fn the_mini_vit_head_matches_on_a_varied_input() {
 
 #[test]
 fn positional_table_is_resampled_above_its_length_and_shapes_hold_at_three_sizes() {
-    // S = 96 tokens > L = 40 rows: resampled linearly (decision 3), as the reference script does.
+    // S = 96 tokens > L = 40 rows: resampled linearly (docs/design/depth.md §6.2), as the
+    // reference script does.
     let c = "adabins_resnet18_eval_pos_resampled";
     let (_vs, net) = network(&small(40));
     let o = tch::no_grad(|| net.forward_t(&fixture_input(), false));
@@ -125,7 +126,7 @@ fn too_few_tokens_is_refused_with_a_clear_message() {
     let e = cfg.validate(32, 32).unwrap_err();
     assert!(e.contains("16 tokens") && e.contains("17"), "{e}");
     let paper = AdaBinsConfig::default();
-    // 320×576 gives 10×18 = 180 tokens (§9.3); 352×704 242; 128×128 only 16.
+    // 320×576 gives 10×18 = 180 tokens (docs/design/depth.md §1.7); 352×704 242; 128×128 only 16.
     assert_eq!(paper.tokens(320, 576), 180);
     assert_eq!(paper.tokens(352, 704), 242);
     assert!(paper.validate(320, 576).is_ok());

@@ -50,7 +50,10 @@ fn adabins_trains_and_resumes_exactly() {
     let saved: DepthConfig =
         toml::from_str(&std::fs::read_to_string(a.join("config.toml")).unwrap()).unwrap();
     assert_eq!(saved.train.normalization, NormalizationMode::Imagenet);
-    assert_eq!(saved.train.noise.probability, 0.0, "no noise for supervised models (decision 2)");
+    assert_eq!(
+        saved.train.noise.probability, 0.0,
+        "no noise for supervised models (docs/design/depth.md §3.5)"
+    );
     train(Some(config()), &opts(&b, false, 2)).unwrap();
     let rb = train(None, &opts(&b, true, 4)).unwrap();
     assert_eq!(rb.steps_done, 2);
@@ -97,7 +100,7 @@ fn gradients_reach_every_parameter_of_both_groups_and_are_clipped() {
     }
     assert!(trainable.iter().any(|(n, _)| n.starts_with("encoder.")));
     assert!(trainable.iter().any(|(n, _)| n.starts_with("adaptive_bins_layer.patch_transformer.")));
-    // Real groups: the encoder at lr × 0.1 (decision 4).
+    // Real groups: the encoder at lr × 0.1 (docs/design/depth.md §6.3).
     trainer.opt.set_lr(1e-3);
     let lrs = trainer.opt.lrs();
     assert_eq!(lrs.len(), 2);
@@ -164,7 +167,7 @@ fn eval_predict_and_export_work_for_adabins() {
         let m = &run.report.results[mode]["80"]["all"].metrics;
         assert!(m.abs_rel.is_finite() && m.abs_rel > 0.0 && m.rmse.is_finite(), "{mode}");
     }
-    // Post-processing averages the depths of the image and its mirror (§8.3).
+    // Post-processing averages the depths of the image and its mirror (docs/design/depth.md §5.4).
     let x = Tensor::rand([1, 3, 64, 96], (Kind::Float, Device::Cpu));
     let c = [Condition::DayClear];
     let (d, pp) = predictor.disparities(&x, &c, true);

@@ -1,13 +1,14 @@
-//! ForkGAN's typed config (forkgan.md §9): every hyper-parameter a serde field, its default set
-//! by the preset. The resolved config is written into the run folder and every checkpoint, and
-//! `translate` and `--resume` read it back, so a checkpoint never runs with another architecture.
+//! ForkGAN's typed config (docs/design/forkgan.md §5): every hyper-parameter a serde field, its
+//! default set by the preset. The resolved config is written into the run folder and every
+//! checkpoint, and `translate` and `--resume` read it back, so a checkpoint never runs with another
+//! architecture.
 use md4all_dataset::augment::Crop;
 use serde::{Deserialize, Serialize};
 
-/// How the residual blocks pad before their two 3×3 convs (forkgan.md §1.1). With dilation d:
-/// `reflect` pads d + 1 before the first conv and d − 1 before the second (the port, d = 2: 3
-/// and 1; the map grows by 2 and shrinks back); `zeros` pads d and d inside the convs (TF SAME,
-/// d = 1: 1 and 1).
+/// How the residual blocks pad before their two 3×3 convs (docs/design/forkgan.md §1.1). With
+/// dilation d: `reflect` pads d + 1 before the first conv and d − 1 before the second (the port,
+/// d = 2: 3 and 1; the map grows by 2 and shrinks back); `zeros` pads d and d inside the convs
+/// (TF SAME, d = 1: 1 and 1).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ResPadding {
@@ -29,8 +30,8 @@ pub enum Upsample {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Norm {
-    /// No norm layer. In the generator every conv is then demodulated (§1.3), as the port's
-    /// `--norm none`.
+    /// No norm layer. In the generator every conv is then demodulated (docs/design/forkgan.md
+    /// §1.2), as the port's `--norm none`.
     None,
     /// Instance norm with a learnable scale (init N(1, 0.02)) and offset (init 0), ε 1e-5, after
     /// every conv but a network's last (TF `instance_norm`); convs have no bias.
@@ -47,7 +48,7 @@ pub enum WeightInit {
     TruncatedNormal,
 }
 
-/// The image discriminators' architecture (§2.2).
+/// The image discriminators' architecture (docs/design/forkgan.md §2.2, §2.3).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum DiscArch {
@@ -65,7 +66,8 @@ pub enum Reduction {
     Mean,
 }
 
-/// The domain classifier on latent codes (§2.4): its layers, reduction and label sets.
+/// The domain classifier on latent codes (docs/design/forkgan.md §2.4): its layers, reduction
+/// and label sets.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ClassifierForm {
@@ -88,7 +90,7 @@ pub enum LrScheduleKind {
     TfLinear,
 }
 
-/// What one epoch is, in steps of one batch from each domain (§4 "epoch").
+/// What one epoch is, in steps of one batch from each domain (docs/design/forkgan.md §4.4).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum EpochLength {
@@ -227,7 +229,7 @@ pub struct ForkGanConfig {
     #[serde(default)]
     pub translation_residual: bool,
     /// Whether the perceptual loss and the classifier see the noisy latent z ⊕ ν (TF) instead of
-    /// the clean one (the port), decision (b). md4all: false, official: true.
+    /// the clean one (the port); docs/design/forkgan.md §1.3. md4all: false, official: true.
     #[serde(default)]
     pub losses_on_noisy_latent: bool,
     /// Discriminator scales. md4all: 3 (PatchGAN pyramid), official: 2 (crossing).
@@ -388,18 +390,17 @@ impl ForkGanConfig {
         }
     }
 
-    /// The TF original (forkgan.md §9 (a), `official` column): instance norm with affine, plain
-    /// dilation-1 zero-padded residual blocks, transposed-conv up-sampling, truncated-normal
+    /// The TF original (docs/design/forkgan.md §5.1, `official` column): instance norm with affine,
+    /// plain dilation-1 zero-padded residual blocks, transposed-conv up-sampling, truncated-normal
     /// init, 2-scale crossing discriminators × n_d = 2 copies (width 32), scale and domain means,
-    /// the TF classifier with content labels on noisy latents, λ 10/10/1/1, Adam 2e-4 with ε
-    /// 1e-8, TF's schedule (epoch_step 10, E 20), epochs of min(|X|, |Y|), 286 → 256×512 crops.
+    /// the TF classifier with content labels on noisy latents, λ 10/10/1/1, Adam 2e-4 with ε 1e-8,
+    /// TF's schedule (epoch_step 10, E 20), epochs of min(|X|, |Y|), 286 → 256×512 crops.
     ///
-    /// Not reproduced (decisions in §9 or no effect on the architecture): TF's asymmetric SAME
-    /// padding of the stride-2 generator convs (symmetric 1), its one pool shared by all kinds,
-    /// its legacy resize sampling for the ½ discriminator scale (libtorch's half-pixel bicubic
-    /// here), N(0, 0.02) instead of the truncated init for its atrous convs (the decision says
-    /// truncated for every conv), and one crop offset and flip shared by the X/Y pair (the two
-    /// domains are loaded independently).
+    /// Not reproduced (docs/design/forkgan.md §10.1): TF's asymmetric SAME padding of the stride-2
+    /// generator convs (symmetric 1), its one pool shared by all kinds, its legacy resize sampling
+    /// for the ½ discriminator scale (libtorch's half-pixel bicubic here), N(0, 0.02) instead of
+    /// the truncated init for its atrous convs (truncated for every conv here), and one crop offset
+    /// and flip shared by the X/Y pair (the two domains are loaded independently).
     pub fn official() -> Self {
         Self {
             preset: "official".into(),
@@ -455,7 +456,7 @@ impl ForkGanConfig {
         }
     }
 
-    /// The md4all architecture narrowed for the CPU demo (compute-budget.md): ngf/ndf 16,
+    /// The md4all architecture narrowed for the CPU demo (docs/design/forkgan.md §5.3): ngf/ndf 16,
     /// 64×192, 2 discriminator scales, md4all's Adam 1e-4. (At 2e-4 the night encoder's latent
     /// scale swung up to ×6 from one step to the next, its reconstruction saturated to one flat
     /// image at some step of all 4 runs of 150 demo steps, for good in one, and the decoder's

@@ -1,4 +1,4 @@
-//! Discriminators (forkgan.md §2). md4all preset: the port's `ms3` — N PatchGAN
+//! Discriminators (docs/design/forkgan.md §2). md4all preset: the port's `ms3` — N PatchGAN
 //! (`NLayerDiscriminator`, 3 layers, no norm) copies judging an average-pooled pyramid, the full
 //! resolution going to the last-named copy `layer{N-1}` — and the port's domain classifier on
 //! latents. official preset: TF's crossing multi-scale discriminator and TF's
@@ -126,11 +126,12 @@ impl ConvNormAct {
 }
 
 /// TF's crossing multi-scale discriminator (`discriminator` with `dis_down` × 4 and
-/// `final_conv`, forkgan.md §2.2), for N scales: the image resized (bicubic) to H/2ⁱ × W/2ⁱ,
-/// i < N. At each of 4 levels of width w·2ˡ (w = ndf/n_d) the streams swap roles: stream i < N − 1
-/// becomes one 4×4 s1 conv of stream i + 1 (the coarser), and stream N − 1 becomes N 4×4 s2
-/// convs of stream 0 (the finest); every conv is TF "SAME" padded, has no bias and is followed
-/// by IN (affine, `disc_norm`) and LReLU(0.2). Heads: a 4×4 s1 conv to 1 channel per stream.
+/// `final_conv`, docs/design/forkgan.md §2.3), for N scales: the image resized (bicubic) to
+/// H/2ⁱ × W/2ⁱ, i < N. At each of 4 levels of width w·2ˡ (w = ndf/n_d) the streams swap roles:
+/// stream i < N − 1 becomes one 4×4 s1 conv of stream i + 1 (the coarser), and stream N − 1
+/// becomes N 4×4 s2 convs of stream 0 (the finest); every conv is TF "SAME" padded, has no bias
+/// and is followed by IN (affine, `disc_norm`) and LReLU(0.2). Heads: a 4×4 s1 conv to 1 channel
+/// per stream.
 ///
 /// Names (no PyTorch reference exists): `h{l}.scale{i}.conv{j}` / `.norm{j}` for TF's
 /// `d_h{l}_conv_scale_{i}_first_c` / `_first_bn` (j = 0) and `_c_{j}` / `_bn_{j}`, and
@@ -241,7 +242,7 @@ impl Discriminator {
     }
 }
 
-/// The domain classifier on latent codes (§2.4), `classifier` = port or tf.
+/// The domain classifier on latent codes (docs/design/forkgan.md §2.4), `classifier` = port or tf.
 ///
 /// port (`DomainClassifier`): three 3×3 stride-2 convs (no padding) with non-affine instance
 /// norm and LReLU(0.2), a 1×1 conv to one logit, then the mean over channel and height (the

@@ -1,7 +1,7 @@
-//! The ForkGAN generator (forkgan.md §1): one encoder and two decoders, a translation decoder
-//! and a reconstruction decoder, with the port's parameter names (`model_enc`, `model_rec` = the
-//! translation decoder, `model_dec` = the reconstruction decoder; Sequential indices as in §1.5),
-//! so weights convert both ways.
+//! The ForkGAN generator (docs/design/forkgan.md §1): one encoder and two decoders, a
+//! translation decoder and a reconstruction decoder, with the port's parameter names
+//! (`model_enc`, `model_rec` = the translation decoder, `model_dec` = the reconstruction
+//! decoder; Sequential indices as in §1.4), so weights convert both ways.
 //!
 //! md4all preset (the PyTorch port with `--norm none`): every conv is a demodulated convolution
 //! without bias (weights stored `[1, Cout, Cin, k, k]`) except the reconstruction decoder's
@@ -20,8 +20,8 @@ use tch::{Kind, Tensor};
 
 const INIT: Init = Init::Randn { mean: 0.0, stdev: INIT_STD };
 
-/// StyleGAN2-style weight demodulation without a style (§1.3): each output filter is scaled to
-/// unit L2 norm, w′ₒ = wₒ/√(Σ wₒ² + 1e-8), at every forward.
+/// StyleGAN2-style weight demodulation without a style (docs/design/forkgan.md §1.2): each output
+/// filter is scaled to unit L2 norm, w′ₒ = wₒ/√(Σ wₒ² + 1e-8), at every forward.
 #[derive(Debug)]
 pub struct DemodConv {
     weight: Tensor,

@@ -1,5 +1,5 @@
-//! Building blocks of the `official` preset (the TF original, forkgan.md §1.1, §2.2, §2.4):
-//! plain convs without bias and their transposed form, TF's affine instance norm, TF "SAME"
+//! Building blocks of the `official` preset (the TF original, docs/design/forkgan.md §1.1, §2.3,
+//! §2.4): plain convs without bias and their transposed form, TF's affine instance norm, TF "SAME"
 //! padding, and the truncated-normal init. Parameter names follow PyTorch (`weight`, `bias`).
 use crate::config::WeightInit;
 use tch::nn::{self, Init};

@@ -1,4 +1,4 @@
-//! ForkGAN's losses (forkgan.md §2.3, §2.4, §3), each a named function.
+//! ForkGAN's losses (docs/design/forkgan.md §3), each a named function.
 use crate::config::Reduction as Over;
 use tch::{Kind, Reduction, Tensor};
 

@@ -1,7 +1,7 @@
 //! The whole ForkGAN: two fork generators, six discriminators (translation, reconstruction and
 //! refinement, for each domain; n_d independent copies of each under `official`), the domain
-//! classifier, their optimizers and history pools, and one training step in the spec's order
-//! (forkgan.md §9 "step order"): one forward; the generator step with discriminators and
+//! classifier, their optimizers and history pools, and one training step in the order of
+//! docs/design/forkgan.md §4.1: one forward; the generator step with discriminators and
 //! classifier frozen; each discriminator kind on pooled, detached fakes; the classifier on
 //! detached latents.
 //!

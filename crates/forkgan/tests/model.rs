@@ -1,5 +1,5 @@
-//! ForkGAN's networks and training step: parameter counts of the md4all preset against the
-//! port's (forkgan.md §1.2, §2.2, §2.4), any-size deterministic translation, exact resume.
+//! ForkGAN's networks and training step: parameter counts of the md4all preset against the port's
+//! (docs/design/forkgan.md §1.4, §2.2, §2.4), any-size deterministic translation, exact resume.
 mod common;
 
 use common::rng_lock;
@@ -22,7 +22,7 @@ fn md4all_preset_parameter_counts_match_the_port() {
         assert_eq!(c[d], 8_291_523, "{d}: ms3 = 3 × 2,763,841");
     }
     assert_eq!(c["netDC"], 1_032_833);
-    // Port key layout (§1.5).
+    // Port key layout (docs/design/forkgan.md §1.4).
     let vars = model.vs_g.variables();
     for (k, shape) in [
         ("netG_A.model_enc.1.weight", vec![1, 64, 3, 7, 7]),

@@ -1,6 +1,6 @@
-//! The `official` preset (the TF original, forkgan.md §9 (a)): parameter counts derived by hand
-//! from the layer list, shapes at odd sizes, a few finite training steps, bit-identical resume,
-//! a short run through `train` (TF epochs and schedule), and `forkgan info --model`.
+//! The `official` preset (the TF original, docs/design/forkgan.md §5.1): parameter counts derived
+//! by hand from the layer list, shapes at odd sizes, a few finite training steps, bit-identical
+//! resume, a short run through `train` (TF epochs and schedule), and `forkgan info --model`.
 mod common;
 
 use common::rng_lock;

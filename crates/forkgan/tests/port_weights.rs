@@ -1,6 +1,6 @@
-//! Checkpoints of the PyTorch port md4all used (seawee1/ForkGAN-pytorch; forkgan.md §1.5),
-//! converted by `scripts/convert_forkgan_pth.py`, load into our ForkGAN with every tensor in
-//! its place and translate as the port does.
+//! Checkpoints of the PyTorch port md4all used (github.com/seawee1/ForkGAN-pytorch;
+//! docs/design/forkgan.md §1.4, §9), converted by `scripts/convert_forkgan_pth.py`, load into our
+//! ForkGAN with every tensor in its place and translate as the port does.
 //!
 //! The fixture (`tests/fixtures/port_tiny*`, rebuilt by `scripts/fixtures/forkgan_port_fixture.py`)
 //! is the conversion of seeded tiny-preset port state dicts: G_A, G_B and DC (the six tiny
@@ -48,8 +48,8 @@ fn converted_tensors_match_the_port_side_shapes_sums_and_first_values() {
     let ck = checkpoint();
     let rec = record();
     let tensors = rec["tensors"].as_array().unwrap();
-    // 36 tensors per md4all generator (§1.5); the tiny one (3 blocks): encoder 7, translation
-    // decoder 5, reconstruction decoder 6; DC 8.
+    // 36 tensors per md4all generator (docs/design/forkgan.md §1.4); the tiny one (3 blocks):
+    // encoder 7, translation decoder 5, reconstruction decoder 6; DC 8.
     assert_eq!(tensors.len(), 2 * 18 + 8);
     let mut names = BTreeSet::new();
     for t in tensors {

@@ -1,4 +1,10 @@
-//! Device choice and the CUDA start-up hook (libtorch.md §4, Fix B).
+//! Device choice and the CUDA start-up hook (docs/design/libtorch.md §5).
+//!
+//! libtorch registers its CUDA backend from static initialisers in `libtorch_cuda.so`. Rust code
+//! never calls a symbol of that library, so a linker with `--as-needed` (the Debian/Ubuntu
+//! default) drops it and `tch::Cuda::is_available()` says false
+//! (<https://github.com/LaurentMazare/tch-rs/issues/177>). Linking it with `--no-as-needed`
+//! would make every start-up need the whole CUDA stack; loading it at run time does not.
 //!
 //! Our binaries are linked against a CPU-only libtorch `lib/` and carry no `DT_NEEDED` entry for
 //! `libtorch_cuda.so`. So every binary calls [`startup`] first: it `dlopen`s `libtorch_cuda.so`

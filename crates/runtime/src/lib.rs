@@ -1,8 +1,9 @@
 //! Runtime glue shared by the md4all trainers (`forkgan`, `md4all-depth`) and tools.
 //!
 //! One implementation of everything both trainers need around libtorch:
-//! - [`device`]: the CUDA start-up hook (libtorch.md §4, Fix B), `--device auto|cpu|cuda[:N]`,
-//!   seeding and thread counts, and the `info` report;
+//! - [`device`]: the CUDA start-up hook (a run-time `dlopen` of `libtorch_cuda.so`,
+//!   docs/design/libtorch.md §5), `--device auto|cpu|cuda[:N]`, seeding and thread counts, and
+//!   the `info` report;
 //! - [`checkpoint`]: safetensors checkpoints with PyTorch-style names, atomic writes, and
 //!   refusals that name what is wrong;
 //! - [`optim`]: Adam and AdamW over tensors, whose moments are saved so a run resumes exactly;

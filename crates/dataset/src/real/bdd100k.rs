@@ -1,6 +1,6 @@
-//! BDD100K (datasets.md §4): the label JSON's `attributes.timeofday` and `attributes.weather`
-//! → one manifest per ForkGAN training domain (md4all pre-trains its night translator on
-//! BDD100K's day and night images).
+//! BDD100K (docs/design/data.md §5.3): the label JSON's `attributes.timeofday` and
+//! `attributes.weather` → one manifest per ForkGAN training domain (md4all pre-trains its night
+//! translator on BDD100K's day and night images).
 //!
 //! Layout: `ROOT/images/100k/SPLIT/NAME.jpg` and the labels, either the 100k release's
 //! `ROOT/labels/bdd100k_labels_images_SPLIT.json` or the 2020 `ROOT/labels/det_20/det_SPLIT.json`

@@ -1,4 +1,4 @@
-//! Plain folders as unlabeled domains (datasets.md §4, the simplest input for forkgan):
+//! Plain folders as unlabeled domains (docs/design/data.md §5.4, the simplest input for forkgan):
 //! `ROOT/day/`, `ROOT/night/`, `ROOT/rain/`, … each a tree of images, become `OUT/day.jsonl`,
 //! `OUT/night.jsonl`, … with the condition the folder's name says (`day`/`clear`/`day-clear`,
 //! `night`, `rain`/`day-rain`, `night-rain`, `fog`, `snow`; `_` for `-` is fine). No depth.

@@ -1,6 +1,7 @@
-//! Readers of real datasets (datasets.md §4): each turns a dataset in its own on-disk format
-//! into our manifests (`md4all-data manifest nuscenes|robotcar|bdd100k|folder`). Every reader is
-//! tested on a fixture the matching exporter (`crate::export`) writes from the synthetic world.
+//! Readers of real datasets (docs/design/data.md §5): each turns a dataset in its own on-disk
+//! format into our manifests (`md4all-data manifest nuscenes|robotcar|bdd100k|folder`). Every
+//! reader is tested on a fixture the matching exporter (`crate::export`) writes from the synthetic
+//! world.
 pub mod bdd100k;
 pub mod folder_domains;
 pub mod nuscenes;

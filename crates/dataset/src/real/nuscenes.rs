@@ -1,6 +1,6 @@
-//! nuScenes (datasets.md §4): the devkit's JSON tables → a manifest of CAM_FRONT keyframes,
-//! by md4all's rules (`data/nuscenes_dataset.py` of github.com/md4all/md4all) unless an option
-//! says otherwise (docs/parity.md).
+//! nuScenes (docs/design/data.md §5.1): the devkit's JSON tables → a manifest of CAM_FRONT
+//! keyframes, by md4all's rules (`data/nuscenes_dataset.py` of github.com/md4all/md4all) unless an
+//! option says otherwise (docs/parity.md).
 //!
 //! - Samples: the CAM_FRONT key frame of every sample of the split's scenes; its neighbours are
 //!   the previous and next CAM_FRONT sample_data (the 12 Hz sweeps), as md4all uses them.

@@ -1,5 +1,5 @@
-//! Oxford RobotCar (datasets.md §4): one traversal's `stereo/left` images, VO and LMS-front
-//! scans → a manifest of triplets, following the RobotCar SDK's conventions.
+//! Oxford RobotCar (docs/design/data.md §5.2): one traversal's `stereo/left` images, VO and
+//! LMS-front scans → a manifest of triplets, following the RobotCar SDK's conventions.
 //!
 //! Layout (as downloaded, with the SDK's `models/` and `extrinsics/`):
 //! `TRAVERSAL/stereo/left/T.png` (8-bit Bayer GBRG, T in µs), `TRAVERSAL/stereo.timestamps`,

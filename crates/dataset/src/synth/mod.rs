@@ -1,4 +1,4 @@
-//! The synthetic world (datasets.md §1): a procedural street, ray-cast per pixel, in six
+//! The synthetic world (docs/design/data.md §2): a procedural street, ray-cast per pixel, in six
 //! conditions from the same geometry, with exact dense depth, a simulated LiDAR, poses, speeds
 //! and intrinsics; and the splits and manifests `md4all-data synth` writes.
 //!
