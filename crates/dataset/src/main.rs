@@ -314,7 +314,8 @@ struct SynthArgs {
     /// Output folder (new or empty; an earlier run of the same preset and seed is resumed).
     #[arg(long, default_value = "data/synth-tiny")]
     out: PathBuf,
-    /// tiny (tests, demo), small (CPU benchmarks) or bench (renderer throughput at 192×640).
+    /// tiny (tests), demo (`make demo`), small (CPU benchmarks) or bench (renderer throughput at
+    /// 192×640).
     #[arg(long, default_value = "tiny")]
     preset: String,
     /// A config file (TOML, the fields of data_manifests/synth-*.toml) instead of a preset.
