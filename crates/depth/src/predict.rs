@@ -110,11 +110,16 @@ pub fn md4all_inv_depth_image(disparity: &[f32], width: u32, height: u32) -> ima
     })
 }
 
-fn write_png(path: &Path, img: &image::RgbImage) -> anyhow::Result<()> {
+/// Writes `bytes` to `path` atomically, creating its folder.
+fn write_file(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     if let Some(d) = path.parent() {
         std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
     }
-    write_atomic(path, &png_bytes(img)).with_context(|| format!("writing {}", path.display()))
+    write_atomic(path, bytes).with_context(|| format!("writing {}", path.display()))
+}
+
+fn write_png(path: &Path, img: &image::RgbImage) -> anyhow::Result<()> {
+    write_file(path, &png_bytes(img))
 }
 
 fn write_depth16(path: &Path, width: u32, height: u32, depth: &[f32]) -> anyhow::Result<()> {
@@ -174,16 +179,12 @@ pub fn predict(predictor: &Predictor, opts: &PredictOptions) -> anyhow::Result<P
                 let inv: Vec<f32> = Vec::try_from(d.flatten(0, -1))?;
                 let depth: Vec<f32> = inv.iter().map(|v| 1.0 / v).collect();
                 let (np, jp) = md4all_output_paths(&opts.out, &i.rel);
-                if let Some(dir) = np.parent() {
-                    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-                }
-                write_atomic(&np, &npy_bytes(&[1, dh, dw], &depth))
-                    .with_context(|| format!("writing {}", np.display()))?;
+                write_file(&np, &npy_bytes(&[1, dh, dw], &depth))?;
                 let img = md4all_inv_depth_image(&inv, dw as u32, dh as u32);
                 let mut jpg = Vec::new();
                 image::DynamicImage::ImageRgb8(img)
                     .write_to(&mut std::io::Cursor::new(&mut jpg), image::ImageFormat::Jpeg)?;
-                write_atomic(&jp, &jpg).with_context(|| format!("writing {}", jp.display()))?;
+                write_file(&jp, &jpg)?;
                 bar.inc(1);
                 continue;
             }
