@@ -7,4 +7,4 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 target/release/md4all-depth info
-exec target/release/md4all-depth pipeline "${1:-pipelines/demo.toml}"
+exec target/release/md4all pipeline "${1:-pipelines/demo.toml}"

@@ -138,7 +138,7 @@ fn a_pipeline_file_runs_every_stage_and_a_second_run_skips_them() {
          [report]\nground_truth = [\"lidar\", \"dense\"]\n",
     );
     let t0 = std::time::Instant::now();
-    let tables = run_ok("md4all-depth", &["pipeline", &d("p.toml")]);
+    let tables = run_ok("md4all", &["pipeline", &d("p.toml")]);
     let first = t0.elapsed().as_secs_f64();
     for row in [
         "| baseline |",
@@ -159,6 +159,7 @@ fn a_pipeline_file_runs_every_stage_and_a_second_run_skips_them() {
     let stamp = std::fs::metadata(&eval).unwrap().modified().unwrap();
     let gan_eval = dir.path().join("out/runs/forkgan-night/eval/translation-night.md");
     let gan_stamp = std::fs::metadata(&gan_eval).unwrap().modified().unwrap();
+    // (`md4all-depth pipeline` is an alias of `md4all pipeline`.)
     let t1 = std::time::Instant::now();
     let again = run_ok("md4all-depth", &["pipeline", &d("p.toml")]);
     assert_eq!(again, tables);
@@ -172,9 +173,42 @@ fn a_pipeline_file_runs_every_stage_and_a_second_run_skips_them() {
     // A teacher that comes later is refused before anything runs.
     let bad = "out = \"x\"\n[world]\n[[depth]]\nname = \"dd\"\nmethod = \"dd\"\nteacher = \"later\"\n";
     std::fs::write(dir.path().join("bad.toml"), bad).unwrap();
-    let o = run("md4all-depth", &["pipeline", &d("bad.toml")]);
+    let o = run("md4all", &["pipeline", &d("bad.toml")]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("bad.toml") && stderr(&o).contains("earlier run"), "{}", stderr(&o));
+}
+
+#[test]
+fn the_pipeline_finds_its_tools_beside_it_or_on_path_and_names_a_missing_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |p: &str| dir.path().join(p).display().to_string();
+    write_pipeline(dir.path(), "");
+    // `md4all` alone in a folder: its tools are neither beside it nor on PATH.
+    std::fs::create_dir(dir.path().join("bin")).unwrap();
+    let lone = dir.path().join("bin/md4all");
+    std::fs::copy(md4all::bin_path("md4all"), &lone).unwrap();
+    let o = std::process::Command::new(&lone)
+        .args(["pipeline", &d("p.toml")])
+        .env("PATH", "")
+        .env_remove("LD_LIBRARY_PATH")
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let e = stderr(&o);
+    assert!(e.contains("`md4all-data` is neither beside") && e.contains("nor on PATH"), "{e}");
+    // With the tools' folder on PATH it runs (this file only renders and checks the world).
+    let tools = md4all::bin_path("md4all-data").parent().unwrap().to_path_buf();
+    let o = std::process::Command::new(&lone)
+        .args(["pipeline", &d("p.toml")])
+        .env("PATH", tools)
+        .env_remove("LD_LIBRARY_PATH")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(dir.path().join("out/world/test.jsonl").exists());
+    // --dry-run prints the stages and runs none.
+    let plan = run_ok("md4all", &["pipeline", "--dry-run", &d("p.toml")]);
+    assert!(plan.starts_with("md4all-data synth --out ") && plan.contains("md4all-data check "), "{plan}");
 }
 
 #[test]
@@ -191,7 +225,7 @@ fn a_pipeline_killed_halfway_resumes_and_completes() {
     );
     // Its own process group, killed as a whole (as Ctrl-C kills the pipeline and its stage); one
     // libtorch thread per process, as the suite runs tests side by side.
-    let mut child = md4all::command("md4all-depth")
+    let mut child = md4all::command("md4all")
         .env("OMP_NUM_THREADS", "1")
         .args(["pipeline", &d("p.toml")])
         .stdout(std::process::Stdio::null())
@@ -215,7 +249,7 @@ fn a_pipeline_killed_halfway_resumes_and_completes() {
     let done = std::fs::read_dir(dir.path().join("out/runs/forkgan-night/checkpoints")).unwrap().count();
     assert!(done < 40, "killed inside the translator's training ({done} checkpoints)");
     // Rerun: the translator resumes from its last checkpoint, then every later stage runs.
-    let again = md4all::command("md4all-depth")
+    let again = md4all::command("md4all")
         .env("OMP_NUM_THREADS", "1")
         .args(["pipeline", &d("p.toml")])
         .output()

@@ -20,6 +20,7 @@
 //!   fixtures).
 pub mod augment;
 pub mod check;
+pub mod cli;
 pub mod condition;
 pub mod depth_png;
 pub mod export;

@@ -95,7 +95,10 @@ pub struct EvalRun {
 }
 
 /// Which ground truth of a manifest's samples the metrics compare with.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "kebab-case")]
 pub enum GroundTruth {
     /// `depth`: the sparse LiDAR-like map, as a real dataset gives it (in the synthetic world's
     /// rain, fog and snow it carries that condition's artifacts).

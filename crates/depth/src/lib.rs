@@ -16,11 +16,12 @@
 //! - [`metrics`], [`eval`]: the evaluation protocol and its report;
 //! - [`predict`]: `md4all-depth predict`, depth maps of a folder or manifest;
 //! - [`export`]: `md4all-depth export`, the depth net as TorchScript;
-//! - [`pipeline`]: `md4all-depth pipeline`, the whole md4all pipeline from one TOML file;
+//! - [`cli`]: the command line's argument structs (the pipeline builds its stages from them);
 //! - [`picture`]: the README's comparison picture;
 //! - [`bench`](mod@bench): `md4all-depth bench`, training throughput and memory.
 pub mod adabins;
 pub mod bench;
+pub mod cli;
 pub mod config;
 pub mod decoder;
 pub mod eval;
@@ -31,7 +32,6 @@ pub mod md4all_checkpoint;
 pub mod metrics;
 pub mod model;
 pub mod picture;
-pub mod pipeline;
 pub mod predict;
 pub mod resnet;
 pub mod train;

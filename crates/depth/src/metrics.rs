@@ -35,6 +35,94 @@ pub fn mode_name(post_process: bool, median_scaling: bool) -> &'static str {
     }
 }
 
+/// An eval mode on the command line and in pipeline files (the keys of [`MODES`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+pub enum EvalMode {
+    /// Metric depth, as the network predicts it.
+    #[default]
+    #[serde(rename = "raw")]
+    #[value(name = "raw")]
+    Raw,
+    /// Flip post-processed.
+    #[serde(rename = "pp")]
+    #[value(name = "pp")]
+    Pp,
+    /// Median-scaled per image.
+    #[serde(rename = "gt")]
+    #[value(name = "gt")]
+    Gt,
+    /// Flip post-processed and median-scaled.
+    #[serde(rename = "pp_gt")]
+    #[value(name = "pp_gt")]
+    PpGt,
+}
+
+impl EvalMode {
+    /// The mode's key in [`EvalReport::results`].
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Raw => "raw",
+            Self::Pp => "pp",
+            Self::Gt => "gt",
+            Self::PpGt => "pp_gt",
+        }
+    }
+}
+
+/// One of the protocol's depth caps ([`CAPS`]), e.g. `--cap 80`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Cap(pub f32);
+
+impl Cap {
+    /// The cap's key in [`EvalReport::results`] ("80").
+    pub fn key(self) -> String {
+        cap_key(self.0)
+    }
+}
+
+impl Default for Cap {
+    fn default() -> Self {
+        Self(80.0)
+    }
+}
+
+impl std::str::FromStr for Cap {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let caps = || CAPS.iter().map(|c| cap_key(*c)).collect::<Vec<_>>().join(", ");
+        let m: f32 =
+            s.trim().parse().map_err(|_| format!("cap '{s}': not a number of metres ({})", caps()))?;
+        if !CAPS.contains(&m) {
+            return Err(format!("cap '{s}': the protocol's caps are {} m", caps()));
+        }
+        Ok(Self(m))
+    }
+}
+
+impl std::fmt::Display for Cap {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.key())
+    }
+}
+
+md4all_runtime::serialize_as_display!(Cap);
+
+impl<'de> Deserialize<'de> for Cap {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Raw {
+            Number(f32),
+            Text(String),
+        }
+        match Raw::deserialize(d)? {
+            Raw::Number(m) => m.to_string().parse(),
+            Raw::Text(t) => t.parse(),
+        }
+        .map_err(serde::de::Error::custom)
+    }
+}
+
 /// The key of a cap in [`EvalReport::results`]: the metres without a trailing `.0` ("80", "37.5").
 pub fn cap_key(max_depth: f32) -> String {
     format!("{max_depth}")

@@ -4,6 +4,7 @@
 //! PyTorch port's architecture and losses, with the departures listed in its §10) and `official`
 //! (the TF original), chosen field by field in [`ForkGanConfig`].
 pub mod bench;
+pub mod cli;
 pub mod config;
 pub mod discriminator;
 pub mod eval;

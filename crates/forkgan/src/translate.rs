@@ -44,6 +44,14 @@ impl std::str::FromStr for Shard {
     }
 }
 
+impl std::fmt::Display for Shard {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}/{}", self.index, self.count)
+    }
+}
+
+md4all_runtime::serialize_as_display!(Shard);
+
 impl Shard {
     pub const ALL: Shard = Shard { index: 0, count: 1 };
     pub fn take<T: Clone>(&self, items: &[T]) -> Vec<T> {
@@ -82,6 +90,18 @@ impl std::str::FromStr for TranslateSize {
         }
     }
 }
+
+impl std::fmt::Display for TranslateSize {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Train => write!(f, "train"),
+            Self::Native => write!(f, "native"),
+            Self::Fixed(h, w) => write!(f, "{h}x{w}"),
+        }
+    }
+}
+
+md4all_runtime::serialize_as_display!(TranslateSize);
 
 pub struct TranslateOptions {
     pub input: PathBuf,

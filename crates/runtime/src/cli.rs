@@ -62,6 +62,37 @@ pub fn parse_hw(s: &str) -> anyhow::Result<(u32, u32)> {
     Ok((h, w))
 }
 
+/// A size `HxW` on a command line (`--size 320x576`), checked when the line is parsed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Size {
+    pub height: u32,
+    pub width: u32,
+}
+
+impl Size {
+    /// `(height, width)`.
+    pub fn hw(self) -> (u32, u32) {
+        (self.height, self.width)
+    }
+}
+
+impl std::str::FromStr for Size {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> anyhow::Result<Self> {
+        let (height, width) = parse_hw(s)?;
+        Ok(Self { height, width })
+    }
+}
+
+impl std::fmt::Display for Size {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}x{}", self.height, self.width)
+    }
+}
+
+crate::serialize_as_display!(Size);
+crate::deserialize_from_str!(Size);
+
 /// One line for an error and its causes, `: `-joined; a cause already spelled out by the message
 /// before it (library errors often include their source) is not repeated.
 pub fn one_line(e: &anyhow::Error) -> String {
@@ -101,6 +132,8 @@ mod tests {
         assert_eq!(super::parse_hw(" 64 X 192").unwrap(), (64, 192));
         assert!(super::parse_hw("320").unwrap_err().to_string().contains("expected HxW"));
         assert!(super::parse_hw("ax5").is_err());
+        let s: super::Size = " 64 X 192".parse().unwrap();
+        assert_eq!((s.hw(), s.to_string()), ((64, 192), "64x192".to_string()));
     }
 
     #[test]

@@ -13,6 +13,7 @@
 //! - [`images`]: tensor/image conversion and sample grids;
 //! - [`logging`]: `tracing` output that cooperates with indicatif progress bars;
 //! - [`cli`]: the arguments and subcommands every binary shares.
+pub mod argv;
 pub mod checkpoint;
 pub mod cli;
 pub mod device;

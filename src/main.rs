@@ -1,0 +1,45 @@
+//! `md4all`: the toolkit's front door. `md4all pipeline FILE` runs a whole pipeline file
+//! (`pipelines/demo.toml` is `make demo`); the three tools it drives are `md4all-data`, `forkgan`
+//! and `md4all-depth`.
+use clap::{Parser, Subcommand};
+use md4all::pipeline::{self, Pipeline};
+use std::path::PathBuf;
+
+/// md4all: robust monocular depth at night and in rain, fog and snow.
+#[derive(Debug, Parser)]
+#[command(name = "md4all", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run a whole pipeline file: data, ForkGAN translators and translations, depth runs,
+    /// evaluation, tables and the picture (each stage skips finished work).
+    Pipeline {
+        /// The pipeline file (pipelines/demo.toml is `make demo`; the format: pipelines/README.md).
+        file: PathBuf,
+        /// Print every stage's command line without running any.
+        #[arg(long)]
+        dry_run: bool,
+    },
+}
+
+fn main() {
+    let args = Cli::parse();
+    md4all_runtime::cli::exit_on_error(|| {
+        md4all_runtime::logging::init(false);
+        match &args.command {
+            Command::Pipeline { file, dry_run } => {
+                let p = Pipeline::read(file)?;
+                if *dry_run {
+                    print!("{}", pipeline::dry_run(&p)?);
+                } else {
+                    println!("{}", pipeline::execute(&p)?);
+                }
+                Ok(())
+            }
+        }
+    });
+}

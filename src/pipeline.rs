@@ -1,0 +1,863 @@
+//! `md4all pipeline FILE`: the whole md4all pipeline from one TOML file — data (the synthetic
+//! world, or real manifests), ForkGAN translators per domain and the translated training set,
+//! the depth runs (baseline, md4all-AD, md4all-DD, supervised …), evaluation per condition, the
+//! comparison tables and the picture. `pipelines/demo.toml` is `make demo`; the file format is
+//! `pipelines/README.md`.
+//!
+//! The file is first turned into a plan ([`plan`]): one [`Stage`] per run of a tool
+//! (`md4all-data`, `forkgan`, `md4all-depth`), its command line built from the tool's own clap
+//! argument struct (`md4all_runtime::argv`) and read back through the tool's parser, so a flag
+//! the file's `args` misspell, or one a tool renamed, stops the pipeline before anything runs.
+//! `--dry-run` prints the plan. Each stage's line is printed before it runs, so every stage can
+//! be repeated by hand. Every stage skips finished work: a run folder is resumed (a finished run
+//! returns at once), translations already written are kept, an evaluation newer than its run's
+//! checkpoints is reused. A second run of a finished pipeline takes seconds; a killed one resumes
+//! where it stopped.
+use anyhow::{bail, Context};
+use clap::Parser;
+use md4all_dataset::Condition;
+use md4all_depth::config::Method;
+use md4all_depth::eval::GroundTruth;
+use md4all_depth::metrics::{Cap, EvalMode};
+use md4all_runtime::argv;
+use md4all_runtime::cli::Size;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+
+/// A pipeline file.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Pipeline {
+    /// Everything the pipeline writes goes below this folder (relative to the working directory).
+    pub out: PathBuf,
+    /// The synthetic world, rendered into `<out>/world` (the default data).
+    #[serde(default)]
+    pub world: Option<World>,
+    /// Real manifests instead of the world (`md4all-data manifest …` writes them).
+    #[serde(default)]
+    pub data: Option<Data>,
+    #[serde(default)]
+    pub forkgan: Option<Forkgan>,
+    /// The depth runs, in order (a DD run's teacher must come before it).
+    #[serde(default)]
+    pub depth: Vec<DepthRun>,
+    #[serde(default)]
+    pub report: Report,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct World {
+    /// tiny, demo, small or bench (`data_manifests/synth-*.toml`), or `config` for a world file.
+    #[serde(default = "tiny")]
+    pub preset: String,
+    #[serde(default)]
+    pub config: Option<PathBuf>,
+    #[serde(default)]
+    pub seed: u64,
+}
+
+fn tiny() -> String {
+    "tiny".into()
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Data {
+    /// The easy (day-clear) training manifest, with prev/next frames.
+    pub train: PathBuf,
+    /// Every condition with its own ground truth (supervised runs with `data = "all"`).
+    #[serde(default)]
+    pub all: Option<PathBuf>,
+    /// The evaluation manifest (with depth ground truth).
+    pub test: PathBuf,
+    /// ForkGAN's target-domain images per domain (e.g. BDD100K night), and its day images
+    /// (default: `train`).
+    #[serde(default)]
+    pub gan: BTreeMap<Condition, PathBuf>,
+    #[serde(default)]
+    pub gan_day: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Forkgan {
+    /// Target domains (night, day-rain, …); one translator each.
+    pub domains: Vec<Condition>,
+    #[serde(default = "demo")]
+    pub preset: String,
+    #[serde(default)]
+    pub steps: Option<u64>,
+    #[serde(default)]
+    pub size: Option<Size>,
+    /// Extra arguments of `forkgan train`.
+    #[serde(default)]
+    pub args: Vec<String>,
+}
+
+fn demo() -> String {
+    "demo".into()
+}
+
+/// Where a depth run's translations come from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Translations {
+    /// `forkgan`: the pipeline's own translated training set, every domain of `[forkgan]`.
+    Forkgan,
+    /// `oracle`: the synthetic world's rendered twins of each training frame.
+    Oracle,
+    /// Any other string: a `forkgan translate` output (folder or .jsonl), or `COND=FOLDER`.
+    Path(String),
+}
+
+impl<'de> Deserialize<'de> for Translations {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        Ok(match String::deserialize(d)?.as_str() {
+            "forkgan" => Self::Forkgan,
+            "oracle" => Self::Oracle,
+            other => Self::Path(other.to_string()),
+        })
+    }
+}
+
+/// A depth run's training manifest.
+#[derive(Debug, Clone, PartialEq)]
+pub enum TrainData {
+    /// `train`: the easy training manifest (the default).
+    Train,
+    /// `all`: every condition with its own ground truth.
+    All,
+    /// Any other string: a manifest.
+    Manifest(PathBuf),
+}
+
+impl<'de> Deserialize<'de> for TrainData {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        Ok(match String::deserialize(d)?.as_str() {
+            "train" => Self::Train,
+            "all" => Self::All,
+            other => Self::Manifest(other.into()),
+        })
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DepthRun {
+    /// The row name in the tables (and the run folder `<out>/runs/depth-<name>`).
+    pub name: String,
+    /// baseline, ad, dd or supervised.
+    pub method: Method,
+    #[serde(default = "demo")]
+    pub preset: String,
+    #[serde(default)]
+    pub steps: Option<u64>,
+    #[serde(default)]
+    pub epochs: Option<u64>,
+    #[serde(default)]
+    pub size: Option<Size>,
+    #[serde(default)]
+    pub translations: Option<Translations>,
+    /// The name of an earlier run (md4all-DD's teacher).
+    #[serde(default)]
+    pub teacher: Option<String>,
+    #[serde(default)]
+    pub data: Option<TrainData>,
+    /// Extra arguments of `md4all-depth train` (e.g. ["--mix", "0.5", "--conditions", "day-clear"]).
+    #[serde(default)]
+    pub args: Vec<String>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Report {
+    /// Eval modes of the printed tables: raw, pp, gt (median-scaled), pp_gt.
+    #[serde(default = "modes")]
+    pub modes: Vec<EvalMode>,
+    #[serde(default)]
+    pub cap: Cap,
+    /// Ground truths to evaluate against, each with its own tables: lidar (the samples' sparse
+    /// depth, as a real dataset gives it) and/or dense (the synthetic world's exact depth).
+    #[serde(default = "lidar")]
+    pub ground_truth: Vec<GroundTruth>,
+    /// The runs whose depth the picture shows, in column order (default: the first and the last).
+    #[serde(default)]
+    pub picture: Vec<String>,
+    /// Whether the picture median-scales each prediction to the ground truth before colouring it
+    /// (default: yes; short self-supervised runs get the structure right before the metric
+    /// scale, and a raw picture of them is one saturated colour).
+    #[serde(default = "yes")]
+    pub picture_median_scaled: bool,
+}
+
+fn yes() -> bool {
+    true
+}
+
+fn modes() -> Vec<EvalMode> {
+    vec![EvalMode::Raw, EvalMode::Gt]
+}
+fn lidar() -> Vec<GroundTruth> {
+    vec![GroundTruth::Lidar]
+}
+
+impl Default for Report {
+    fn default() -> Self {
+        Self {
+            modes: modes(),
+            cap: Cap::default(),
+            ground_truth: lidar(),
+            picture: Vec::new(),
+            picture_median_scaled: true,
+        }
+    }
+}
+
+fn gt_name(g: GroundTruth) -> &'static str {
+    match g {
+        GroundTruth::Lidar => "lidar",
+        GroundTruth::Dense => "dense",
+    }
+}
+
+impl Pipeline {
+    pub fn read(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let p: Self = toml::from_str(&text).with_context(|| format!("{}", path.display()))?;
+        p.validate().with_context(|| format!("{}", path.display()))?;
+        Ok(p)
+    }
+
+    /// Checks the file before anything runs: one data source, teachers that come earlier,
+    /// translations that exist.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        if self.world.is_some() == self.data.is_some() {
+            bail!("give exactly one of [world] (the synthetic world) and [data] (real manifests)");
+        }
+        let mut seen = Vec::new();
+        for r in &self.depth {
+            if seen.contains(&r.name.as_str()) {
+                bail!("depth run '{}' is named twice", r.name);
+            }
+            if let Some(other) = seen.iter().find(|n| slug(n) == slug(&r.name)) {
+                bail!(
+                    "depth runs '{other}' and '{}' would share the folder depth-{}: rename one",
+                    r.name,
+                    slug(&r.name)
+                );
+            }
+            if let Some(t) = &r.teacher {
+                if !seen.contains(&t.as_str()) {
+                    bail!("depth run '{}': its teacher '{t}' must be an earlier run", r.name);
+                }
+            }
+            if r.translations == Some(Translations::Forkgan) && self.forkgan.is_none() {
+                bail!("depth run '{}' uses ForkGAN translations but the file has no [forkgan]", r.name);
+            }
+            if r.translations == Some(Translations::Oracle) && self.world.is_none() {
+                bail!("depth run '{}': oracle translations exist only in the synthetic world", r.name);
+            }
+            seen.push(&r.name);
+        }
+        if self.report.ground_truth.contains(&GroundTruth::Dense) && self.world.is_none() {
+            bail!("[report] ground_truth: dense depth exists only in the synthetic world");
+        }
+        for p in &self.report.picture {
+            if !seen.contains(&p.as_str()) {
+                bail!("[report] picture: no depth run is named '{p}'");
+            }
+        }
+        Ok(())
+    }
+
+    fn world_dir(&self) -> PathBuf {
+        self.out.join("world")
+    }
+    fn train(&self) -> PathBuf {
+        match &self.data {
+            Some(d) => d.train.clone(),
+            None => self.world_dir().join("train.jsonl"),
+        }
+    }
+    fn test(&self) -> PathBuf {
+        match &self.data {
+            Some(d) => d.test.clone(),
+            None => self.world_dir().join("test.jsonl"),
+        }
+    }
+    fn forkgan_dir(&self, d: Condition) -> PathBuf {
+        self.out.join("runs").join(format!("forkgan-{d}"))
+    }
+    fn translated_dir(&self, d: Condition) -> PathBuf {
+        self.out.join("translated").join(d.name())
+    }
+    fn run_dir(&self, name: &str) -> PathBuf {
+        self.out.join("runs").join(format!("depth-{}", slug(name)))
+    }
+    fn eval_stem(&self, name: &str, ground_truth: GroundTruth) -> PathBuf {
+        self.out.join("eval").join(format!("{}-{}", slug(name), gt_name(ground_truth)))
+    }
+    fn picture_runs(&self) -> Vec<&DepthRun> {
+        if self.report.picture.is_empty() {
+            let mut v = vec![&self.depth[0]];
+            if self.depth.len() > 1 {
+                v.push(self.depth.last().expect("a run"));
+            }
+            v
+        } else {
+            self.report.picture.iter().filter_map(|n| self.depth.iter().find(|r| &r.name == n)).collect()
+        }
+    }
+}
+
+/// A run's folder name: lower-case letters and digits, every other run of characters one '-'.
+fn slug(name: &str) -> String {
+    name.to_ascii_lowercase()
+        .split(|c: char| !c.is_ascii_alphanumeric())
+        .filter(|w| !w.is_empty())
+        .collect::<Vec<_>>()
+        .join("-")
+}
+
+/// One of the toolkit's binaries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Tool {
+    Data,
+    Forkgan,
+    Depth,
+}
+
+impl Tool {
+    pub fn binary(self) -> &'static str {
+        match self {
+            Tool::Data => "md4all-data",
+            Tool::Forkgan => "forkgan",
+            Tool::Depth => "md4all-depth",
+        }
+    }
+
+    /// Reads `argv` (subcommand first) through the tool's own parser; returns the subcommand's
+    /// arguments as their serde form (what the planner's struct serializes to).
+    pub fn parse(self, argv: &[String]) -> anyhow::Result<serde_json::Value> {
+        let line = std::iter::once(self.binary().to_string()).chain(argv.iter().cloned());
+        let err = |e: clap::Error| anyhow::anyhow!("{}", e.render().to_string().trim_end());
+        let value = match self {
+            Tool::Data => {
+                use md4all_dataset::cli::{Cli, Command};
+                match Cli::try_parse_from(line).map_err(err)?.command {
+                    Command::Synth(a) => serde_json::to_value(a),
+                    Command::Check(a) => serde_json::to_value(a),
+                    other => bail!("the pipeline runs no `md4all-data {other:?}`"),
+                }
+            }
+            Tool::Forkgan => {
+                use md4all_forkgan::cli::{Cli, Command};
+                match Cli::try_parse_from(line).map_err(err)?.command {
+                    Command::Train(a) => serde_json::to_value(a),
+                    Command::Translate(a) => serde_json::to_value(a),
+                    Command::Eval(a) => serde_json::to_value(a),
+                    other => bail!("the pipeline runs no `forkgan {other:?}`"),
+                }
+            }
+            Tool::Depth => {
+                use md4all_depth::cli::{Cli, Command};
+                match Cli::try_parse_from(line).map_err(err)?.command {
+                    Command::Train(a) => serde_json::to_value(a),
+                    Command::Eval(a) => serde_json::to_value(a),
+                    Command::Table(a) => serde_json::to_value(a),
+                    Command::Picture(a) => serde_json::to_value(a),
+                    other => bail!("the pipeline runs no `md4all-depth {other:?}`"),
+                }
+            }
+        };
+        Ok(value?)
+    }
+}
+
+/// What is done with a stage's output once it ran (or was found current).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Then {
+    Nothing,
+    /// Print this file (`forkgan eval`'s report).
+    Show(PathBuf),
+    /// Append this table file to the results under a heading.
+    Table {
+        file: PathBuf,
+        heading: String,
+    },
+    /// Append a line to the results.
+    Note(String),
+}
+
+/// One run of a tool.
+#[derive(Debug, Clone)]
+pub struct Stage {
+    pub tool: Tool,
+    /// Subcommand first, then the flags.
+    pub argv: Vec<String>,
+    /// The tool's stdout goes here.
+    pub log: PathBuf,
+    /// The arguments the planner meant, in their serde form, before the file's extra `args`.
+    pub planned: serde_json::Value,
+    /// The file's extra `args` appended to this stage.
+    pub extra: usize,
+    /// Skip the stage when this report is newer than every checkpoint of this run.
+    pub current_if: Option<(PathBuf, PathBuf)>,
+    pub then: Then,
+}
+
+impl Stage {
+    fn new<A: clap::Args + Serialize>(
+        tool: Tool,
+        subcommand: &str,
+        args: &A,
+        extra: &[String],
+        log: PathBuf,
+    ) -> anyhow::Result<Self> {
+        let mut argv = vec![subcommand.to_string()];
+        argv.extend(argv::to_argv(args)?);
+        argv.extend(extra.iter().cloned());
+        let stage = Stage {
+            tool,
+            argv,
+            log,
+            planned: serde_json::to_value(args)?,
+            extra: extra.len(),
+            current_if: None,
+            then: Then::Nothing,
+        };
+        tool.parse(&stage.argv).with_context(|| format!("`{}`", stage.command_line()))?;
+        Ok(stage)
+    }
+
+    fn current_if(mut self, report: PathBuf, run: PathBuf) -> Self {
+        self.current_if = Some((report, run));
+        self
+    }
+
+    fn then(mut self, then: Then) -> Self {
+        self.then = then;
+        self
+    }
+
+    /// The stage as a shell line.
+    pub fn command_line(&self) -> String {
+        std::iter::once(self.tool.binary().to_string())
+            .chain(self.argv.iter().map(|a| shell_word(a)))
+            .collect::<Vec<_>>()
+            .join(" ")
+    }
+}
+
+fn shell_word(a: &str) -> String {
+    if a.chars().all(|c| c.is_ascii_alphanumeric() || "-_./=,:".contains(c)) {
+        a.to_string()
+    } else {
+        format!("'{}'", a.replace('\'', "'\\''"))
+    }
+}
+
+/// Every stage of `p`, in order, each checked by its tool's parser.
+pub fn plan(p: &Pipeline) -> anyhow::Result<Vec<Stage>> {
+    let mut stages = plan_data(p)?;
+    stages.extend(plan_forkgan(p)?);
+    for r in &p.depth {
+        stages.extend(plan_depth_run(p, r).with_context(|| format!("depth run '{}'", r.name))?);
+    }
+    stages.extend(plan_report(p)?);
+    Ok(stages)
+}
+
+/// The world rendered (when the file has one), then the training and test manifests checked.
+fn plan_data(p: &Pipeline) -> anyhow::Result<Vec<Stage>> {
+    use md4all_dataset::cli::{CheckArgs, SynthArgs};
+    let logs = p.out.join("logs");
+    let mut stages = Vec::new();
+    if let Some(w) = &p.world {
+        let mut a: SynthArgs = argv::parse(&[])?;
+        match &w.config {
+            Some(c) => a.config = Some(c.clone()),
+            None => a.preset = Some(w.preset.clone()),
+        }
+        (a.seed, a.out, a.preview) = (w.seed, p.world_dir(), true);
+        stages.push(Stage::new(Tool::Data, "synth", &a, &[], logs.join("synth.json"))?);
+    }
+    for m in [p.train(), p.test()] {
+        let log = logs.join(format!("check-{}.txt", slug(&m.display().to_string())));
+        stages.push(Stage::new(Tool::Data, "check", &CheckArgs { manifest: m, json: false }, &[], log)?);
+    }
+    Ok(stages)
+}
+
+/// Per domain: the translator trained (or resumed), the training set translated, and on the
+/// synthetic world the translations scored against the oracle.
+fn plan_forkgan(p: &Pipeline) -> anyhow::Result<Vec<Stage>> {
+    use md4all_forkgan::cli::{EvalArgs, TrainArgs, TranslateArgs};
+    let Some(f) = &p.forkgan else { return Ok(Vec::new()) };
+    let logs = p.out.join("logs");
+    let mut stages = Vec::new();
+    for &d in &f.domains {
+        let run_dir = p.forkgan_dir(d);
+        let mut a: TrainArgs = argv::parse(&[])?;
+        (a.domain, a.run, a.max_steps) = (d, Some(run_dir.clone()), f.steps);
+        let mut extra: &[String] = &[];
+        if run_dir.join("config.toml").exists() {
+            a.resume = true;
+        } else {
+            let (day, target) = match &p.data {
+                Some(data) => (
+                    data.gan_day.clone().unwrap_or_else(|| data.train.clone()),
+                    data.gan.get(&d).cloned().with_context(|| format!("[data] gan has no '{d}' manifest"))?,
+                ),
+                None => (p.train(), p.world_dir().join(format!("gan-{d}.jsonl"))),
+            };
+            a.preset = Some(f.preset.clone());
+            a.data = Some(format!("day={},{d}={}", day.display(), target.display()));
+            a.size = f.size;
+            extra = &f.args;
+        }
+        let train = Stage::new(Tool::Forkgan, "train", &a, extra, logs.join(format!("forkgan-{d}.json")))
+            .context("[forkgan]")?;
+        stages.push(train);
+        let mut t = TranslateArgs::new(p.train(), p.translated_dir(d));
+        (t.translator.domain, t.translator.run) = (d, Some(run_dir.clone()));
+        stages.push(Stage::new(
+            Tool::Forkgan,
+            "translate",
+            &t,
+            &[],
+            logs.join(format!("translate-{d}.json")),
+        )?);
+        if p.world.is_some() {
+            // `forkgan eval` writes its report into the run; one newer than the translator's
+            // newest checkpoint is current and is shown again instead of recomputed.
+            let mut e: EvalArgs = argv::parse(&[])?;
+            (e.translator.domain, e.translator.run, e.world) = (d, Some(run_dir.clone()), p.world_dir());
+            let report = run_dir.join("eval").join(format!("translation-{d}.md"));
+            let eval =
+                Stage::new(Tool::Forkgan, "eval", &e, &[], logs.join(format!("forkgan-eval-{d}.txt")))?
+                    .current_if(report.clone(), run_dir)
+                    .then(Then::Show(report));
+            stages.push(eval);
+        }
+    }
+    Ok(stages)
+}
+
+/// One depth run trained (or resumed), then evaluated against each ground truth.
+fn plan_depth_run(p: &Pipeline, r: &DepthRun) -> anyhow::Result<Vec<Stage>> {
+    use md4all_depth::cli::{EvalArgs, TrainArgs};
+    let logs = p.out.join("logs");
+    let run_dir = p.run_dir(&r.name);
+    let mut a: TrainArgs = argv::parse(&[])?;
+    (a.run, a.max_steps) = (Some(run_dir.clone()), r.steps);
+    let mut extra: &[String] = &[];
+    if run_dir.join("config.toml").exists() {
+        a.resume = true;
+    } else {
+        a.data = Some(match &r.data {
+            None | Some(TrainData::Train) => p.train(),
+            Some(TrainData::All) => match &p.data {
+                Some(d) => d.all.clone().context("[data] has no `all` manifest")?,
+                None => p.world_dir().join("train-all.jsonl"),
+            },
+            Some(TrainData::Manifest(m)) => m.clone(),
+        });
+        (a.method, a.preset, a.size, a.epochs) = (Some(r.method), Some(r.preset.clone()), r.size, r.epochs);
+        a.translations = match &r.translations {
+            Some(Translations::Forkgan) => p
+                .forkgan
+                .iter()
+                .flat_map(|f| f.domains.iter().map(|&d| p.translated_dir(d).display().to_string()))
+                .collect(),
+            Some(Translations::Oracle) => vec!["oracle".into()],
+            Some(Translations::Path(t)) => vec![t.clone()],
+            None => Vec::new(),
+        };
+        a.teacher = r.teacher.as_ref().map(|t| p.run_dir(t));
+        extra = &r.args;
+    }
+    let log = logs.join(format!("depth-{}.json", slug(&r.name)));
+    let mut stages = vec![Stage::new(Tool::Depth, "train", &a, extra, log)?];
+    for &gt in &p.report.ground_truth {
+        let stem = p.eval_stem(&r.name, gt);
+        let mut e: EvalArgs = argv::parse(&[])?;
+        (e.run, e.manifest, e.ground_truth) = (Some(run_dir.clone()), Some(p.test()), gt);
+        (e.cap, e.out) = (p.report.cap, Some(stem.clone()));
+        let log = logs.join(format!("eval-{}-{}.md", slug(&r.name), gt_name(gt)));
+        stages.push(
+            Stage::new(Tool::Depth, "eval", &e, &[], log)?
+                .current_if(stem.with_extension("json"), run_dir.clone()),
+        );
+    }
+    Ok(stages)
+}
+
+/// The comparison tables (per ground truth and mode) and the picture.
+fn plan_report(p: &Pipeline) -> anyhow::Result<Vec<Stage>> {
+    use md4all_depth::cli::{PictureArgs, TableArgs};
+    if p.depth.is_empty() {
+        return Ok(Vec::new());
+    }
+    let logs = p.out.join("logs");
+    let mut stages = Vec::new();
+    for &gt in &p.report.ground_truth {
+        for &mode in &p.report.modes {
+            let g = gt_name(gt);
+            let out = p.out.join(format!("results-{g}-{}.md", mode.as_str()));
+            let reports = p
+                .depth
+                .iter()
+                .map(|r| format!("{}={}", r.name, p.eval_stem(&r.name, gt).with_extension("json").display()))
+                .collect();
+            let mut a = TableArgs::new(reports);
+            (a.mode, a.cap, a.out) = (mode, p.report.cap, Some(out.clone()));
+            let what = match mode {
+                EvalMode::Raw => "metric depth (the velocity supervision's scale)",
+                EvalMode::Gt => "median-scaled per image",
+                EvalMode::Pp => "flip post-processed",
+                EvalMode::PpGt => "flip post-processed and median-scaled",
+            };
+            let heading = format!(
+                "\n### {what} (mode `{}`, cap {} m, {g} ground truth)\n\n",
+                mode.as_str(),
+                p.report.cap
+            );
+            let log = logs.join(format!("table-{g}-{}.md", mode.as_str()));
+            stages.push(
+                Stage::new(Tool::Depth, "table", &a, &[], log)?.then(Then::Table { file: out, heading }),
+            );
+        }
+    }
+    let picture = p.picture_runs();
+    let png = p.out.join("comparison.png");
+    let runs: Vec<PathBuf> = picture.iter().map(|r| p.run_dir(&r.name)).collect();
+    let mut a = PictureArgs::new(&runs, png.clone());
+    a.manifest = Some(p.test());
+    a.ground_truth = p.report.ground_truth.last().copied().unwrap_or_default();
+    a.median_scaled = p.report.picture_median_scaled;
+    let note = format!(
+        "\nPicture: {} (rows: conditions; columns: input | {} | ground truth{})\n",
+        png.display(),
+        picture.iter().map(|r| r.name.as_str()).collect::<Vec<_>>().join(" | "),
+        if a.median_scaled { "; each depth median-scaled to the ground truth" } else { "" }
+    );
+    stages
+        .push(Stage::new(Tool::Depth, "picture", &a, &[], logs.join("picture.txt"))?.then(Then::Note(note)));
+    Ok(stages)
+}
+
+/// Runs `stage`'s tool, stdout into its log, stderr (progress bars) to ours.
+fn run(stage: &Stage) -> anyhow::Result<()> {
+    let path = argv::find_tool(stage.tool.binary())?;
+    eprintln!("== {}", stage.command_line());
+    if let Some(d) = stage.log.parent() {
+        std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+    }
+    let out =
+        std::fs::File::create(&stage.log).with_context(|| format!("creating {}", stage.log.display()))?;
+    let status = Command::new(&path)
+        .args(&stage.argv)
+        .stdout(Stdio::from(out))
+        .stderr(Stdio::inherit())
+        .status()
+        .with_context(|| format!("starting {}", path.display()))?;
+    if !status.success() {
+        bail!("{} failed ({status}); its output is in {}", stage.tool.binary(), stage.log.display());
+    }
+    Ok(())
+}
+
+/// Whether `report` is newer than every checkpoint of `run` (then the evaluation is current).
+fn up_to_date(report: &Path, run: &Path) -> bool {
+    let Ok(r) = std::fs::metadata(report).and_then(|m| m.modified()) else { return false };
+    match md4all_runtime::RunDir::latest_checkpoint(run).and_then(|c| std::fs::metadata(c).ok()) {
+        Some(c) => c.modified().map(|t| t <= r).unwrap_or(false),
+        None => false,
+    }
+}
+
+/// Prints the plan of `p` without running it.
+pub fn dry_run(p: &Pipeline) -> anyhow::Result<String> {
+    let mut out = String::new();
+    for s in plan(p)? {
+        out.push_str(&s.command_line());
+        if let Some((report, _)) = &s.current_if {
+            out.push_str(&format!("    # skipped while {} is current", report.display()));
+        }
+        out.push('\n');
+    }
+    Ok(out)
+}
+
+/// Runs every stage of `p`; returns the Markdown tables it printed.
+pub fn execute(p: &Pipeline) -> anyhow::Result<String> {
+    let t0 = std::time::Instant::now();
+    std::fs::create_dir_all(&p.out).with_context(|| format!("creating {}", p.out.display()))?;
+    let stages = plan(p)?;
+    let mut tables = String::new();
+    for s in &stages {
+        match &s.current_if {
+            Some((report, run_dir)) if up_to_date(report, run_dir) => {
+                eprintln!("== {}: current ({})", s.command_line(), report.display())
+            }
+            _ => run(s)?,
+        }
+        match &s.then {
+            Then::Nothing => {}
+            Then::Show(f) => eprint!("{}", std::fs::read_to_string(f).unwrap_or_default()),
+            Then::Table { file, heading } => {
+                tables.push_str(heading);
+                tables.push_str(&std::fs::read_to_string(file).unwrap_or_default());
+            }
+            Then::Note(n) => tables.push_str(n),
+        }
+    }
+    let md = p.out.join("results.md");
+    md4all_runtime::fsutil::write_atomic(&md, tables.as_bytes())
+        .with_context(|| format!("writing {}", md.display()))?;
+    eprintln!("pipeline finished in {:.1} s; tables in {}", t0.elapsed().as_secs_f64(), md.display());
+    Ok(tables)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(text: &str) -> anyhow::Result<Pipeline> {
+        let p: Pipeline = toml::from_str(text)?;
+        p.validate()?;
+        Ok(p)
+    }
+
+    fn repository_pipeline(name: &str) -> Pipeline {
+        Pipeline::read(&Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines").join(name)).unwrap()
+    }
+
+    /// Every stage's line, read back through its tool's parser, means what the planner meant:
+    /// the same values in every field it set (a stage with the file's extra `args` must at least
+    /// parse, which `plan` checks).
+    fn assert_round_trip(stages: &[Stage]) {
+        for s in stages {
+            let parsed = s.tool.parse(&s.argv).unwrap_or_else(|e| panic!("{}: {e}", s.command_line()));
+            if s.extra == 0 {
+                assert_eq!(parsed, s.planned, "{}", s.command_line());
+            }
+        }
+    }
+
+    #[test]
+    fn the_repository_pipelines_plan_and_every_stage_round_trips() {
+        for f in ["demo.toml", "synthetic-reproduction.toml"] {
+            let mut p = repository_pipeline(f);
+            p.out = PathBuf::from("/nonexistent/out");
+            let stages = plan(&p).unwrap_or_else(|e| panic!("{f}: {e:#}"));
+            assert_round_trip(&stages);
+            let tools: Vec<_> = stages.iter().map(|s| (s.tool, s.argv[0].as_str())).collect();
+            assert!(
+                tools.contains(&(Tool::Forkgan, "translate")) && tools.contains(&(Tool::Depth, "picture"))
+            );
+        }
+    }
+
+    #[test]
+    fn a_demo_stage_line_is_what_the_tool_reads() {
+        let mut p = repository_pipeline("demo.toml");
+        p.out = PathBuf::from("/nonexistent/out");
+        let stages = plan(&p).unwrap();
+        let dd =
+            stages.iter().find(|s| s.argv[0] == "train" && s.log.ends_with("depth-md4all-dd.json")).unwrap();
+        let line = dd.command_line();
+        for part in [
+            "md4all-depth train",
+            "--method dd",
+            "--translations /nonexistent/out/translated/night --translations /nonexistent/out/translated/day-rain",
+            "--teacher /nonexistent/out/runs/depth-baseline",
+            "--max-steps 400",
+            "--run /nonexistent/out/runs/depth-md4all-dd",
+        ] {
+            assert!(line.contains(part), "{line} lacks {part}");
+        }
+        let t = stages.iter().find(|s| s.argv[0] == "table").unwrap();
+        assert_eq!(t.planned["mode"], "raw");
+        assert!(t.command_line().contains("--cap 80"), "defaults are spelled out: {}", t.command_line());
+    }
+
+    #[test]
+    fn a_misspelt_extra_argument_stops_the_plan_with_the_tool_s_message() {
+        let p = parse(
+            "out = \"/nonexistent/x\"\n[world]\n[[depth]]\nname = \"a\"\nmethod = \"ad\"\nargs = [\"--mixx\", \"0.5\"]\n",
+        )
+        .unwrap();
+        let e = format!("{:#}", plan(&p).unwrap_err());
+        assert!(e.contains("depth run 'a'") && e.contains("--mixx"), "{e}");
+    }
+
+    #[test]
+    fn real_data_pipelines_plan_from_the_manifests() {
+        let p = parse(
+            "out = \"/nonexistent/r\"\n[data]\ntrain = \"m/train.jsonl\"\ntest = \"m/val.jsonl\"\n\
+             all = \"m/all.jsonl\"\ngan = { night = \"m/bdd-night.jsonl\" }\n\
+             [forkgan]\ndomains = [\"night\"]\npreset = \"md4all\"\nsize = \"320x576\"\n\
+             [[depth]]\nname = \"sup\"\nmethod = \"supervised\"\ndata = \"all\"\n[report]\ncap = 50\n",
+        )
+        .unwrap();
+        let stages = plan(&p).unwrap();
+        assert_round_trip(&stages);
+        let lines: Vec<String> = stages.iter().map(Stage::command_line).collect();
+        assert!(
+            lines.iter().any(|l| l.contains("--data day=m/train.jsonl,night=m/bdd-night.jsonl")),
+            "{lines:#?}"
+        );
+        assert!(lines.iter().any(|l| l.contains("--size 320x576")), "{lines:#?}");
+        assert!(lines.iter().any(|l| l.contains("--data m/all.jsonl")), "{lines:#?}");
+        assert!(
+            lines.iter().any(|l| l.starts_with("md4all-depth eval") && l.contains("--cap 50")),
+            "{lines:#?}"
+        );
+        assert!(!lines.iter().any(|l| l.contains(" synth")), "no world is rendered: {lines:#?}");
+    }
+
+    #[test]
+    fn bad_pipelines_are_refused_with_the_reason() {
+        let base = "out = \"x\"\n[world]\n";
+        let e = parse("out = \"x\"\n").unwrap_err().to_string();
+        assert!(e.contains("exactly one of [world]"), "{e}");
+        let e = parse(&format!("{base}[[depth]]\nname = \"a\"\nmethod = \"dd\"\nteacher = \"b\"\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("teacher 'b' must be an earlier run"), "{e}");
+        let e = parse(&format!("{base}[[depth]]\nname = \"a\"\nmethod = \"monodepth\"\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("unknown variant `monodepth`"), "{e}");
+        let e = parse(&format!("{base}[report]\nmodes = [\"median\"]\n")).unwrap_err().to_string();
+        assert!(e.contains("unknown variant `median`"), "{e}");
+        let e = parse(&format!("{base}[report]\ncap = 70\n")).unwrap_err().to_string();
+        assert!(e.contains("the protocol's caps are 40, 50, 60, 80 m"), "{e}");
+        let e = parse(&format!("{base}[forkgan]\ndomains = [\"dusk\"]\n")).unwrap_err().to_string();
+        assert!(e.contains("dusk"), "{e}");
+        let e =
+            parse(&format!("{base}[[depth]]\nname = \"a\"\nmethod = \"ad\"\ntranslations = \"forkgan\"\n"))
+                .unwrap_err()
+                .to_string();
+        assert!(e.contains("no [forkgan]"), "{e}");
+        let e = parse(&format!(
+            "{base}[[depth]]\nname = \"a\"\nmethod = \"ad\"\n[[depth]]\nname = \"a\"\nmethod = \"ad\"\n"
+        ))
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("named twice"), "{e}");
+        let e = parse(&format!(
+            "{base}[[depth]]\nname = \"AD (x)\"\nmethod = \"ad\"\n[[depth]]\nname = \"ad-x\"\nmethod = \"ad\"\n"
+        ))
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("share the folder depth-ad-x"), "{e}");
+        assert!(parse(&format!("{base}typo = 1\n")).is_err(), "unknown fields are refused");
+        assert_eq!(slug("md4all-DD (oracle)"), "md4all-dd-oracle");
+        assert_eq!(slug("supervised md4all-AD (ForkGAN rain)"), "supervised-md4all-ad-forkgan-rain");
+    }
+}
