@@ -326,6 +326,8 @@ impl Iterator for BatchIter {
     }
 }
 
+/// Loads entry `entry` (an index into the repeated list) of `epoch`: decoded, cropped, resized,
+/// mixed, jittered, noised, flipped and normalized (see the module docs).
 fn load_item(
     manifest: &Manifest,
     cfg: &LoaderConfig,
@@ -335,6 +337,65 @@ fn load_item(
 ) -> Result<Item, LoaderError> {
     let index = entry % manifest.samples.len();
     let s: &Sample = &manifest.samples[index];
+    let (w, h) = (cfg.width, cfg.height);
+    let (mut frames, source) = load_frames(manifest, cfg, s)?;
+    let rect = cfg.crop.rect(source.0, source.1);
+    let mut intrinsics = augment::scale_intrinsics(s.intrinsics, rect, source, w, h, cfg.intrinsics_scaling);
+    let (oh, ow) = cfg.output_size();
+    let crop_at = crop_offsets(cfg, seed, epoch, entry);
+    if let Some((left, top)) = crop_at {
+        for f in &mut frames {
+            *f = f.crop(left, top, ow, oh);
+        }
+        intrinsics[2] -= left as f64;
+        intrinsics[3] -= top as f64;
+    }
+    // The mixer: a translation as the depth input, label = its target condition.
+    let available: Vec<Condition> = s.translations.keys().copied().collect();
+    let translated = cfg.mix.and_then(|m| m.draw(seed, epoch, entry as u64, &available));
+    let mut depth_input = match translated {
+        Some(c) => load_translation(manifest, cfg, s, c, source)?,
+        None => frames[0].clone(),
+    };
+    if let (Some((left, top)), Some(_)) = (crop_at, translated) {
+        depth_input = depth_input.crop(left, top, ow, oh);
+    }
+    let teacher_input = frames[0].clone();
+    let mut pose_inputs = frames.clone();
+    let noised = jitter_and_noise(cfg, seed, epoch, entry, &mut depth_input, &mut pose_inputs);
+    let flipped = cfg.flip_probability > 0.0
+        && SampleRng::new(seed, epoch, entry as u64, Purpose::Flip).uniform() < cfg.flip_probability;
+    let depth = if cfg.depth { Some(load_depth(manifest, cfg, s, source, rect, crop_at)?) } else { None };
+    let mut item = Item {
+        index,
+        id: s.id.clone(),
+        color: frames,
+        depth_input,
+        pose_inputs,
+        teacher_input,
+        intrinsics,
+        translation: [s.translation_prev.unwrap_or(f64::NAN), s.translation_next.unwrap_or(f64::NAN)],
+        depth,
+        condition: s.condition,
+        depth_condition: translated.unwrap_or(s.condition),
+        translated,
+        flipped,
+        noised,
+    };
+    if flipped {
+        flip_item(&mut item, ow);
+    }
+    normalize_item(&mut item, &cfg.normalization);
+    Ok(item)
+}
+
+/// The frames of sample `s` at the network size (the keyframe, then with `cfg.neighbours` the
+/// previous and next), and the keyframe's source size, which must be the manifest's.
+fn load_frames(
+    manifest: &Manifest,
+    cfg: &LoaderConfig,
+    s: &Sample,
+) -> Result<(Vec<Planar>, (u32, u32)), LoaderError> {
     let (w, h) = (cfg.width, cfg.height);
     let load = |rel: &str| {
         augment::load(&manifest.resolve(rel), &cfg.crop, w, h)
@@ -357,52 +418,58 @@ fn load_item(
             frames.push(load(rel)?.0);
         }
     }
-    let rect = cfg.crop.rect(sw, sh);
-    let mut intrinsics =
-        augment::scale_intrinsics(s.intrinsics, rect, (sw, sh), w, h, cfg.intrinsics_scaling);
-    // The random crop's offsets, one per sample, shared by its frames.
+    Ok((frames, (sw, sh)))
+}
+
+/// The random crop's offsets `(left, top)`, one per sample, shared by its frames; `None`
+/// without a random crop or when it is the network size.
+fn crop_offsets(cfg: &LoaderConfig, seed: u64, epoch: u64, entry: usize) -> Option<(u32, u32)> {
+    let (w, h) = (cfg.width, cfg.height);
     let (oh, ow) = cfg.output_size();
-    let crop_at = (cfg.random_crop.is_some() && (oh, ow) != (h, w)).then(|| {
+    (cfg.random_crop.is_some() && (oh, ow) != (h, w)).then(|| {
         let mut rng = SampleRng::new(seed, epoch, entry as u64, Purpose::Crop);
         (rng.below((w - ow + 1) as usize) as u32, rng.below((h - oh + 1) as usize) as u32)
-    });
-    if let Some((left, top)) = crop_at {
-        for f in &mut frames {
-            *f = f.crop(left, top, ow, oh);
-        }
-        intrinsics[2] -= left as f64;
-        intrinsics[3] -= top as f64;
-    }
-    // The mixer: a translation as the depth input, label = its target condition.
-    let available: Vec<Condition> = s.translations.keys().copied().collect();
-    let translated = cfg.mix.and_then(|m| m.draw(seed, epoch, entry as u64, &available));
-    let mut depth_input = match translated {
-        Some(c) => {
-            let rel = &s.translations[&c];
-            let path = manifest.resolve(rel);
-            let (tw, th) = image::image_dimensions(&path).map_err(|e| LoaderError::Load {
-                id: s.id.clone(),
-                source: LoadError::Decode { path: path.display().to_string(), cause: e.to_string() },
-            })?;
-            // A translation at the source size gets the same crop; one at another size (e.g. the
-            // network size) is taken whole.
-            let crop = if (tw, th) == (sw, sh) { cfg.crop } else { Crop::default() };
-            augment::load(&path, &crop, w, h)
-                .map_err(|source| LoaderError::Load { id: s.id.clone(), source })?
-                .0
-        }
-        None => frames[0].clone(),
-    };
-    if let (Some((left, top)), Some(_)) = (crop_at, translated) {
-        depth_input = depth_input.crop(left, top, ow, oh);
-    }
-    let depth_condition = translated.unwrap_or(s.condition);
-    let mut teacher_input = frames[0].clone();
-    let mut pose_inputs = frames.clone();
+    })
+}
+
+/// The translation of sample `s` into condition `c`, at the network size; `source` is the size
+/// of the sample's own image.
+fn load_translation(
+    manifest: &Manifest,
+    cfg: &LoaderConfig,
+    s: &Sample,
+    c: Condition,
+    source: (u32, u32),
+) -> Result<Planar, LoaderError> {
+    let rel = &s.translations[&c];
+    let path = manifest.resolve(rel);
+    let (tw, th) = image::image_dimensions(&path).map_err(|e| LoaderError::Load {
+        id: s.id.clone(),
+        source: LoadError::Decode { path: path.display().to_string(), cause: e.to_string() },
+    })?;
+    // A translation at the source size gets the same crop; one at another size (e.g. the
+    // network size) is taken whole.
+    let crop = if (tw, th) == source { cfg.crop } else { Crop::default() };
+    Ok(augment::load(&path, &crop, cfg.width, cfg.height)
+        .map_err(|source| LoaderError::Load { id: s.id.clone(), source })?
+        .0)
+}
+
+/// Applies the sample's colour jitter to the depth input and the pose inputs, and (with the
+/// noise's probability) one noise field per frame, the keyframe's to the depth input too;
+/// returns whether the inputs were noised.
+fn jitter_and_noise(
+    cfg: &LoaderConfig,
+    seed: u64,
+    epoch: u64,
+    entry: usize,
+    depth_input: &mut Planar,
+    pose_inputs: &mut [Planar],
+) -> bool {
     if let Some(jc) = &cfg.jitter {
         let jitter = Jitter::draw(jc, &mut SampleRng::new(seed, epoch, entry as u64, Purpose::Jitter));
-        jitter.apply_with(&mut depth_input, cfg.arithmetic);
-        for p in &mut pose_inputs {
+        jitter.apply_with(depth_input, cfg.arithmetic);
+        for p in pose_inputs.iter_mut() {
             jitter.apply_with(p, cfg.arithmetic);
         }
     }
@@ -412,66 +479,71 @@ fn load_item(
         for (f, p) in pose_inputs.iter_mut().enumerate() {
             let field = augment::noise_field(cfg.noise.kind, p.data.len(), &mut noise_rng);
             if f == 0 {
-                augment::add_noise_with(&mut depth_input, &field, cfg.arithmetic);
+                augment::add_noise_with(depth_input, &field, cfg.arithmetic);
             }
             augment::add_noise_with(p, &field, cfg.arithmetic);
         }
     }
-    let flipped = cfg.flip_probability > 0.0
-        && SampleRng::new(seed, epoch, entry as u64, Purpose::Flip).uniform() < cfg.flip_probability;
-    let mut depth = None;
-    if cfg.depth {
-        let rel = s.depth.as_ref().ok_or_else(|| LoaderError::Sample {
-            id: s.id.clone(),
-            what: "has no depth ground truth".into(),
-        })?;
-        let path = manifest.resolve(rel);
-        let (dw, dh, d) = crate::depth_png::read(&path).map_err(|e| LoaderError::Load {
-            id: s.id.clone(),
-            source: LoadError::Decode { path: path.display().to_string(), cause: e.to_string() },
-        })?;
-        let mut full = transform_sparse_depth(&d, (dw, dh), (sw, sh), rect, w, h);
-        if let Some((left, top)) = crop_at {
-            full = (top..top + oh)
-                .flat_map(|y| full[(y * w + left) as usize..(y * w + left + ow) as usize].to_vec())
-                .collect();
-        }
-        depth = Some(full);
-    }
-    if flipped {
-        for img in
-            frames.iter_mut().chain(pose_inputs.iter_mut()).chain([&mut depth_input, &mut teacher_input])
-        {
-            img.flip_horizontal();
-        }
-        if let Some(d) = &mut depth {
-            for row in d.chunks_exact_mut(ow as usize) {
-                row.reverse();
-            }
-        }
-        intrinsics = augment::flip_intrinsics(intrinsics, ow);
-    }
-    cfg.normalization.apply(&mut depth_input.data, depth_condition);
-    cfg.normalization.apply(&mut teacher_input.data, s.condition);
-    for p in &mut pose_inputs {
-        cfg.normalization.apply(&mut p.data, s.condition);
-    }
-    Ok(Item {
-        index,
+    noised
+}
+
+/// The sparse ground truth of sample `s` at the network size: mapped through the crop `rect` of
+/// the `source`-sized image and the resize, then cut at the random crop `crop_at`.
+fn load_depth(
+    manifest: &Manifest,
+    cfg: &LoaderConfig,
+    s: &Sample,
+    source: (u32, u32),
+    rect: (u32, u32, u32, u32),
+    crop_at: Option<(u32, u32)>,
+) -> Result<Vec<f32>, LoaderError> {
+    let (w, h) = (cfg.width, cfg.height);
+    let (oh, ow) = cfg.output_size();
+    let rel = s
+        .depth
+        .as_ref()
+        .ok_or_else(|| LoaderError::Sample { id: s.id.clone(), what: "has no depth ground truth".into() })?;
+    let path = manifest.resolve(rel);
+    let (dw, dh, d) = crate::depth_png::read(&path).map_err(|e| LoaderError::Load {
         id: s.id.clone(),
-        color: frames,
-        depth_input,
-        pose_inputs,
-        teacher_input,
-        intrinsics,
-        translation: [s.translation_prev.unwrap_or(f64::NAN), s.translation_next.unwrap_or(f64::NAN)],
-        depth,
-        condition: s.condition,
-        depth_condition,
-        translated,
-        flipped,
-        noised,
-    })
+        source: LoadError::Decode { path: path.display().to_string(), cause: e.to_string() },
+    })?;
+    let mut full = transform_sparse_depth(&d, (dw, dh), source, rect, w, h);
+    if let Some((left, top)) = crop_at {
+        full = (top..top + oh)
+            .flat_map(|y| full[(y * w + left) as usize..(y * w + left + ow) as usize].to_vec())
+            .collect();
+    }
+    Ok(full)
+}
+
+/// Flips every image of `item`, its depth map and its intrinsics horizontally (`width`: the
+/// images' width).
+fn flip_item(item: &mut Item, width: u32) {
+    for img in item
+        .color
+        .iter_mut()
+        .chain(item.pose_inputs.iter_mut())
+        .chain([&mut item.depth_input, &mut item.teacher_input])
+    {
+        img.flip_horizontal();
+    }
+    if let Some(d) = &mut item.depth {
+        for row in d.chunks_exact_mut(width as usize) {
+            row.reverse();
+        }
+    }
+    item.intrinsics = augment::flip_intrinsics(item.intrinsics, width);
+}
+
+/// Normalizes the network inputs of `item`: the depth input by its (target) condition, the
+/// teacher and pose inputs by the sample's own.
+fn normalize_item(item: &mut Item, normalization: &Normalization) {
+    normalization.apply(&mut item.depth_input.data, item.depth_condition);
+    normalization.apply(&mut item.teacher_input.data, item.condition);
+    for p in &mut item.pose_inputs {
+        normalization.apply(&mut p.data, item.condition);
+    }
 }
 
 fn stack(images: &[&Planar], channels: i64, h: i64, w: i64) -> Tensor {

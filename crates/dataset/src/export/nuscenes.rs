@@ -22,7 +22,7 @@ use crate::real::nuscenes::{
     CalibratedSensor, EgoPose, Log, SampleData, SampleRecord, Scene, Sensor, CAMERA, LIDAR,
 };
 use crate::real::{read_rgb, write_file, Rigid};
-use crate::synth::{camera::Camera, image_path, lidar, lidar_path, Sequence, Split};
+use crate::synth::{camera::Camera, image_path, lidar, lidar_path, Sequence, Split, SynthConfig};
 use crate::Condition;
 use anyhow::{bail, Context};
 use rayon::prelude::*;
@@ -139,6 +139,344 @@ fn point_cloud(returns: &[lidar::Return], image: &image::RgbImage, cam_to_lidar:
     (bytes, returns.len())
 }
 
+/// The world's splits in export order: (world split, condition, official split).
+fn plan() -> Vec<(Split, Condition, &'static str)> {
+    let mut plan: Vec<(Split, Condition, &str)> = vec![(Split::Train, Condition::DayClear, "train")];
+    for c in [Condition::Night, Condition::DayRain, Condition::NightRain] {
+        plan.push((Split::Gan(c), c, "train"));
+    }
+    for c in [Condition::DayClear, Condition::Night, Condition::DayRain, Condition::NightRain] {
+        plan.push((Split::Val, c, "val"));
+    }
+    plan
+}
+
+/// What every scene of an export shares: the world's seed and camera, the sensors' mounts and
+/// the key frame step.
+struct Rig {
+    seed: u64,
+    width: u32,
+    height: u32,
+    /// The world's image extension.
+    ext: &'static str,
+    cam_ego: Rigid,
+    lidar_ego: Rigid,
+    /// Every `every`-th frame is a key frame (2 Hz).
+    every: usize,
+    /// µs per frame.
+    frame_us: f64,
+}
+
+impl Rig {
+    /// The rig of a world of `seed` rendered with `cfg`.
+    fn new(seed: u64, cfg: &SynthConfig) -> Self {
+        let h = cfg.camera_height as f64;
+        Self {
+            seed,
+            width: cfg.width,
+            height: cfg.height,
+            ext: cfg.image_ext(),
+            cam_ego: camera_to_ego(h),
+            lidar_ego: lidar_to_ego(h),
+            every: (cfg.frame_rate / 2.0).round().max(1.0) as usize,
+            frame_us: 1e6 / cfg.frame_rate as f64,
+        }
+    }
+
+    /// The timestamp (µs) of frame `f` of scene `idx`.
+    fn timestamp(&self, idx: u64, f: usize) -> i64 {
+        BASE_TIMESTAMP + idx as i64 * SCENE_GAP + (f as f64 * self.frame_us).round() as i64
+    }
+}
+
+/// The frame whose sample a sweep `f` belongs to: the nearest key frame of `keys` (every
+/// `every`-th frame from 0); at equal distances, which an even `every` allows, the later one.
+fn nearest_key(keys: &[usize], every: usize, f: usize) -> usize {
+    keys[((f + every / 2) / every).min(keys.len() - 1)]
+}
+
+/// One frame's files to write: (scene index, frame, world image, camera file, lidar file).
+type Job = (usize, usize, String, String, String);
+
+/// The devkit's tables as the scenes fill them, the exported scenes, their sequences and the
+/// frame files to write.
+#[derive(Default)]
+struct Records {
+    sensors: Vec<Sensor>,
+    scenes: Vec<Scene>,
+    samples: Vec<SampleRecord>,
+    sample_data: Vec<SampleData>,
+    ego_poses: Vec<EgoPose>,
+    calibs: Vec<CalibratedSensor>,
+    logs: Vec<Log>,
+    exported: Vec<ExportedScene>,
+    /// The sequence of each exported scene.
+    sequences: Vec<Sequence>,
+    /// Its frames' files to write.
+    jobs: Vec<Job>,
+}
+
+/// What the frames of one scene share.
+struct SceneFrames<'s> {
+    /// The scene's index.
+    idx: u64,
+    seq: &'s Sequence,
+    split: Split,
+    condition: Condition,
+    /// Its key frames.
+    keys: Vec<usize>,
+    logfile: String,
+    /// The tokens of its CAM_FRONT and LIDAR_TOP calibrations.
+    calib_cam: String,
+    calib_lidar: String,
+}
+
+impl Records {
+    /// No scene yet; the two sensors.
+    fn new(seed: u64) -> Self {
+        let sensors = vec![
+            Sensor { token: token(seed, K_SENSOR, 0, 0), channel: CAMERA.into(), modality: "camera".into() },
+            Sensor { token: token(seed, K_SENSOR, 1, 0), channel: LIDAR.into(), modality: "lidar".into() },
+        ];
+        Self { sensors, ..Self::default() }
+    }
+
+    /// Adds sequence `seq` (of the world's `split`, in `condition`) as the scene `name` of the
+    /// `official` split: its log, scene, samples, calibrations and frames.
+    fn add_scene(
+        &mut self,
+        rig: &Rig,
+        (split, condition, official): (Split, Condition, &str),
+        seq: Sequence,
+        name: String,
+    ) {
+        let seed = rig.seed;
+        let idx = self.scenes.len() as u64;
+        let n = seq.cameras.len();
+        let keys: Vec<usize> = (0..n).step_by(rig.every).collect();
+        let (log_token, logfile) = self.add_log(seed, idx);
+        let scene_token = token(seed, K_SCENE, idx, 0);
+        let sample_tok = |f: usize| token(seed, K_SAMPLE, idx, f as u64);
+        self.scenes.push(Scene {
+            token: scene_token.clone(),
+            log_token,
+            nbr_samples: keys.len() as u32,
+            first_sample_token: sample_tok(keys[0]),
+            last_sample_token: sample_tok(*keys.last().expect("a sequence has frames")),
+            name: name.clone(),
+            description: description(condition),
+        });
+        for (j, &f) in keys.iter().enumerate() {
+            self.samples.push(SampleRecord {
+                token: sample_tok(f),
+                timestamp: rig.timestamp(idx, f),
+                prev: if j > 0 { sample_tok(keys[j - 1]) } else { String::new() },
+                next: keys.get(j + 1).map(|&g| sample_tok(g)).unwrap_or_default(),
+                scene_token: scene_token.clone(),
+            });
+        }
+        let (calib_cam, calib_lidar) = self.add_calibrations(rig, idx, &seq.cameras[0]);
+        let scene = SceneFrames { idx, seq: &seq, split, condition, keys, logfile, calib_cam, calib_lidar };
+        let frames = (0..n).map(|f| self.add_frame(rig, &scene, f)).collect();
+        self.exported.push(ExportedScene {
+            name,
+            split: official.into(),
+            world_split: split.name(),
+            sequence: seq.name.clone(),
+            condition,
+            frames,
+        });
+        self.sequences.push(seq);
+    }
+
+    /// Adds the log of scene `idx`: its token and logfile.
+    fn add_log(&mut self, seed: u64, idx: u64) -> (String, String) {
+        let log_token = token(seed, K_LOG, idx, 0);
+        let logfile = format!("n015-2018-07-24-{:02}-{:02}-45+0800", (idx / 60) % 24, idx % 60);
+        self.logs.push(Log {
+            token: log_token.clone(),
+            logfile: logfile.clone(),
+            vehicle: "n015".into(),
+            date_captured: "2018-07-24".into(),
+            location: "singapore-onenorth".into(),
+        });
+        (log_token, logfile)
+    }
+
+    /// Adds the CAM_FRONT (intrinsics of `cam`) and LIDAR_TOP calibrations of scene `idx`:
+    /// their tokens.
+    fn add_calibrations(&mut self, rig: &Rig, idx: u64, cam: &Camera) -> (String, String) {
+        let seed = rig.seed;
+        let (calib_cam, calib_lidar) = (token(seed, K_CALIB_CAM, idx, 0), token(seed, K_CALIB_LIDAR, idx, 0));
+        let k = cfg_k(cam);
+        self.calibs.push(CalibratedSensor {
+            token: calib_cam.clone(),
+            sensor_token: self.sensors[0].token.clone(),
+            translation: rig.cam_ego.t,
+            rotation: rig.cam_ego.quaternion(),
+            camera_intrinsic: vec![vec![k[0], 0.0, k[2]], vec![0.0, k[1], k[3]], vec![0.0, 0.0, 1.0]],
+        });
+        self.calibs.push(CalibratedSensor {
+            token: calib_lidar.clone(),
+            sensor_token: self.sensors[1].token.clone(),
+            translation: rig.lidar_ego.t,
+            rotation: rig.lidar_ego.quaternion(),
+            camera_intrinsic: Vec::new(),
+        });
+        (calib_cam, calib_lidar)
+    }
+
+    /// Adds frame `f` of `scene`: a CAM_FRONT and a LIDAR_TOP sample_data, each with its ego
+    /// pose, and the frame's files to write.
+    fn add_frame(&mut self, rig: &Rig, scene: &SceneFrames, f: usize) -> ExportedFrame {
+        let SceneFrames { idx, seq, split, condition, ref keys, ref logfile, ref calib_cam, ref calib_lidar } =
+            *scene;
+        let seed = rig.seed;
+        let n = seq.cameras.len();
+        let key_frame = f.is_multiple_of(rig.every);
+        let folder = if key_frame { "samples" } else { "sweeps" };
+        let t = rig.timestamp(idx, f);
+        let camera_file = format!("{folder}/{CAMERA}/{logfile}__{CAMERA}__{t}.jpg");
+        let lidar_file = format!("{folder}/{LIDAR}/{logfile}__{LIDAR}__{t}.pcd.bin");
+        let nearest = nearest_key(keys, rig.every, f);
+        let ego = camera_to_global(&seq.cameras[f]).compose(&rig.cam_ego.inverse());
+        for (sd_kind, ego_kind, calib, file, format, (w, hh)) in [
+            (K_SD_CAM, K_EGO_CAM, calib_cam, &camera_file, "jpg", (rig.width, rig.height)),
+            (K_SD_LIDAR, K_EGO_LIDAR, calib_lidar, &lidar_file, "pcd", (0, 0)),
+        ] {
+            let ego_token = token(seed, ego_kind, idx, f as u64);
+            self.ego_poses.push(EgoPose {
+                token: ego_token.clone(),
+                timestamp: t,
+                rotation: ego.quaternion(),
+                translation: ego.t,
+            });
+            let sd_tok = |g: usize| token(seed, sd_kind, idx, g as u64);
+            self.sample_data.push(SampleData {
+                token: sd_tok(f),
+                sample_token: token(seed, K_SAMPLE, idx, nearest as u64),
+                ego_pose_token: ego_token,
+                calibrated_sensor_token: calib.clone(),
+                timestamp: t,
+                fileformat: format.into(),
+                is_key_frame: key_frame,
+                height: hh,
+                width: w,
+                filename: file.clone(),
+                prev: if f > 0 { sd_tok(f - 1) } else { String::new() },
+                next: if f + 1 < n { sd_tok(f + 1) } else { String::new() },
+            });
+        }
+        let world_image = image_path(split, condition, &seq.name, f, rig.ext);
+        let world_lidar = lidar_path(split, condition, &seq.name, f);
+        self.jobs.push((
+            self.exported.len(),
+            f,
+            world_image.clone(),
+            camera_file.clone(),
+            lidar_file.clone(),
+        ));
+        ExportedFrame {
+            world_image,
+            world_lidar,
+            camera: camera_file,
+            lidar: lidar_file,
+            key_frame,
+            timestamp: t,
+            points: 0,
+        }
+    }
+
+    /// Writes every frame's camera image and LiDAR point cloud into `out`, in parallel, records
+    /// each frame's point count and returns their total.
+    fn write_frames(&mut self, world_dir: &Path, out: &Path, rig: &Rig) -> anyhow::Result<usize> {
+        let cam_to_lidar = rig.lidar_ego.inverse().compose(&rig.cam_ego);
+        // The files, in parallel.
+        let counts: Vec<anyhow::Result<(usize, usize, usize)>> = self
+            .jobs
+            .par_iter()
+            .map(|(s, f, world_image, camera_file, lidar_file)| {
+                let src = world_dir.join(world_image);
+                let img = read_rgb(&src)?;
+                let dst = out.join(camera_file);
+                if rig.ext == "jpg" {
+                    let bytes = std::fs::read(&src).with_context(|| format!("reading {}", src.display()))?;
+                    write_file(&dst, &bytes)?;
+                } else {
+                    write_file(&dst, &crate::real::encode_rgb(&img, true, 95)?)?;
+                }
+                // The world's own LiDAR returns of this frame (in the scene's condition), as the
+                // world's LiDAR map was made from them.
+                let seq = &self.sequences[*s];
+                let returns = lidar::scan(
+                    &seq.world,
+                    &seq.cameras[*f],
+                    &seq.look,
+                    self.exported[*s].condition,
+                    seq.frame_seed(*f),
+                    &seq.rain_lidar,
+                );
+                let (bytes, n) = point_cloud(&returns, &img, &cam_to_lidar);
+                write_file(&out.join(lidar_file), &bytes)?;
+                Ok((*s, *f, n))
+            })
+            .collect();
+        let mut points = 0;
+        for c in counts {
+            let (s, f, n) = c?;
+            self.exported[s].frames[f].points = n;
+            points += n;
+        }
+        Ok(points)
+    }
+
+    /// Writes the 13 tables into `out/VERSION/`, and the blank map mask the map table names.
+    fn write_tables(&self, out: &Path, version: &str, seed: u64) -> anyhow::Result<()> {
+        let tables = out.join(version);
+        let write_table = |name: &str, value: &dyn erased::Table| -> anyhow::Result<()> {
+            write_file(&tables.join(format!("{name}.json")), &value.json())
+        };
+        let map_file = format!("maps/{}.png", token(seed, K_MAP, 0, 0));
+        let map = serde_json::json!([{
+            "token": token(seed, K_MAP, 0, 0),
+            "log_tokens": self.logs.iter().map(|l| l.token.clone()).collect::<Vec<_>>(),
+            "category": "semantic_prior",
+            "filename": map_file,
+        }]);
+        // The devkit's `NuScenes()` asserts that every map's mask file exists: a blank semantic prior.
+        let mut mask = std::io::Cursor::new(Vec::new());
+        image::GrayImage::new(16, 16).write_to(&mut mask, image::ImageFormat::Png)?;
+        write_file(&out.join(&map_file), mask.get_ref())?;
+        let empty: Vec<serde_json::Value> = Vec::new();
+        write_table("scene", &self.scenes)?;
+        write_table("sample", &self.samples)?;
+        write_table("sample_data", &self.sample_data)?;
+        write_table("ego_pose", &self.ego_poses)?;
+        write_table("calibrated_sensor", &self.calibs)?;
+        write_table("sensor", &self.sensors)?;
+        write_table("log", &self.logs)?;
+        write_table("map", &map)?;
+        for name in ["attribute", "category", "instance", "sample_annotation", "visibility"] {
+            write_table(name, &empty)?;
+        }
+        Ok(())
+    }
+}
+
+/// The next unused name of the `official` split's list `names` (`used` of them are taken); an
+/// error when `version` has too few.
+fn scene_name(names: &[String], used: &mut usize, official: &str, version: &str) -> anyhow::Result<String> {
+    let name = names.get(*used).cloned().with_context(|| {
+        format!(
+            "the world has more {official} scenes than nuScenes {version} has names for ({}); \
+             export as v1.0-trainval",
+            names.len()
+        )
+    })?;
+    *used += 1;
+    Ok(name)
+}
+
 /// Writes the world at `world_dir` into `out` as nuScenes `version` (`v1.0-trainval` or
 /// `v1.0-mini`; the mini has room for 8 train and 2 val scenes).
 pub fn export(world_dir: &Path, out: &Path, version: &str) -> anyhow::Result<Export> {
@@ -151,237 +489,37 @@ pub fn export(world_dir: &Path, out: &Path, version: &str) -> anyhow::Result<Exp
         ),
         v => bail!("unknown nuScenes version '{v}': use v1.0-trainval or v1.0-mini"),
     };
-    let cfg = &world.config;
-    let ext = cfg.image_ext();
-    let mut plan: Vec<(Split, Condition, &str)> = vec![(Split::Train, Condition::DayClear, "train")];
-    for c in [Condition::Night, Condition::DayRain, Condition::NightRain] {
-        plan.push((Split::Gan(c), c, "train"));
-    }
-    for c in [Condition::DayClear, Condition::Night, Condition::DayRain, Condition::NightRain] {
-        plan.push((Split::Val, c, "val"));
-    }
+    let plan = plan();
     claim_empty(out)?;
-    let seed = world.seed;
-    let h = cfg.camera_height as f64;
-    let (cam_ego, lidar_ego) = (camera_to_ego(h), lidar_to_ego(h));
-    let cam_to_lidar = lidar_ego.inverse().compose(&cam_ego);
-    let every = (cfg.frame_rate / 2.0).round().max(1.0) as usize;
-    let frame_us = 1e6 / cfg.frame_rate as f64;
-
-    let sensors = vec![
-        Sensor { token: token(seed, K_SENSOR, 0, 0), channel: CAMERA.into(), modality: "camera".into() },
-        Sensor { token: token(seed, K_SENSOR, 1, 0), channel: LIDAR.into(), modality: "lidar".into() },
-    ];
-    let mut scenes = Vec::new();
-    let mut samples = Vec::new();
-    let mut sample_data = Vec::new();
-    let mut ego_poses = Vec::new();
-    let mut calibs = Vec::new();
-    let mut logs = Vec::new();
-    let mut exported = Vec::new();
+    let rig = Rig::new(world.seed, &world.config);
+    let mut records = Records::new(world.seed);
     let (mut n_train, mut n_val) = (0usize, 0usize);
-    // The sequence of each exported scene, and its frames' files to write:
-    // (scene index, frame, world image, camera file, lidar file).
-    let mut sequences: Vec<Sequence> = Vec::new();
-    let mut jobs: Vec<(usize, usize, String, String, String)> = Vec::new();
-    for (split, condition, official) in plan {
+    for entry in plan {
+        let (split, _, official) = entry;
         for seq in world.sequences(split) {
-            let idx = scenes.len() as u64;
-            let names = if official == "train" { &train_names } else { &val_names };
-            let counter = if official == "train" { &mut n_train } else { &mut n_val };
-            let name = names.get(*counter).cloned().with_context(|| {
-                format!(
-                    "the world has more {official} scenes than nuScenes {version} has names for ({}); \
-                     export as v1.0-trainval",
-                    names.len()
-                )
-            })?;
-            *counter += 1;
-            let n = seq.cameras.len();
-            let keys: Vec<usize> = (0..n).step_by(every).collect();
-            let log_token = token(seed, K_LOG, idx, 0);
-            let logfile = format!("n015-2018-07-24-{:02}-{:02}-45+0800", (idx / 60) % 24, idx % 60);
-            logs.push(Log {
-                token: log_token.clone(),
-                logfile: logfile.clone(),
-                vehicle: "n015".into(),
-                date_captured: "2018-07-24".into(),
-                location: "singapore-onenorth".into(),
-            });
-            let scene_token = token(seed, K_SCENE, idx, 0);
-            let sample_tok = |f: usize| token(seed, K_SAMPLE, idx, f as u64);
-            scenes.push(Scene {
-                token: scene_token.clone(),
-                log_token,
-                nbr_samples: keys.len() as u32,
-                first_sample_token: sample_tok(keys[0]),
-                last_sample_token: sample_tok(*keys.last().expect("a sequence has frames")),
-                name: name.clone(),
-                description: description(condition),
-            });
-            let ts =
-                |f: usize| BASE_TIMESTAMP + idx as i64 * SCENE_GAP + (f as f64 * frame_us).round() as i64;
-            for (j, &f) in keys.iter().enumerate() {
-                samples.push(SampleRecord {
-                    token: sample_tok(f),
-                    timestamp: ts(f),
-                    prev: if j > 0 { sample_tok(keys[j - 1]) } else { String::new() },
-                    next: keys.get(j + 1).map(|&g| sample_tok(g)).unwrap_or_default(),
-                    scene_token: scene_token.clone(),
-                });
-            }
-            let (calib_cam, calib_lidar) =
-                (token(seed, K_CALIB_CAM, idx, 0), token(seed, K_CALIB_LIDAR, idx, 0));
-            let k = cfg_k(&seq.cameras[0]);
-            calibs.push(CalibratedSensor {
-                token: calib_cam.clone(),
-                sensor_token: sensors[0].token.clone(),
-                translation: cam_ego.t,
-                rotation: cam_ego.quaternion(),
-                camera_intrinsic: vec![vec![k[0], 0.0, k[2]], vec![0.0, k[1], k[3]], vec![0.0, 0.0, 1.0]],
-            });
-            calibs.push(CalibratedSensor {
-                token: calib_lidar.clone(),
-                sensor_token: sensors[1].token.clone(),
-                translation: lidar_ego.t,
-                rotation: lidar_ego.quaternion(),
-                camera_intrinsic: Vec::new(),
-            });
-            let mut frames = Vec::new();
-            for f in 0..n {
-                let key_frame = f % every == 0;
-                let folder = if key_frame { "samples" } else { "sweeps" };
-                let t = ts(f);
-                let camera_file = format!("{folder}/{CAMERA}/{logfile}__{CAMERA}__{t}.jpg");
-                let lidar_file = format!("{folder}/{LIDAR}/{logfile}__{LIDAR}__{t}.pcd.bin");
-                // A sweep belongs to the nearest key frame's sample (ties: the earlier).
-                let nearest = keys[((f + every / 2) / every).min(keys.len() - 1)];
-                let ego = camera_to_global(&seq.cameras[f]).compose(&cam_ego.inverse());
-                for (sd_kind, ego_kind, calib, file, format, (w, hh)) in [
-                    (K_SD_CAM, K_EGO_CAM, &calib_cam, &camera_file, "jpg", (cfg.width, cfg.height)),
-                    (K_SD_LIDAR, K_EGO_LIDAR, &calib_lidar, &lidar_file, "pcd", (0, 0)),
-                ] {
-                    let ego_token = token(seed, ego_kind, idx, f as u64);
-                    ego_poses.push(EgoPose {
-                        token: ego_token.clone(),
-                        timestamp: t,
-                        rotation: ego.quaternion(),
-                        translation: ego.t,
-                    });
-                    let sd_tok = |g: usize| token(seed, sd_kind, idx, g as u64);
-                    sample_data.push(SampleData {
-                        token: sd_tok(f),
-                        sample_token: sample_tok(nearest),
-                        ego_pose_token: ego_token,
-                        calibrated_sensor_token: calib.clone(),
-                        timestamp: t,
-                        fileformat: format.into(),
-                        is_key_frame: key_frame,
-                        height: hh,
-                        width: w,
-                        filename: file.clone(),
-                        prev: if f > 0 { sd_tok(f - 1) } else { String::new() },
-                        next: if f + 1 < n { sd_tok(f + 1) } else { String::new() },
-                    });
-                }
-                let world_image = image_path(split, condition, &seq.name, f, ext);
-                let world_lidar = lidar_path(split, condition, &seq.name, f);
-                jobs.push((exported.len(), f, world_image.clone(), camera_file.clone(), lidar_file.clone()));
-                frames.push(ExportedFrame {
-                    world_image,
-                    world_lidar,
-                    camera: camera_file,
-                    lidar: lidar_file,
-                    key_frame,
-                    timestamp: t,
-                    points: 0,
-                });
-            }
-            exported.push(ExportedScene {
-                name,
-                split: official.into(),
-                world_split: split.name(),
-                sequence: seq.name.clone(),
-                condition,
-                frames,
-            });
-            sequences.push(seq);
+            let name = if official == "train" {
+                scene_name(&train_names, &mut n_train, official, version)?
+            } else {
+                scene_name(&val_names, &mut n_val, official, version)?
+            };
+            records.add_scene(&rig, entry, seq, name);
         }
     }
-    if exported.is_empty() {
+    if records.exported.is_empty() {
         bail!("{} holds no train, GAN or val sequences to export", world_dir.display());
     }
-    // The files, in parallel.
-    let counts: Vec<anyhow::Result<(usize, usize, usize)>> = jobs
-        .par_iter()
-        .map(|(s, f, world_image, camera_file, lidar_file)| {
-            let src = world_dir.join(world_image);
-            let img = read_rgb(&src)?;
-            let dst = out.join(camera_file);
-            if ext == "jpg" {
-                let bytes = std::fs::read(&src).with_context(|| format!("reading {}", src.display()))?;
-                write_file(&dst, &bytes)?;
-            } else {
-                write_file(&dst, &crate::real::encode_rgb(&img, true, 95)?)?;
-            }
-            // The world's own LiDAR returns of this frame (in the scene's condition), as the
-            // world's LiDAR map was made from them.
-            let seq = &sequences[*s];
-            let returns = lidar::scan(
-                &seq.world,
-                &seq.cameras[*f],
-                &seq.look,
-                exported[*s].condition,
-                seq.frame_seed(*f),
-                &seq.rain_lidar,
-            );
-            let (bytes, n) = point_cloud(&returns, &img, &cam_to_lidar);
-            write_file(&out.join(lidar_file), &bytes)?;
-            Ok((*s, *f, n))
-        })
-        .collect();
-    let mut points = 0;
-    for c in counts {
-        let (s, f, n) = c?;
-        exported[s].frames[f].points = n;
-        points += n;
-    }
-    let tables = out.join(version);
-    let write_table = |name: &str, value: &dyn erased::Table| -> anyhow::Result<()> {
-        write_file(&tables.join(format!("{name}.json")), &value.json())
-    };
-    let map_file = format!("maps/{}.png", token(seed, K_MAP, 0, 0));
-    let map = serde_json::json!([{
-        "token": token(seed, K_MAP, 0, 0),
-        "log_tokens": logs.iter().map(|l| l.token.clone()).collect::<Vec<_>>(),
-        "category": "semantic_prior",
-        "filename": map_file,
-    }]);
-    // The devkit's `NuScenes()` asserts that every map's mask file exists: a blank semantic prior.
-    let mut mask = std::io::Cursor::new(Vec::new());
-    image::GrayImage::new(16, 16).write_to(&mut mask, image::ImageFormat::Png)?;
-    write_file(&out.join(&map_file), mask.get_ref())?;
-    let empty: Vec<serde_json::Value> = Vec::new();
-    write_table("scene", &scenes)?;
-    write_table("sample", &samples)?;
-    write_table("sample_data", &sample_data)?;
-    write_table("ego_pose", &ego_poses)?;
-    write_table("calibrated_sensor", &calibs)?;
-    write_table("sensor", &sensors)?;
-    write_table("log", &logs)?;
-    write_table("map", &map)?;
-    for name in ["attribute", "category", "instance", "sample_annotation", "visibility"] {
-        write_table(name, &empty)?;
-    }
+    let points = records.write_frames(world_dir, out, &rig)?;
+    records.write_tables(out, version, world.seed)?;
     Ok(Export {
         version: version.into(),
-        scenes: exported,
-        sample_data: sample_data.len(),
+        sample_data: records.sample_data.len(),
+        scenes: records.exported,
         points,
         seconds: start.elapsed().as_secs_f64(),
     })
 }
 
+/// `[fx, fy, cx, cy]` of a world camera.
 fn cfg_k(cam: &Camera) -> [f64; 4] {
     [cam.fx, cam.fy, cam.cx, cam.cy].map(|v| v as f64)
 }
@@ -395,5 +533,21 @@ mod erased {
         fn json(&self) -> Vec<u8> {
             serde_json::to_vec_pretty(self).expect("tables serialize")
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_sweep_belongs_to_the_nearest_key_frame() {
+        // 12 frames, a key frame every 5th.
+        let keys = [0, 5, 10];
+        let owner: Vec<usize> = (0..12).map(|f| nearest_key(&keys, 5, f)).collect();
+        assert_eq!(owner, [0, 0, 0, 5, 5, 5, 5, 5, 10, 10, 10, 10]);
+        // An even step has ties (frame 2 lies 2 from key 0 and from key 4): the later wins.
+        let owner: Vec<usize> = (0..6).map(|f| nearest_key(&[0, 4], 4, f)).collect();
+        assert_eq!(owner, [0, 0, 4, 4, 4, 4]);
     }
 }

@@ -475,211 +475,350 @@ struct Processed {
     mean: f64,
 }
 
+/// One traversal's name, condition, camera model, extrinsics, timestamps and VO.
+struct Traversal {
+    name: String,
+    condition: Condition,
+    model: CameraModel,
+    g_camera_vehicle: Rigid,
+    g_vehicle_laser: Rigid,
+    /// `stereo.timestamps`.
+    stamps: Vec<i64>,
+    /// `lms_front.timestamps`.
+    scans: Vec<i64>,
+    vo: Trajectory,
+}
+
+/// Where a traversal's images and ground truth land: the intrinsics at the output size, the
+/// crop of the native image, and the ground truth's intrinsics and size.
+struct Geometry {
+    k: [f64; 4],
+    /// The bottom-cut rect of the native image.
+    rect: (u32, u32, u32, u32),
+    gt_k: [f64; 4],
+    gt_size: (u32, u32),
+    image_of_camera: Rigid,
+}
+
+impl Traversal {
+    /// Reads what the traversal `opts.root` and the SDK's `models/` and `extrinsics/` hold,
+    /// apart from the images and scans.
+    fn open(opts: &Options) -> anyhow::Result<Self> {
+        if !opts.root.is_dir() {
+            bail!(
+                "{} is not a folder: --root must be a traversal (stereo/left/, vo/, lms_front/)",
+                opts.root.display()
+            );
+        }
+        let name = opts
+            .root
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .with_context(|| format!("{}: the traversal folder needs a name", opts.root.display()))?;
+        let condition = match opts.condition {
+            Some(c) => c,
+            None => KNOWN_TRAVERSALS.iter().find(|(n, _)| *n == name).map(|k| k.1).with_context(|| {
+                format!("traversal {name} is not one of md4all's two; say its condition with --condition")
+            })?,
+        };
+        Ok(Self {
+            name,
+            condition,
+            model: CameraModel::read(&opts.models, CAMERA_MODEL)?,
+            g_camera_vehicle: read_extrinsics(&opts.extrinsics.join("stereo.txt"))?,
+            g_vehicle_laser: read_extrinsics(&opts.extrinsics.join("lms_front.txt"))?,
+            stamps: read_timestamps(&opts.root.join("stereo.timestamps"))?,
+            scans: read_timestamps(&opts.root.join("lms_front.timestamps"))?,
+            vo: Trajectory::read(&opts.root.join("vo/vo.csv"))?,
+        })
+    }
+
+    /// The indices (into `stamps`) of the keyframes: every image with a neighbour on both
+    /// sides, or those the split file names.
+    fn keyframes(&self, opts: &Options) -> anyhow::Result<Vec<usize>> {
+        let stamps = &self.stamps;
+        Ok(match &opts.split_file {
+            None => (1..stamps.len().saturating_sub(1)).collect(),
+            Some(f) => read_split_file(f, &self.name)?
+                .into_iter()
+                .map(|t| {
+                    let i = stamps.binary_search(&t).map_err(|_| {
+                        anyhow::anyhow!(
+                            "split file {}: timestamp {t} is not in {}",
+                            f.display(),
+                            opts.root.join("stereo.timestamps").display()
+                        )
+                    })?;
+                    if i == 0 || i + 1 == stamps.len() {
+                        bail!("split file {}: keyframe {t} has no neighbour on both sides", f.display());
+                    }
+                    Ok(i)
+                })
+                .collect::<anyhow::Result<_>>()?,
+        })
+    }
+
+    /// The image of timestamp `t`.
+    fn image_path(&self, opts: &Options, t: i64) -> PathBuf {
+        opts.root.join(format!("stereo/left/{t}.png"))
+    }
+
+    /// The VO pose at `t`; an error outside the trajectory.
+    fn pose(&self, opts: &Options, t: i64) -> anyhow::Result<Rigid> {
+        self.vo.at(t).with_context(|| {
+            format!("{}: timestamp {t} lies outside the VO trajectory", opts.root.join("vo/vo.csv").display())
+        })
+    }
+
+    /// The static filter (it needs no pixels): the keyframes with a translation of at least
+    /// `STATIC_TRANSLATION` to both neighbours, as `(index, to prev, to next)`; the others are
+    /// counted in `report`.
+    fn moving_triplets(
+        &self,
+        opts: &Options,
+        keyframes: &[usize],
+        report: &mut Report,
+    ) -> anyhow::Result<Vec<(usize, f64, f64)>> {
+        let stamps = &self.stamps;
+        let mut triplets = Vec::new();
+        for &i in keyframes {
+            let tk = self.pose(opts, stamps[i])?;
+            let dist = |j: usize| -> anyhow::Result<f64> {
+                let rel = tk.inverse().compose(&self.pose(opts, stamps[j])?);
+                Ok(rel.t.iter().map(|v| v * v).sum::<f64>().sqrt())
+            };
+            let (dp, dn) = (dist(i - 1)?, dist(i + 1)?);
+            if dp < STATIC_TRANSLATION || dn < STATIC_TRANSLATION {
+                report.dropped_static += 1;
+                continue;
+            }
+            triplets.push((i, dp, dn));
+        }
+        Ok(triplets)
+    }
+
+    /// Every image a triplet needs, processed once: demosaiced, undistorted, cut and resized
+    /// into `opts.out`, with its mean intensity.
+    fn process_images(
+        &self,
+        opts: &Options,
+        triplets: &[(usize, f64, f64)],
+    ) -> anyhow::Result<BTreeMap<usize, Processed>> {
+        let stamps = &self.stamps;
+        let needed: BTreeSet<usize> = triplets.iter().flat_map(|&(i, _, _)| [i - 1, i, i + 1]).collect();
+        let (h, w) = opts.size;
+        needed
+            .par_iter()
+            .map(|&j| -> anyhow::Result<(usize, Processed)> {
+                let src = self.image_path(opts, stamps[j]);
+                if !src.is_file() {
+                    bail!(
+                        "image {} (timestamp {} of stereo.timestamps) does not exist",
+                        src.display(),
+                        stamps[j]
+                    );
+                }
+                let img = load_image(&src, &self.model)?;
+                let rect = Crop { bottom: 0.2, ..Crop::default() }.rect(img.width(), img.height());
+                let rel = format!("images/{}/{}.png", self.name, stamps[j]);
+                let dst = opts.out.join(&rel);
+                write_resized(img, rect, w, h, &dst)?;
+                let out = crate::real::read_rgb(&dst)?;
+                let mean =
+                    out.as_raw().iter().map(|&v| v as f64).sum::<f64>() / out.as_raw().len() as f64 / 255.0;
+                Ok((j, Processed { rel, mean }))
+            })
+            .collect()
+    }
+
+    /// The intrinsics and sizes of the output, from the native size of the first keyframe's
+    /// image (of image 0 without keyframes).
+    fn geometry(&self, opts: &Options, keyframes: &[usize]) -> anyhow::Result<Geometry> {
+        let (h, w) = opts.size;
+        let model = &self.model;
+        let first = self.image_path(opts, self.stamps[keyframes.first().copied().unwrap_or(0)]);
+        let native = image::image_dimensions(first).with_context(|| {
+            format!("reading the size of the images in {}", opts.root.join("stereo/left").display())
+        })?;
+        let rect = Crop { bottom: 0.2, ..Crop::default() }.rect(native.0, native.1);
+        let k = scale_intrinsics(model.intrinsics(), rect, native, w, h, opts.intrinsics_scaling);
+        let image_of_camera = model.g_camera_image.inverse();
+        // Where the ground truth is projected: the native image (then cut to `rect`) or the output.
+        let (gt_k, gt_size) = match opts.gt_size {
+            GroundTruthSize::Native => (model.intrinsics(), native),
+            GroundTruthSize::Images => (k, (w, h)),
+        };
+        Ok(Geometry { k, rect, gt_k, gt_size, image_of_camera })
+    }
+
+    /// The LMS-front points around keyframe time `t` in the keyframe's camera (image frame), and
+    /// the number of scans read.
+    fn scan_points(&self, opts: &Options, geo: &Geometry, t: i64) -> anyhow::Result<(Vec<[f64; 3]>, usize)> {
+        let vo = &self.vo;
+        let window = scan_window(&self.scans, t);
+        // (the scan file to read, the time of its pose), as `ScanPoses` says.
+        let to_key = match opts.scan_poses {
+            ScanPoses::Interpolated => self.pose(opts, t)?.inverse(),
+            ScanPoses::Sdk => vo
+                .at_floor(t)
+                .with_context(|| {
+                    format!(
+                        "{}: timestamp {t} lies before the VO trajectory",
+                        opts.root.join("vo/vo.csv").display()
+                    )
+                })?
+                .inverse(),
+        };
+        let pairs = scan_schedule(window, t, opts.scan_poses);
+        let pose_at = |s: i64| match opts.scan_poses {
+            ScanPoses::Interpolated => vo.at(s),
+            ScanPoses::Sdk => vo.at_floor(s),
+        };
+        let mut points = Vec::new();
+        let mut used = 0;
+        for (k, &(file, at)) in pairs.iter().enumerate() {
+            let Some(ps) = pose_at(at) else { continue };
+            let path = opts.root.join(format!("lms_front/{file}.bin"));
+            // The SDK skips a scan file that does not exist; only the keyframe time's may be
+            // missing here, every listed scan must be read.
+            if opts.scan_poses == ScanPoses::Sdk && k == 0 && !path.is_file() {
+                continue;
+            }
+            used += 1;
+            let scan = read_scan(&path)?;
+            let laser_to_camera =
+                self.g_camera_vehicle.compose(&to_key.compose(&ps)).compose(&self.g_vehicle_laser);
+            // md4all stores the camera-frame cloud as float32 before projecting it.
+            points.extend(scan.iter().map(|p| {
+                let c = laser_to_camera.apply([p[0], p[1], 0.0]).map(|v| v as f32 as f64);
+                geo.image_of_camera.apply(c)
+            }));
+        }
+        Ok((points, used))
+    }
+
+    /// Projects `points` into the depth map of keyframe time `t` (cut to the images' rect at
+    /// the native size) and writes it: its path in the manifest.
+    fn write_depth(
+        &self,
+        opts: &Options,
+        geo: &Geometry,
+        points: &[[f64; 3]],
+        t: i64,
+    ) -> anyhow::Result<String> {
+        let mut depth = project(points, geo.gt_k, geo.gt_size.0, geo.gt_size.1, opts.rasterizer);
+        let (mut dw, mut dh) = geo.gt_size;
+        if opts.gt_size == GroundTruthSize::Native {
+            depth = cut(&depth, dw, geo.rect);
+            (dw, dh) = (geo.rect.2, geo.rect.3);
+        }
+        let rel = format!("depth/{}/{t}.png", self.name);
+        let path = opts.out.join(&rel);
+        if let Some(d) = path.parent() {
+            std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+        }
+        crate::depth_png::write(&path, dw, dh, &depth)
+            .with_context(|| format!("writing {}", path.display()))?;
+        Ok(rel)
+    }
+
+    /// Writes the ground truth of triplet `(i, dp, dn)` (keyframe index, translations to its
+    /// neighbours) and returns its manifest line and the number of scans used.
+    fn write_sample(
+        &self,
+        opts: &Options,
+        geo: &Geometry,
+        processed: &BTreeMap<usize, Processed>,
+        (i, dp, dn): (usize, f64, f64),
+    ) -> anyhow::Result<(Sample, usize)> {
+        let stamps = &self.stamps;
+        let t = stamps[i];
+        let (points, used) = self.scan_points(opts, geo, t)?;
+        let rel = self.write_depth(opts, geo, &points, t)?;
+        let dt = |j: usize| (stamps[j] - t).abs() as f64 * 1e-6;
+        let (h, w) = opts.size;
+        Ok((
+            Sample {
+                id: format!("{}/{t}", self.name),
+                sequence: self.name.clone(),
+                frame: i as u32,
+                timestamp: t as f64 * 1e-6,
+                condition: self.condition,
+                image: processed[&i].rel.clone(),
+                prev: Some(processed[&(i - 1)].rel.clone()),
+                next: Some(processed[&(i + 1)].rel.clone()),
+                width: w,
+                height: h,
+                intrinsics: geo.k,
+                translation_prev: Some(dp),
+                translation_next: Some(dn),
+                speed: Some(0.5 * (dp / dt(i - 1) + dn / dt(i + 1))),
+                pose: Some(self.pose(opts, t)?.matrix()),
+                depth: Some(rel),
+                dense_depth: None,
+                translations: BTreeMap::new(),
+            },
+            used,
+        ))
+    }
+}
+
+/// md4all's illumination filter: a keyframe of mean intensity `mean` (0–1) is kept when it is
+/// below `MAX_MEAN` and its neighbours' means `prev` and `next` differ from it by at most
+/// `MAX_MEAN_DIFFERENCE`.
+fn evenly_lit(mean: f64, prev: f64, next: f64) -> bool {
+    mean < MAX_MEAN
+        && (prev - mean).abs() <= MAX_MEAN_DIFFERENCE
+        && (next - mean).abs() <= MAX_MEAN_DIFFERENCE
+}
+
+/// The LMS scan times within `SCAN_WINDOW_US` of keyframe time `t` (`scans` sorted).
+fn scan_window(scans: &[i64], t: i64) -> &[i64] {
+    let lo = scans.partition_point(|&s| s < t - SCAN_WINDOW_US);
+    let hi = scans.partition_point(|&s| s <= t + SCAN_WINDOW_US);
+    &scans[lo..hi]
+}
+
+/// The scans of `window` (around keyframe time `t`) to read, as (the scan file to read, the
+/// time of its pose), as `ScanPoses` says.
+fn scan_schedule(window: &[i64], t: i64, poses: ScanPoses) -> Vec<(i64, i64)> {
+    match poses {
+        ScanPoses::Interpolated => window.iter().map(|&s| (s, s)).collect(),
+        ScanPoses::Sdk => {
+            let files = std::iter::once(t).chain(window.iter().copied());
+            files.zip(window.iter().copied()).collect()
+        }
+    }
+}
+
+/// The `rect` `(left, top, width, height)` of a row-major map `width` wide.
+fn cut(map: &[f32], width: u32, (l, top, cw, ch): (u32, u32, u32, u32)) -> Vec<f32> {
+    (top..top + ch)
+        .flat_map(|y| map[(y * width + l) as usize..(y * width + l + cw) as usize].to_vec())
+        .collect()
+}
+
 /// Reads the traversal and writes images, depth and `out/TRAVERSAL.jsonl`.
 pub fn read(opts: &Options) -> anyhow::Result<(Manifest, Report)> {
     let start = std::time::Instant::now();
-    if !opts.root.is_dir() {
-        bail!(
-            "{} is not a folder: --root must be a traversal (stereo/left/, vo/, lms_front/)",
-            opts.root.display()
-        );
-    }
-    let traversal = opts
-        .root
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .with_context(|| format!("{}: the traversal folder needs a name", opts.root.display()))?;
-    let condition = match opts.condition {
-        Some(c) => c,
-        None => KNOWN_TRAVERSALS.iter().find(|(n, _)| *n == traversal).map(|k| k.1).with_context(|| {
-            format!("traversal {traversal} is not one of md4all's two; say its condition with --condition")
-        })?,
-    };
-    let model = CameraModel::read(&opts.models, CAMERA_MODEL)?;
-    let g_camera_vehicle = read_extrinsics(&opts.extrinsics.join("stereo.txt"))?;
-    let g_vehicle_laser = read_extrinsics(&opts.extrinsics.join("lms_front.txt"))?;
-    let stamps = read_timestamps(&opts.root.join("stereo.timestamps"))?;
-    let scans = read_timestamps(&opts.root.join("lms_front.timestamps"))?;
-    let vo = Trajectory::read(&opts.root.join("vo/vo.csv"))?;
-    let keyframes: Vec<usize> = match &opts.split_file {
-        None => (1..stamps.len().saturating_sub(1)).collect(),
-        Some(f) => read_split_file(f, &traversal)?
-            .into_iter()
-            .map(|t| {
-                let i = stamps.binary_search(&t).map_err(|_| {
-                    anyhow::anyhow!(
-                        "split file {}: timestamp {t} is not in {}",
-                        f.display(),
-                        opts.root.join("stereo.timestamps").display()
-                    )
-                })?;
-                if i == 0 || i + 1 == stamps.len() {
-                    bail!("split file {}: keyframe {t} has no neighbour on both sides", f.display());
-                }
-                Ok(i)
-            })
-            .collect::<anyhow::Result<_>>()?,
-    };
-    let image_path = |t: i64| opts.root.join(format!("stereo/left/{t}.png"));
-    let pose = |t: i64| {
-        vo.at(t).with_context(|| {
-            format!("{}: timestamp {t} lies outside the VO trajectory", opts.root.join("vo/vo.csv").display())
-        })
-    };
-    // Static filter first (it needs no pixels).
+    let trav = Traversal::open(opts)?;
+    let keyframes = trav.keyframes(opts)?;
     let mut report = Report { candidates: keyframes.len(), ..Report::default() };
-    let mut triplets = Vec::new();
-    for &i in &keyframes {
-        let tk = pose(stamps[i])?;
-        let dist = |j: usize| -> anyhow::Result<f64> {
-            let rel = tk.inverse().compose(&pose(stamps[j])?);
-            Ok(rel.t.iter().map(|v| v * v).sum::<f64>().sqrt())
-        };
-        let (dp, dn) = (dist(i - 1)?, dist(i + 1)?);
-        if dp < STATIC_TRANSLATION || dn < STATIC_TRANSLATION {
-            report.dropped_static += 1;
-            continue;
-        }
-        triplets.push((i, dp, dn));
-    }
-    // Every image a triplet needs, processed once.
-    let needed: BTreeSet<usize> = triplets.iter().flat_map(|&(i, _, _)| [i - 1, i, i + 1]).collect();
-    let (h, w) = opts.size;
-    let processed: BTreeMap<usize, Processed> = needed
-        .par_iter()
-        .map(|&j| -> anyhow::Result<(usize, Processed)> {
-            let src = image_path(stamps[j]);
-            if !src.is_file() {
-                bail!(
-                    "image {} (timestamp {} of stereo.timestamps) does not exist",
-                    src.display(),
-                    stamps[j]
-                );
-            }
-            let img = load_image(&src, &model)?;
-            let rect = Crop { bottom: 0.2, ..Crop::default() }.rect(img.width(), img.height());
-            let rel = format!("images/{traversal}/{}.png", stamps[j]);
-            let dst = opts.out.join(&rel);
-            write_resized(img, rect, w, h, &dst)?;
-            let out = crate::real::read_rgb(&dst)?;
-            let mean =
-                out.as_raw().iter().map(|&v| v as f64).sum::<f64>() / out.as_raw().len() as f64 / 255.0;
-            Ok((j, Processed { rel, mean }))
-        })
-        .collect::<anyhow::Result<_>>()?;
-    let native = image::image_dimensions(image_path(stamps[keyframes.first().copied().unwrap_or(0)]))
-        .with_context(|| {
-            format!("reading the size of the images in {}", opts.root.join("stereo/left").display())
-        })?;
-    let rect = Crop { bottom: 0.2, ..Crop::default() }.rect(native.0, native.1);
-    let k = scale_intrinsics(model.intrinsics(), rect, native, w, h, opts.intrinsics_scaling);
-    let image_of_camera = model.g_camera_image.inverse();
-    // Where the ground truth is projected: the native image (then cut to `rect`) or the output.
-    let (gt_k, gt_size) = match opts.gt_size {
-        GroundTruthSize::Native => (model.intrinsics(), native),
-        GroundTruthSize::Images => (k, (w, h)),
-    };
+    let triplets = trav.moving_triplets(opts, &keyframes, &mut report)?;
+    let processed = trav.process_images(opts, &triplets)?;
+    let geo = trav.geometry(opts, &keyframes)?;
     let kept: Vec<&(usize, f64, f64)> = triplets
         .iter()
         .filter(|(i, _, _)| {
-            let m = processed[i].mean;
-            let ok = m < MAX_MEAN
-                && (processed[&(i - 1)].mean - m).abs() <= MAX_MEAN_DIFFERENCE
-                && (processed[&(i + 1)].mean - m).abs() <= MAX_MEAN_DIFFERENCE;
+            let ok = evenly_lit(processed[i].mean, processed[&(i - 1)].mean, processed[&(i + 1)].mean);
             if !ok {
                 report.dropped_illumination += 1;
             }
             ok
         })
         .collect();
-    let results: Vec<anyhow::Result<(Sample, usize)>> = kept
-        .par_iter()
-        .map(|&&(i, dp, dn)| {
-            let t = stamps[i];
-            let lo = scans.partition_point(|&s| s < t - SCAN_WINDOW_US);
-            let hi = scans.partition_point(|&s| s <= t + SCAN_WINDOW_US);
-            // (the scan file to read, the time of its pose), as `ScanPoses` says.
-            let (to_key, pairs): (Rigid, Vec<(i64, i64)>) = match opts.scan_poses {
-                ScanPoses::Interpolated => {
-                    (pose(t)?.inverse(), scans[lo..hi].iter().map(|&s| (s, s)).collect())
-                }
-                ScanPoses::Sdk => {
-                    let key = vo.at_floor(t).with_context(|| {
-                        format!(
-                            "{}: timestamp {t} lies before the VO trajectory",
-                            opts.root.join("vo/vo.csv").display()
-                        )
-                    })?;
-                    let files = std::iter::once(t).chain(scans[lo..hi].iter().copied());
-                    (key.inverse(), files.zip(scans[lo..hi].iter().copied()).collect())
-                }
-            };
-            let pose_at = |s: i64| match opts.scan_poses {
-                ScanPoses::Interpolated => vo.at(s),
-                ScanPoses::Sdk => vo.at_floor(s),
-            };
-            let mut points = Vec::new();
-            let mut used = 0;
-            for (k, &(file, at)) in pairs.iter().enumerate() {
-                let Some(ps) = pose_at(at) else { continue };
-                let path = opts.root.join(format!("lms_front/{file}.bin"));
-                // The SDK skips a scan file that does not exist; only the keyframe time's may be
-                // missing here, every listed scan must be read.
-                if opts.scan_poses == ScanPoses::Sdk && k == 0 && !path.is_file() {
-                    continue;
-                }
-                used += 1;
-                let scan = read_scan(&path)?;
-                let laser_to_camera =
-                    g_camera_vehicle.compose(&to_key.compose(&ps)).compose(&g_vehicle_laser);
-                // md4all stores the camera-frame cloud as float32 before projecting it.
-                points.extend(scan.iter().map(|p| {
-                    let c = laser_to_camera.apply([p[0], p[1], 0.0]).map(|v| v as f32 as f64);
-                    image_of_camera.apply(c)
-                }));
-            }
-            let mut depth = project(&points, gt_k, gt_size.0, gt_size.1, opts.rasterizer);
-            let (mut dw, mut dh) = gt_size;
-            if opts.gt_size == GroundTruthSize::Native {
-                let (l, top, cw, ch) = rect;
-                depth = (top..top + ch)
-                    .flat_map(|y| depth[(y * dw + l) as usize..(y * dw + l + cw) as usize].to_vec())
-                    .collect();
-                (dw, dh) = (cw, ch);
-            }
-            let rel = format!("depth/{traversal}/{t}.png");
-            let path = opts.out.join(&rel);
-            if let Some(d) = path.parent() {
-                std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
-            }
-            crate::depth_png::write(&path, dw, dh, &depth)
-                .with_context(|| format!("writing {}", path.display()))?;
-            let dt = |j: usize| (stamps[j] - t).abs() as f64 * 1e-6;
-            Ok((
-                Sample {
-                    id: format!("{traversal}/{t}"),
-                    sequence: traversal.clone(),
-                    frame: i as u32,
-                    timestamp: t as f64 * 1e-6,
-                    condition,
-                    image: processed[&i].rel.clone(),
-                    prev: Some(processed[&(i - 1)].rel.clone()),
-                    next: Some(processed[&(i + 1)].rel.clone()),
-                    width: w,
-                    height: h,
-                    intrinsics: k,
-                    translation_prev: Some(dp),
-                    translation_next: Some(dn),
-                    speed: Some(0.5 * (dp / dt(i - 1) + dn / dt(i + 1))),
-                    pose: Some(pose(t)?.matrix()),
-                    depth: Some(rel),
-                    dense_depth: None,
-                    translations: BTreeMap::new(),
-                },
-                used,
-            ))
-        })
-        .collect();
+    let results: Vec<anyhow::Result<(Sample, usize)>> =
+        kept.par_iter().map(|&&triplet| trav.write_sample(opts, &geo, &processed, triplet)).collect();
     let mut samples = Vec::new();
     for r in results {
         let (s, used) = r?;
@@ -688,7 +827,7 @@ pub fn read(opts: &Options) -> anyhow::Result<(Manifest, Report)> {
     }
     report.samples = samples.len();
     let manifest = Manifest { root: opts.out.clone(), samples };
-    let path = opts.out.join(format!("{traversal}.jsonl"));
+    let path = opts.out.join(format!("{}.jsonl", trav.name));
     manifest.write(&path)?;
     report.manifest = path.display().to_string();
     report.seconds = start.elapsed().as_secs_f64();
@@ -772,5 +911,34 @@ mod tests {
         assert!(vo.at(99).is_none() && vo.at(301).is_none());
         std::fs::write(&p, "h\n200,100,1,0,0,0,0,0\n300,250,1,0,0,0,0,0\n").unwrap();
         assert!(Trajectory::read(&p).unwrap_err().to_string().contains("vo.csv:3"));
+    }
+
+    #[test]
+    fn the_illumination_filter_drops_bright_and_flickering_triplets() {
+        assert!(evenly_lit(0.5, 0.52, 0.46));
+        assert!(!evenly_lit(0.9, 0.9, 0.9), "overexposed");
+        assert!(!evenly_lit(0.5, 0.56, 0.5), "the previous frame is brighter by 0.06");
+        assert!(!evenly_lit(0.5, 0.5, 0.44), "the next frame is darker by 0.06");
+    }
+
+    #[test]
+    fn scans_within_the_window_are_read_as_the_sdk_or_interpolated() {
+        let s = SCAN_WINDOW_US;
+        let scans = [0, 100, 100 + s, 200 + s, 101 + 2 * s];
+        let t = 100 + s;
+        assert_eq!(scan_window(&scans, t), [100, 100 + s, 200 + s]);
+        let window = [10, 20, 30];
+        assert_eq!(scan_schedule(&window, 15, ScanPoses::Interpolated), [(10, 10), (20, 20), (30, 30)]);
+        // The SDK reads the keyframe time's file with the first scan's pose, each scan with the
+        // next one's, and never the last.
+        assert_eq!(scan_schedule(&window, 15, ScanPoses::Sdk), [(15, 10), (10, 20), (20, 30)]);
+    }
+
+    #[test]
+    fn a_cut_keeps_the_rect_row_by_row() {
+        let map: Vec<f32> = (0..12).map(|v| v as f32).collect();
+        // 4 wide, 3 high; the 2×2 at (1, 1).
+        assert_eq!(cut(&map, 4, (1, 1, 2, 2)), [5.0, 6.0, 9.0, 10.0]);
+        assert_eq!(cut(&map, 4, (0, 0, 4, 1)), [0.0, 1.0, 2.0, 3.0]);
     }
 }

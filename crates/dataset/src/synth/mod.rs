@@ -515,15 +515,8 @@ fn claim(out: &Path, world: &WorldFile) -> Result<(), SynthError> {
     write_file(&wf, text.as_bytes())
 }
 
-/// Renders the whole world into `out`, split by split; `on_frame` is called after every frame
-/// (for a progress bar). Finished files are kept and skipped, so a killed run resumes.
-pub fn generate(
-    out: &Path,
-    cfg: &SynthConfig,
-    seed: u64,
-    on_frame: &(dyn Fn() + Sync),
-) -> Result<Vec<SplitReport>, SynthError> {
-    use rayon::prelude::*;
+/// Refuses a rain LiDAR whose false-far and dropout shares are not shares of the road's returns.
+fn check_rain_lidar(out: &Path, cfg: &SynthConfig) -> Result<(), SynthError> {
     let wet = cfg.rain_lidar;
     if !(wet.false_far >= 0.0 && wet.dropout >= 0.0 && wet.false_far + wet.dropout <= 1.0) {
         return Err(SynthError::Config {
@@ -535,95 +528,124 @@ pub fn generate(
             ),
         });
     }
-    let world = WorldFile { seed, config: cfg.clone() };
-    claim(out, &world)?;
-    let ext = cfg.image_ext();
+    Ok(())
+}
+
+/// The splits in the order `generate` renders them, with their sequence and frame counts.
+fn split_plan(cfg: &SynthConfig) -> Vec<(Split, u32, u32)> {
     let mut splits: Vec<(Split, u32, u32)> = vec![(Split::Train, cfg.train_sequences, cfg.train_frames)];
     for c in Condition::ADVERSE {
         splits.push((Split::Gan(c), cfg.gan_sequences, cfg.gan_frames));
     }
     splits.push((Split::Val, cfg.val_sequences, cfg.val_frames));
     splits.push((Split::Test, cfg.test_sequences, cfg.test_frames));
-    let mut reports = Vec::new();
-    let mut oracle_records = Vec::new();
-    for (split, n_seq, n_frames) in splits {
-        if n_seq == 0 || n_frames == 0 {
-            continue;
-        }
-        let start = std::time::Instant::now();
+    splits
+}
+
+/// The oracle twin of a train frame's image in condition `c`: its path under `oracle/`.
+fn oracle_image(split: Split, c: Condition, seq: &str, frame: usize, ext: &str) -> String {
+    format!("oracle/{}", oracle_path(c, &image_path(split, Condition::DayClear, seq, frame, ext)))
+}
+
+/// One split as `generate` renders it: its sequences, the conditions of its manifest and those
+/// it renders (the oracle twins' too, for train with the oracle).
+struct SplitRender {
+    split: Split,
+    sequences: Vec<Sequence>,
+    conditions: Vec<Condition>,
+    render_conditions: Vec<Condition>,
+    /// The train split of a world with the oracle.
+    oracle: bool,
+}
+
+impl SplitRender {
+    /// The sequences and conditions of `split` of `world`.
+    fn new(world: &WorldFile, split: Split) -> Self {
         let sequences = world.sequences(split);
         let conditions = split.conditions();
+        let oracle = split == Split::Train && world.config.oracle;
         let mut render_conditions = conditions.clone();
-        if split == Split::Train && cfg.oracle {
+        if oracle {
             render_conditions.extend(Condition::ADVERSE);
         }
+        Self { split, sequences, conditions, render_conditions, oracle }
+    }
+
+    /// The conditions the LiDAR is cast in.
+    fn lidar_conditions(&self) -> &[Condition] {
         // The oracle twins get their own condition's LiDAR too (rain's false returns, fog's
         // clutter): the supervised benchmark trains on it (`train-all.jsonl`).
-        let lidar_conditions =
-            if split == Split::Train && cfg.oracle { &render_conditions } else { &conditions };
-        let jobs: Vec<(usize, usize)> =
-            (0..sequences.len()).flat_map(|s| (0..n_frames as usize).map(move |f| (s, f))).collect();
-        let rendered: Vec<Result<(bool, usize), SynthError>> = jobs
-            .par_iter()
-            .map(|&(s, f)| {
-                let seq = &sequences[s];
-                let mut files: Vec<String> = Vec::new();
-                for &c in &conditions {
-                    files.push(image_path(split, c, &seq.name, f, ext));
-                }
-                for &c in lidar_conditions {
-                    files.push(lidar_path(split, c, &seq.name, f));
-                }
-                files.push(dense_path(split, &seq.name, f));
-                if split == Split::Train && cfg.oracle {
-                    for c in Condition::ADVERSE {
-                        files.push(format!(
-                            "oracle/{}",
-                            oracle_path(c, &image_path(split, Condition::DayClear, &seq.name, f, ext))
-                        ));
-                    }
-                }
-                let n_images = render_conditions.len();
-                if files.iter().all(|p| out.join(p).exists()) {
-                    on_frame();
-                    return Ok((false, n_images));
-                }
-                let frame = render_frame(seq, f, &render_conditions, lidar_conditions);
-                for (c, img) in &frame.images {
-                    let rel = if conditions.contains(c) {
-                        image_path(split, *c, &seq.name, f, ext)
-                    } else {
-                        format!(
-                            "oracle/{}",
-                            oracle_path(*c, &image_path(split, Condition::DayClear, &seq.name, f, ext))
-                        )
-                    };
-                    write_image(out, &rel, img, cfg.jpeg)?;
-                }
-                for (c, d) in &frame.lidar {
-                    write_depth(out, &lidar_path(split, *c, &seq.name, f), cfg.width, cfg.height, d)?;
-                }
-                write_depth(
-                    out,
-                    &dense_path(split, &seq.name, f),
-                    cfg.width,
-                    cfg.height,
-                    &frame.dense_depth,
-                )?;
-                on_frame();
-                Ok((true, n_images))
-            })
-            .collect();
-        let mut n_rendered = 0;
-        let mut n_images = 0;
-        for r in rendered {
-            let (fresh, images) = r?;
-            n_rendered += fresh as usize;
-            n_images += images;
+        if self.oracle {
+            &self.render_conditions
+        } else {
+            &self.conditions
         }
+    }
+
+    /// The files frame `f` of `seq` leaves: its images, LiDAR maps, dense depth and oracle twins.
+    fn frame_files(&self, seq: &Sequence, f: usize, ext: &str) -> Vec<String> {
+        let split = self.split;
+        let mut files: Vec<String> = Vec::new();
+        for &c in &self.conditions {
+            files.push(image_path(split, c, &seq.name, f, ext));
+        }
+        for &c in self.lidar_conditions() {
+            files.push(lidar_path(split, c, &seq.name, f));
+        }
+        files.push(dense_path(split, &seq.name, f));
+        if self.oracle {
+            for c in Condition::ADVERSE {
+                files.push(oracle_image(split, c, &seq.name, f, ext));
+            }
+        }
+        files
+    }
+
+    /// Renders frame `f` of sequence `s` and writes its files, unless they all exist already:
+    /// whether it was rendered, and the number of images it holds.
+    fn write_frame(
+        &self,
+        out: &Path,
+        cfg: &SynthConfig,
+        (s, f): (usize, usize),
+        on_frame: &(dyn Fn() + Sync),
+    ) -> Result<(bool, usize), SynthError> {
+        let (split, ext) = (self.split, cfg.image_ext());
+        let seq = &self.sequences[s];
+        let n_images = self.render_conditions.len();
+        if self.frame_files(seq, f, ext).iter().all(|p| out.join(p).exists()) {
+            on_frame();
+            return Ok((false, n_images));
+        }
+        let frame = render_frame(seq, f, &self.render_conditions, self.lidar_conditions());
+        for (c, img) in &frame.images {
+            let rel = if self.conditions.contains(c) {
+                image_path(split, *c, &seq.name, f, ext)
+            } else {
+                oracle_image(split, *c, &seq.name, f, ext)
+            };
+            write_image(out, &rel, img, cfg.jpeg)?;
+        }
+        for (c, d) in &frame.lidar {
+            write_depth(out, &lidar_path(split, *c, &seq.name, f), cfg.width, cfg.height, d)?;
+        }
+        write_depth(out, &dense_path(split, &seq.name, f), cfg.width, cfg.height, &frame.dense_depth)?;
+        on_frame();
+        Ok((true, n_images))
+    }
+
+    /// Writes the split's manifest (and, with the oracle, `train-all.jsonl`) and adds the oracle
+    /// twins' translation records to `oracle_records`.
+    fn write_manifests(
+        &self,
+        out: &Path,
+        cfg: &SynthConfig,
+        oracle_records: &mut Vec<Translation>,
+    ) -> Result<(), SynthError> {
+        let split = self.split;
         let manifest_samples: Vec<Sample> =
-            sequences.iter().flat_map(|s| samples(split, s, cfg.oracle, ext)).collect();
-        if split == Split::Train && cfg.oracle {
+            self.sequences.iter().flat_map(|s| samples(split, s, cfg.oracle, cfg.image_ext())).collect();
+        if self.oracle {
             for s in &manifest_samples {
                 for c in Condition::ADVERSE {
                     oracle_records.push(Translation {
@@ -634,21 +656,71 @@ pub fn generate(
                 }
             }
         }
-        if split == Split::Train && cfg.oracle {
+        if self.oracle {
             Manifest { root: out.into(), samples: all_conditions(&manifest_samples) }
                 .write(&out.join("train-all.jsonl"))?;
         }
         Manifest { root: out.into(), samples: manifest_samples }
             .write(&out.join(format!("{}.jsonl", split.name())))?;
-        let seconds = start.elapsed().as_secs_f64();
-        reports.push(SplitReport {
-            split: split.name(),
-            frames: jobs.len(),
-            rendered: n_rendered,
-            images: n_images,
-            seconds,
-            frames_per_second: n_rendered as f64 / seconds.max(1e-9),
-        });
+        Ok(())
+    }
+}
+
+/// Renders the `n_frames` frames of every sequence of `split` into `out` (skipping finished
+/// ones) and writes its manifests.
+fn render_split(
+    out: &Path,
+    world: &WorldFile,
+    split: Split,
+    n_frames: u32,
+    on_frame: &(dyn Fn() + Sync),
+    oracle_records: &mut Vec<Translation>,
+) -> Result<SplitReport, SynthError> {
+    use rayon::prelude::*;
+    let cfg = &world.config;
+    let start = std::time::Instant::now();
+    let job = SplitRender::new(world, split);
+    let jobs: Vec<(usize, usize)> =
+        (0..job.sequences.len()).flat_map(|s| (0..n_frames as usize).map(move |f| (s, f))).collect();
+    let rendered: Vec<Result<(bool, usize), SynthError>> =
+        jobs.par_iter().map(|&sf| job.write_frame(out, cfg, sf, on_frame)).collect();
+    let mut n_rendered = 0;
+    let mut n_images = 0;
+    for r in rendered {
+        let (fresh, images) = r?;
+        n_rendered += fresh as usize;
+        n_images += images;
+    }
+    job.write_manifests(out, cfg, oracle_records)?;
+    let seconds = start.elapsed().as_secs_f64();
+    Ok(SplitReport {
+        split: split.name(),
+        frames: jobs.len(),
+        rendered: n_rendered,
+        images: n_images,
+        seconds,
+        frames_per_second: n_rendered as f64 / seconds.max(1e-9),
+    })
+}
+
+/// Renders the whole world into `out`, split by split; `on_frame` is called after every frame
+/// (for a progress bar). Finished files are kept and skipped, so a killed run resumes.
+pub fn generate(
+    out: &Path,
+    cfg: &SynthConfig,
+    seed: u64,
+    on_frame: &(dyn Fn() + Sync),
+) -> Result<Vec<SplitReport>, SynthError> {
+    check_rain_lidar(out, cfg)?;
+    let world = WorldFile { seed, config: cfg.clone() };
+    claim(out, &world)?;
+    let mut reports = Vec::new();
+    let mut oracle_records = Vec::new();
+    for (split, n_seq, n_frames) in split_plan(cfg) {
+        if n_seq == 0 || n_frames == 0 {
+            continue;
+        }
+        reports.push(render_split(out, &world, split, n_frames, on_frame, &mut oracle_records)?);
     }
     if !oracle_records.is_empty() {
         write_jsonl(&out.join("oracle/translations.jsonl"), &oracle_records)?;

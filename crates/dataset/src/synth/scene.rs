@@ -268,6 +268,153 @@ fn car_color(h: u64) -> V3 {
     PALETTE[(h % PALETTE.len() as u64) as usize]
 }
 
+/// An object at lateral offset `u`, height `y` and along-road coordinate `z` of `road`
+/// (`at = (u, y, z)`), turned with the road's heading there.
+fn place(road: &Road, (u, y, z): (f32, f32, f32), shape: Shape, kind: Kind, color: V3, style: u64) -> Object {
+    let th = road.heading(z);
+    Object { pos: road.point(u, y, z), cos: th.cos(), sin: th.sin(), shape, kind, color, style }
+}
+
+/// One side of the road of a world of `seed`, along Z in [`z_start`, `z_end`]: where its
+/// objects go.
+struct Side<'r> {
+    seed: u64,
+    road: &'r Road,
+    /// 0 on the left, 1 on the right (the hashes' key).
+    index: u64,
+    /// −1 on the left, 1 on the right.
+    sign: f32,
+    z_start: f32,
+    z_end: f32,
+}
+
+impl Side<'_> {
+    /// Buildings: facades with gaps and set-backs.
+    fn buildings(&self, objects: &mut Vec<Object>) {
+        let (seed, side_i, side) = (self.seed, self.index, self.sign);
+        let mut z = self.z_start - 10.0 + uniform(seed, 10, side_i, 0, 0.0, 8.0);
+        let mut i = 0u64;
+        while z < self.z_end {
+            let h = hash(seed, 11, side_i, i);
+            let gap = if unit(hash(seed, 12, side_i, i)) < 0.3 {
+                uniform(seed, 13, side_i, i, 4.0, 14.0)
+            } else {
+                uniform(seed, 13, side_i, i, 0.0, 1.5)
+            };
+            let len = uniform(seed, 14, side_i, i, 8.0, 26.0);
+            let setback = if unit(hash(seed, 15, side_i, i)) < 0.35 {
+                uniform(seed, 16, side_i, i, 1.0, 5.0)
+            } else {
+                0.0
+            };
+            let depth = uniform(seed, 17, side_i, i, 8.0, 14.0);
+            let height = uniform(seed, 18, side_i, i, 5.0, 22.0);
+            let u = side * (SIDEWALK_EDGE + 0.3 + setback + depth / 2.0);
+            let cz = z + gap + len / 2.0;
+            objects.push(place(
+                self.road,
+                (u, height / 2.0, cz),
+                Shape::Box { half: v3(depth / 2.0, height / 2.0, len / 2.0) },
+                Kind::Building,
+                facade_color(h),
+                h,
+            ));
+            z += gap + len;
+            i += 1;
+        }
+    }
+
+    /// Parked cars in the parking strip.
+    fn parked_cars(&self, objects: &mut Vec<Object>) {
+        let (seed, side_i, side) = (self.seed, self.index, self.sign);
+        let mut z = self.z_start + uniform(seed, 20, side_i, 0, 0.0, 10.0);
+        let mut i = 0u64;
+        while z < self.z_end {
+            let len = uniform(seed, 21, side_i, i, 3.9, 4.8);
+            if unit(hash(seed, 22, side_i, i)) < 0.55 {
+                let h = hash(seed, 23, side_i, i);
+                let height = uniform(seed, 24, side_i, i, 1.35, 1.65);
+                let u = side * uniform(seed, 25, side_i, i, 4.1, 4.4);
+                objects.push(place(
+                    self.road,
+                    (u, height / 2.0, z + len / 2.0),
+                    Shape::Box { half: v3(0.9, height / 2.0, len / 2.0) },
+                    Kind::Car,
+                    car_color(h),
+                    h,
+                ));
+            }
+            z += len + uniform(seed, 26, side_i, i, 1.0, 9.0);
+            i += 1;
+        }
+    }
+
+    /// Street lamps every 20–30 m, with a head reaching over the road; returns their Z.
+    fn street_lamps(&self, objects: &mut Vec<Object>, lamps: &mut Vec<Lamp>) -> Vec<f32> {
+        let (seed, side_i, side) = (self.seed, self.index, self.sign);
+        let mut z = self.z_start + uniform(seed, 30, side_i, 0, 0.0, 25.0);
+        let mut i = 0u64;
+        let mut lamp_zs = Vec::new();
+        while z < self.z_end {
+            let pole_u = side * 5.75;
+            objects.push(place(
+                self.road,
+                (pole_u, 0.0, z),
+                Shape::Cylinder { radius: 0.11, height: 7.0 },
+                Kind::Pole,
+                v3(0.32, 0.33, 0.35),
+                0,
+            ));
+            objects.push(place(
+                self.road,
+                (side * 5.1, 7.0, z),
+                Shape::Box { half: v3(0.65, 0.09, 0.22) },
+                Kind::LampHead,
+                v3(0.3, 0.3, 0.3),
+                0,
+            ));
+            lamps.push(Lamp { pos: self.road.point(side * 4.7, 6.85, z) });
+            lamp_zs.push(z);
+            z += uniform(seed, 31, side_i, i, 20.0, 30.0);
+            i += 1;
+        }
+        lamp_zs
+    }
+
+    /// Trees on the sidewalk, away from the lamps at `lamp_zs`.
+    fn trees(&self, objects: &mut Vec<Object>, lamp_zs: &[f32]) {
+        let (seed, side_i, side) = (self.seed, self.index, self.sign);
+        let mut z = self.z_start + uniform(seed, 40, side_i, 0, 0.0, 12.0);
+        let mut i = 0u64;
+        while z < self.z_end {
+            if unit(hash(seed, 41, side_i, i)) < 0.6 && lamp_zs.iter().all(|lz| (lz - z).abs() > 3.5) {
+                let r = uniform(seed, 42, side_i, i, 1.3, 2.2);
+                let trunk = uniform(seed, 43, side_i, i, 2.4, 3.4);
+                let u = side * 7.4;
+                let green = v3(0.16, 0.32, 0.10).lerp(v3(0.30, 0.42, 0.14), unit(hash(seed, 44, side_i, i)));
+                objects.push(place(
+                    self.road,
+                    (u, 0.0, z),
+                    Shape::Cylinder { radius: 0.17, height: trunk + 0.5 },
+                    Kind::Trunk,
+                    v3(0.30, 0.22, 0.15),
+                    0,
+                ));
+                objects.push(place(
+                    self.road,
+                    (u, trunk + r * 0.8, z),
+                    Shape::Sphere { radius: r },
+                    Kind::Canopy,
+                    green,
+                    hash(seed, 45, side_i, i),
+                ));
+            }
+            z += uniform(seed, 46, side_i, i, 9.0, 18.0);
+            i += 1;
+        }
+    }
+}
+
 impl World {
     /// Builds the world of one sequence along Z in [`z_start`, `z_end`].
     pub fn generate(seed: u64, z_start: f32, z_end: f32) -> Self {
@@ -278,126 +425,12 @@ impl World {
         };
         let mut objects = Vec::new();
         let mut lamps = Vec::new();
-        let place = |u: f32, y: f32, z: f32, shape: Shape, kind: Kind, color: V3, style: u64| {
-            let th = road.heading(z);
-            Object { pos: road.point(u, y, z), cos: th.cos(), sin: th.sin(), shape, kind, color, style }
-        };
-        for (side_i, side) in [(0u64, -1.0f32), (1, 1.0)] {
-            // Buildings: facades with gaps and set-backs.
-            let mut z = z_start - 10.0 + uniform(seed, 10, side_i, 0, 0.0, 8.0);
-            let mut i = 0u64;
-            while z < z_end {
-                let h = hash(seed, 11, side_i, i);
-                let gap = if unit(hash(seed, 12, side_i, i)) < 0.3 {
-                    uniform(seed, 13, side_i, i, 4.0, 14.0)
-                } else {
-                    uniform(seed, 13, side_i, i, 0.0, 1.5)
-                };
-                let len = uniform(seed, 14, side_i, i, 8.0, 26.0);
-                let setback = if unit(hash(seed, 15, side_i, i)) < 0.35 {
-                    uniform(seed, 16, side_i, i, 1.0, 5.0)
-                } else {
-                    0.0
-                };
-                let depth = uniform(seed, 17, side_i, i, 8.0, 14.0);
-                let height = uniform(seed, 18, side_i, i, 5.0, 22.0);
-                let u = side * (SIDEWALK_EDGE + 0.3 + setback + depth / 2.0);
-                let cz = z + gap + len / 2.0;
-                objects.push(place(
-                    u,
-                    height / 2.0,
-                    cz,
-                    Shape::Box { half: v3(depth / 2.0, height / 2.0, len / 2.0) },
-                    Kind::Building,
-                    facade_color(h),
-                    h,
-                ));
-                z += gap + len;
-                i += 1;
-            }
-            // Parked cars in the parking strip.
-            let mut z = z_start + uniform(seed, 20, side_i, 0, 0.0, 10.0);
-            let mut i = 0u64;
-            while z < z_end {
-                let len = uniform(seed, 21, side_i, i, 3.9, 4.8);
-                if unit(hash(seed, 22, side_i, i)) < 0.55 {
-                    let h = hash(seed, 23, side_i, i);
-                    let height = uniform(seed, 24, side_i, i, 1.35, 1.65);
-                    let u = side * uniform(seed, 25, side_i, i, 4.1, 4.4);
-                    objects.push(place(
-                        u,
-                        height / 2.0,
-                        z + len / 2.0,
-                        Shape::Box { half: v3(0.9, height / 2.0, len / 2.0) },
-                        Kind::Car,
-                        car_color(h),
-                        h,
-                    ));
-                }
-                z += len + uniform(seed, 26, side_i, i, 1.0, 9.0);
-                i += 1;
-            }
-            // Street lamps every 20–30 m, with a head reaching over the road.
-            let mut z = z_start + uniform(seed, 30, side_i, 0, 0.0, 25.0);
-            let mut i = 0u64;
-            let mut lamp_zs = Vec::new();
-            while z < z_end {
-                let pole_u = side * 5.75;
-                objects.push(place(
-                    pole_u,
-                    0.0,
-                    z,
-                    Shape::Cylinder { radius: 0.11, height: 7.0 },
-                    Kind::Pole,
-                    v3(0.32, 0.33, 0.35),
-                    0,
-                ));
-                objects.push(place(
-                    side * 5.1,
-                    7.0,
-                    z,
-                    Shape::Box { half: v3(0.65, 0.09, 0.22) },
-                    Kind::LampHead,
-                    v3(0.3, 0.3, 0.3),
-                    0,
-                ));
-                lamps.push(Lamp { pos: road.point(side * 4.7, 6.85, z) });
-                lamp_zs.push(z);
-                z += uniform(seed, 31, side_i, i, 20.0, 30.0);
-                i += 1;
-            }
-            // Trees on the sidewalk, away from the lamps.
-            let mut z = z_start + uniform(seed, 40, side_i, 0, 0.0, 12.0);
-            let mut i = 0u64;
-            while z < z_end {
-                if unit(hash(seed, 41, side_i, i)) < 0.6 && lamp_zs.iter().all(|lz| (lz - z).abs() > 3.5) {
-                    let r = uniform(seed, 42, side_i, i, 1.3, 2.2);
-                    let trunk = uniform(seed, 43, side_i, i, 2.4, 3.4);
-                    let u = side * 7.4;
-                    let green =
-                        v3(0.16, 0.32, 0.10).lerp(v3(0.30, 0.42, 0.14), unit(hash(seed, 44, side_i, i)));
-                    objects.push(place(
-                        u,
-                        0.0,
-                        z,
-                        Shape::Cylinder { radius: 0.17, height: trunk + 0.5 },
-                        Kind::Trunk,
-                        v3(0.30, 0.22, 0.15),
-                        0,
-                    ));
-                    objects.push(place(
-                        u,
-                        trunk + r * 0.8,
-                        z,
-                        Shape::Sphere { radius: r },
-                        Kind::Canopy,
-                        green,
-                        hash(seed, 45, side_i, i),
-                    ));
-                }
-                z += uniform(seed, 46, side_i, i, 9.0, 18.0);
-                i += 1;
-            }
+        for (index, sign) in [(0u64, -1.0f32), (1, 1.0)] {
+            let side = Side { seed, road: &road, index, sign, z_start, z_end };
+            side.buildings(&mut objects);
+            side.parked_cars(&mut objects);
+            let lamp_zs = side.street_lamps(&mut objects, &mut lamps);
+            side.trees(&mut objects, &lamp_zs);
         }
         Self { seed, road, objects, lamps }
     }
@@ -573,5 +606,23 @@ mod tests {
         assert!(w.objects.iter().any(|o| o.kind == Kind::Building));
         assert!(w.objects.iter().any(|o| o.kind == Kind::Car));
         assert!(!w.lamps.is_empty());
+    }
+
+    #[test]
+    fn trees_keep_clear_of_the_lamps() {
+        // A straight road: an object's Z is its along-road coordinate.
+        let road = Road { amplitude: 0.0, wavelength: 300.0, phase: 0.0 };
+        let side = Side { seed: 7, road: &road, index: 1, sign: 1.0, z_start: 0.0, z_end: 300.0 };
+        let lamp_zs: Vec<f32> = (0..31).map(|k| k as f32 * 10.0).collect();
+        let (mut free, mut crowded) = (Vec::new(), Vec::new());
+        side.trees(&mut free, &[]);
+        side.trees(&mut crowded, &lamp_zs);
+        let trunks = |objects: &[Object]| -> Vec<f32> {
+            objects.iter().filter(|o| o.kind == Kind::Trunk).map(|o| o.pos.z).collect()
+        };
+        let (free, crowded) = (trunks(&free), trunks(&crowded));
+        assert!(crowded.len() < free.len(), "{crowded:?} of {free:?}");
+        assert!(crowded.iter().all(|z| free.contains(z)), "the lamps only remove trees");
+        assert!(crowded.iter().all(|z| lamp_zs.iter().all(|lz| (lz - z).abs() > 3.5)), "{crowded:?}");
     }
 }

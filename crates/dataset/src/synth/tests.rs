@@ -352,3 +352,36 @@ fn depth_files_read_back_in_metres() {
     let got = depth[((h - 1) * w + w / 2) as usize] as f64;
     assert!((got - road).abs() < 0.1 * road, "bottom centre {got} m, flat road {road} m");
 }
+
+#[test]
+fn the_rain_lidar_corruption_must_be_shares_of_the_road_returns() {
+    let out = Path::new("w");
+    let with =
+        |false_far, dropout| SynthConfig { rain_lidar: lidar::RainLidar { false_far, dropout }, ..cfg() };
+    assert!(check_rain_lidar(out, &with(0.25, 0.2)).is_ok());
+    assert!(check_rain_lidar(out, &with(0.0, 1.0)).is_ok());
+    assert!(check_rain_lidar(out, &with(0.8, 0.3)).is_err(), "together more than 1");
+    assert!(check_rain_lidar(out, &with(-0.1, 0.0)).is_err(), "a negative share");
+    assert!(check_rain_lidar(out, &with(f32::NAN, 0.0)).is_err(), "not a number");
+}
+
+#[test]
+fn a_frame_lists_the_files_it_leaves() {
+    let world = WorldFile { seed: 2, config: cfg() };
+    let train = SplitRender::new(&world, Split::Train);
+    let mut expected = vec!["images/train/s000/000003.png".to_string(), "lidar/train/s000/000003.png".into()];
+    for c in Condition::ADVERSE {
+        expected.push(format!("lidar/train/{c}/s000/000003.png"));
+    }
+    expected.push("depth/train/s000/000003.png".into());
+    for c in Condition::ADVERSE {
+        expected.push(format!("oracle/{c}/images/train/s000/000003.png"));
+    }
+    assert_eq!(train.frame_files(&train.sequences[0], 3, "png"), expected);
+    let val = SplitRender::new(&world, Split::Val);
+    let mut expected: Vec<String> =
+        Condition::ALL.iter().map(|c| format!("images/val/{c}/s000/000001.jpg")).collect();
+    expected.extend(Condition::ALL.iter().map(|c| format!("lidar/val/{c}/s000/000001.png")));
+    expected.push("depth/val/s000/000001.png".into());
+    assert_eq!(val.frame_files(&val.sequences[0], 1, "jpg"), expected);
+}
