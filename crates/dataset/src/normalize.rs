@@ -10,6 +10,7 @@
 //! `md4all-data stats` computes the daytime statistics of a training set.
 use crate::Condition;
 use serde::{Deserialize, Serialize};
+use tch::Tensor;
 
 /// A group's scalar mean and standard deviation.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -104,6 +105,52 @@ impl Normalization {
         let (mean, inv) = (mean as f32, 1.0 / std as f32);
         for p in pixels {
             *p = (*p - mean) * inv;
+        }
+    }
+
+    /// [`Normalization::apply`] on a batch of [0, 1] images [B, 3, H, W] as a tensor op (training,
+    /// evaluation, the exported model), each sample by its own condition label.
+    pub fn apply_batch(&self, x: &Tensor, conditions: &[Condition]) -> Tensor {
+        match self {
+            Self::None => x.shallow_clone(),
+            Self::Dataset => (x - 0.45) / 0.225,
+            Self::Imagenet => {
+                // Scalar ops per channel: a traced module (export) records them as it should, where
+                // a tensor built from a slice would be captured as a bad constant.
+                let planes: Vec<Tensor> = (0..3)
+                    .map(|c| {
+                        (x.narrow(1, c, 1) - IMAGENET_MEAN[c as usize] as f64)
+                            / IMAGENET_STD[c as usize] as f64
+                    })
+                    .collect();
+                Tensor::cat(&planes, 1)
+            }
+            Self::Image => {
+                let mean = x.mean_dim([1i64, 2, 3].as_slice(), true, tch::Kind::Float);
+                // md4all's `(img - img.mean()) / img.std()` (data/transforms.py): torch's unbiased std.
+                let std = x.std_dim([1i64, 2, 3].as_slice(), true, true).clamp_min(1e-6);
+                (x - mean) / std
+            }
+            Self::Daytime { stats }
+                if conditions.iter().all(|c| c.is_night() == conditions[0].is_night()) =>
+            {
+                // One statistic for the batch: scalar ops (also what a traced export needs).
+                let s = stats.of(conditions[0]);
+                (x - s.mean) / s.std
+            }
+            Self::Daytime { stats } => {
+                let (mean, std): (Vec<f32>, Vec<f32>) = conditions
+                    .iter()
+                    .map(|c| {
+                        let s = stats.of(*c);
+                        (s.mean as f32, s.std as f32)
+                    })
+                    .unzip();
+                let b = conditions.len() as i64;
+                let mean = Tensor::from_slice(&mean).view([b, 1, 1, 1]).to_device(x.device());
+                let std = Tensor::from_slice(&std).view([b, 1, 1, 1]).to_device(x.device());
+                (x - mean) / std
+            }
         }
     }
 }

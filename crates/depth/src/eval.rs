@@ -7,7 +7,6 @@ use crate::metrics::{
     cap_key, image_metrics, mode_name, Aggregator, EvalProtocol, EvalReport, MedianRule, CAPS,
 };
 use crate::model::LoadedDepthNet;
-use crate::train::normalize_batch;
 use anyhow::Context;
 use md4all_dataset::loader::{Loader, LoaderConfig};
 use md4all_dataset::manifest::{Manifest, Sample};
@@ -71,7 +70,7 @@ impl Predictor {
         conditions: &[Condition],
         post_process: bool,
     ) -> (Tensor, Option<Tensor>) {
-        let x = normalize_batch(rgb, &self.normalization, conditions).to_device(self.device);
+        let x = self.normalization.apply_batch(rgb, conditions).to_device(self.device);
         tch::no_grad(|| {
             let net = &self.model.net;
             let d = net.disparity(&x);

@@ -14,7 +14,6 @@
 //! 32 (traced at the training size; every upsampling is by a scale factor); AdaBins runs at its
 //! training size only (its transformer is traced with that size's patch count).
 use crate::model::LoadedDepthNet;
-use crate::train::normalize_batch;
 use md4all_dataset::normalize::Normalization;
 use md4all_dataset::Condition;
 use std::path::Path;
@@ -32,7 +31,7 @@ fn normalize(x: &Tensor, night: &Tensor, normalization: &Normalization) -> Tenso
         }
         other => {
             let b = x.size()[0] as usize;
-            normalize_batch(x, other, &vec![Condition::DayClear; b])
+            other.apply_batch(x, &vec![Condition::DayClear; b])
         }
     }
 }

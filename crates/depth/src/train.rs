@@ -16,12 +16,13 @@ use anyhow::{bail, Context};
 use md4all_dataset::loader::{Batch, Loader, LoaderConfig};
 use md4all_dataset::manifest::Manifest;
 use md4all_dataset::mix::Mixer;
-use md4all_dataset::normalize::Normalization;
 use md4all_dataset::rng::{Purpose, SampleRng};
 use md4all_dataset::translations::{attach, TranslationSource};
-use md4all_dataset::Condition;
 use md4all_runtime::checkpoint::{named_variables, Checkpoint};
 use md4all_runtime::images::{colorize_depth, grid, tensor_to_rgb};
+use md4all_runtime::train_loop::{
+    check_same_config, ensure_finite, read_resumed, run_steps, Every, Span, Steps,
+};
 use md4all_runtime::{Adam, AdamConfig, LrSchedule, ParamGroup, RunDir};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -107,51 +108,6 @@ pub fn loader_config(cfg: &DepthConfig) -> LoaderConfig {
         repeat: t.epoch_repeat.max(1),
         workers: t.workers,
         ..LoaderConfig::default()
-    }
-}
-
-/// Normalizes a batch of [0, 1] images [B, 3, H, W] per sample by its condition label.
-pub fn normalize_batch(x: &Tensor, normalization: &Normalization, conditions: &[Condition]) -> Tensor {
-    match normalization {
-        Normalization::None => x.shallow_clone(),
-        Normalization::Dataset => (x - 0.45) / 0.225,
-        Normalization::Imagenet => {
-            // Scalar ops per channel: a traced module (export) records them as it should, where
-            // a tensor built from a slice would be captured as a bad constant.
-            use md4all_dataset::normalize::{IMAGENET_MEAN, IMAGENET_STD};
-            let planes: Vec<Tensor> = (0..3)
-                .map(|c| {
-                    (x.narrow(1, c, 1) - IMAGENET_MEAN[c as usize] as f64) / IMAGENET_STD[c as usize] as f64
-                })
-                .collect();
-            Tensor::cat(&planes, 1)
-        }
-        Normalization::Image => {
-            let mean = x.mean_dim([1i64, 2, 3].as_slice(), true, Kind::Float);
-            // md4all's `(img - img.mean()) / img.std()` (data/transforms.py): torch's unbiased std.
-            let std = x.std_dim([1i64, 2, 3].as_slice(), true, true).clamp_min(1e-6);
-            (x - mean) / std
-        }
-        Normalization::Daytime { stats }
-            if conditions.iter().all(|c| c.is_night() == conditions[0].is_night()) =>
-        {
-            // One statistic for the batch: scalar ops (also what a traced export needs).
-            let s = stats.of(conditions[0]);
-            (x - s.mean) / s.std
-        }
-        Normalization::Daytime { stats } => {
-            let (mean, std): (Vec<f32>, Vec<f32>) = conditions
-                .iter()
-                .map(|c| {
-                    let s = stats.of(*c);
-                    (s.mean as f32, s.std as f32)
-                })
-                .unzip();
-            let b = conditions.len() as i64;
-            let mean = Tensor::from_slice(&mean).view([b, 1, 1, 1]).to_device(x.device());
-            let std = Tensor::from_slice(&std).view([b, 1, 1, 1]).to_device(x.device());
-            (x - mean) / std
-        }
     }
 }
 
@@ -323,53 +279,84 @@ impl DepthTrainer {
             && SampleRng::new(t.seed, 0, step, Purpose::Flip).uniform() < t.flip_probability
     }
 
-    /// Forward pass and losses of one batch (train mode), without the update. With `flip` the
-    /// depth net sees its input mirrored and its outputs are mirrored back (md4all's
-    /// `depth_estimation`), so every loss compares in the original geometry.
+    /// Forward pass and losses of one batch (train mode), without the update: the supervised,
+    /// the distillation (md4all-DD) or the self-supervised forward. With `flip` the depth net
+    /// sees its input mirrored and its outputs are mirrored back (md4all's `depth_estimation`),
+    /// so every loss compares in the original geometry.
     pub fn forward(&self, batch: &Batch, flip: bool) -> anyhow::Result<StepOutput> {
-        let (depth_net, pose, teacher) = match &self.nets {
-            Networks::SelfSupervised { depth, pose, teacher } => (depth, pose, teacher),
-            Networks::Supervised(net) => return self.supervised_forward(net, batch),
-        };
-        let dev = self.device;
-        let lc = &self.cfg.loss;
-        let mc = &self.cfg.model;
-        let input = batch.depth_input.to_device(dev);
+        match &self.nets {
+            Networks::Supervised(net) => self.supervised_forward(net, batch),
+            Networks::SelfSupervised { depth, teacher, .. } if self.cfg.train.method == Method::Dd => self
+                .distillation_forward(depth, teacher.as_ref().context("DD without a teacher")?, batch, flip),
+            Networks::SelfSupervised { depth, pose, .. } => {
+                self.self_supervised_forward(depth, pose.as_ref().context("a pose net")?, batch, flip)
+            }
+        }
+    }
+
+    /// The depth net's sigmoid outputs and scaled disparities per scale, on the batch's depth
+    /// input (mirrored and back with `flip`).
+    fn depth_forward(&self, depth_net: &DepthNet, batch: &Batch, flip: bool) -> (Vec<Tensor>, Vec<Tensor>) {
+        let input = batch.depth_input.to_device(self.device);
         let sigmas = if flip {
             depth_net.forward_t(&input.flip([3]), true).iter().map(|s| s.flip([3])).collect()
         } else {
             depth_net.forward_t(&input, true)
         };
         let disps = depth_net.scaled_disparities(&sigmas);
+        (sigmas, disps)
+    }
+
+    /// md4all-DD: the student's disparities on the (possibly translated) input against the frozen
+    /// teacher's on the easy key frame (docs/design/depth.md §3.4).
+    fn distillation_forward(
+        &self,
+        depth_net: &DepthNet,
+        teacher: &LoadedDepthNet,
+        batch: &Batch,
+        flip: bool,
+    ) -> anyhow::Result<StepOutput> {
+        let dev = self.device;
+        let (_, disps) = self.depth_forward(depth_net, batch, flip);
+        let full_depth = disps[0].reciprocal();
+        let tnet = teacher.net.monodepth().context("a self-supervised teacher")?;
+        let tc = &self.cfg.train;
+        let norm = match tc.teacher_normalization {
+            TeacherNormalization::Student => tc.input_normalization(),
+            TeacherNormalization::Own => teacher.config.train.input_normalization(),
+        };
+        let input = norm.apply_batch(&batch.color[0], &batch.condition).to_device(dev);
+        let train_bn = tc.teacher_bn == TeacherBatchNorm::Train;
+        let teacher_disps = tch::no_grad(|| tnet.scaled_disparities(&tnet.forward_t(&input, train_bn)));
+        let l = day_distillation(&disps, &teacher_disps);
+        let loss = &l * self.cfg.loss.distillation_weight;
+        let losses =
+            Losses { total: loss.double_value(&[]), distillation: l.double_value(&[]), ..Default::default() };
+        Ok(StepOutput {
+            loss,
+            losses,
+            depth: full_depth,
+            reference_depth: Some(teacher_disps[0].reciprocal()),
+        })
+    }
+
+    /// The baseline and md4all-AD: Monodepth2's min-reprojection photometric loss with the
+    /// automask, edge-aware smoothness and the weak velocity supervision (docs/design/depth.md
+    /// §2).
+    fn self_supervised_forward(
+        &self,
+        depth_net: &DepthNet,
+        pose: &PoseNet,
+        batch: &Batch,
+        flip: bool,
+    ) -> anyhow::Result<StepOutput> {
+        let dev = self.device;
+        let lc = &self.cfg.loss;
+        let mc = &self.cfg.model;
+        let (sigmas, disps) = self.depth_forward(depth_net, batch, flip);
         let (h, w) = (self.cfg.train.height as i64, self.cfg.train.width as i64);
         let full_depth = disps[0].reciprocal();
         let zero = || Tensor::zeros([], (Kind::Float, dev));
-        if self.cfg.train.method == Method::Dd {
-            let teacher = teacher.as_ref().context("DD without a teacher")?;
-            let tnet = teacher.net.monodepth().context("a self-supervised teacher")?;
-            let tc = &self.cfg.train;
-            let norm = match tc.teacher_normalization {
-                TeacherNormalization::Student => tc.input_normalization(),
-                TeacherNormalization::Own => teacher.config.train.input_normalization(),
-            };
-            let input = normalize_batch(&batch.color[0], &norm, &batch.condition).to_device(dev);
-            let train_bn = tc.teacher_bn == TeacherBatchNorm::Train;
-            let teacher_disps = tch::no_grad(|| tnet.scaled_disparities(&tnet.forward_t(&input, train_bn)));
-            let l = day_distillation(&disps, &teacher_disps);
-            let loss = &l * lc.distillation_weight;
-            let losses = Losses {
-                total: loss.double_value(&[]),
-                distillation: l.double_value(&[]),
-                ..Default::default()
-            };
-            return Ok(StepOutput {
-                loss,
-                losses,
-                depth: full_depth,
-                reference_depth: Some(teacher_disps[0].reciprocal()),
-            });
-        }
-        let pose = pose.as_ref().context("a pose net")?;
         let color: Vec<Tensor> = batch.color.iter().map(|c| c.to_device(dev)).collect();
         let pose_in: Vec<Tensor> = batch.pose_inputs.iter().map(|c| c.to_device(dev)).collect();
         let k = intrinsics_matrix(&batch.intrinsics.to_device(dev));
@@ -438,23 +425,15 @@ impl DepthTrainer {
         // resumed run draws what an unbroken one would.
         tch::manual_seed(md4all_runtime::device::step_seed(self.cfg.train.seed, step) as i64);
         let out = self.forward(batch, self.flips(step))?;
-        if !out.losses.total.is_finite() {
-            bail!(
-                "step {step}: the loss is not finite ({:?}); the run stops before the update, the last good checkpoint is kept",
-                out.losses
-            );
-        }
+        const KEPT: &str = "the run stops before the update, the last good checkpoint is kept";
+        ensure_finite(step, &[("loss", out.losses.total)], KEPT)?;
         self.opt.set_lr(lr);
         self.opt.backward(&out.loss);
         let norm = match self.nets {
             Networks::Supervised(_) => self.opt.clip_grad_norm(self.cfg.train.supervised.grad_clip),
             Networks::SelfSupervised { .. } => self.opt.grad_norm(),
         };
-        if !norm.is_finite() {
-            bail!(
-                "step {step}: the gradient norm is not finite ({norm}); the run stops before the update, the last good checkpoint is kept"
-            );
-        }
+        ensure_finite(step, &[("gradient norm", norm)], KEPT)?;
         self.opt.step();
         Ok(out)
     }
@@ -529,75 +508,84 @@ fn depth_grid(batch: &Batch, out: &StepOutput) -> image::RgbImage {
     grid(&rows, 2)
 }
 
-/// Trains (or resumes) a run. A new run computes the daytime statistics of its training set
-/// (for AD and DD) and writes the resolved config.
-pub fn train(config: Option<DepthConfig>, opts: &TrainOptions) -> anyhow::Result<TrainReport> {
-    let (cfg, manifest) = if opts.resume {
-        let text = RunDir::read_config(&opts.run)?;
-        let cfg: DepthConfig =
-            toml::from_str(&text).with_context(|| format!("{}/config.toml", opts.run.display()))?;
-        let manifest = training_manifest(&cfg)?;
-        (cfg, manifest)
-    } else {
-        let mut cfg = config.context("a new run needs a config")?;
-        cfg.validate().map_err(anyhow::Error::msg)?;
-        let manifest = training_manifest(&cfg)?;
-        if cfg.train.normalization == crate::config::NormalizationMode::Daytime
-            && cfg.train.daytime_stats.is_none()
-        {
-            let stats = md4all_dataset::stats::compute(
-                &manifest,
-                Some(md4all_dataset::normalize::DaytimeStats::nuscenes()),
-            )?;
-            tracing::info!(
-                "daytime statistics: day {:.4}/{:.4}, night {:.4}/{:.4}",
-                stats.day.mean,
-                stats.day.std,
-                stats.night.mean,
-                stats.night.std
-            );
-            cfg.train.daytime_stats = Some(stats);
-        }
-        (cfg, manifest)
-    };
-    md4all_runtime::device::seed_all(cfg.train.seed);
-    // Built before the run folder is written or resumed, so a run that cannot train (DD
-    // without a readable teacher, a bad config) leaves nothing behind.
-    let mut trainer = DepthTrainer::new(&cfg, opts.device)?;
-    let (mut run, start) = if opts.resume {
-        let ck = match RunDir::latest_checkpoint(&opts.run) {
-            Some(p) => Some(Checkpoint::load(&p, Some(KIND))?),
-            None => None,
-        };
-        let start = match &ck {
-            Some(ck) => {
-                let saved = model::checkpoint_config(ck)?;
-                if saved != cfg {
-                    bail!(
-                        "{}: the checkpoint's config differs from the run's config.toml",
-                        ck.path.display()
-                    );
+/// The depth trainer's steps for the shared loop (`md4all_runtime::train_loop`): batches from
+/// the loader epoch after epoch, the learning rate of each step, and what the report counts.
+struct DepthSteps<'a> {
+    trainer: DepthTrainer,
+    loader: &'a Loader,
+    iter: md4all_dataset::loader::BatchIter,
+    epoch: u64,
+    per_epoch: u64,
+    schedule: LrSchedule,
+    lr: f64,
+    first: Option<Losses>,
+    last: Losses,
+    translated: usize,
+    seen: usize,
+}
+
+impl Steps for DepthSteps<'_> {
+    type Batch = Batch;
+    type Output = StepOutput;
+
+    fn batch(&mut self) -> anyhow::Result<Batch> {
+        loop {
+            match self.iter.next() {
+                Some(b) => return Ok(b?),
+                None => {
+                    self.epoch += 1;
+                    self.iter = self.loader.epoch(self.epoch, 0);
                 }
-                trainer.load(ck)?;
-                tracing::info!("resuming {} from step {}", opts.run.display(), ck.step);
-                ck.step
             }
-            None => 0,
-        };
-        (RunDir::resume(&opts.run, start)?, start)
-    } else {
-        (RunDir::create(&opts.run, &toml::to_string(&cfg)?)?, 0)
-    };
-    let loader = Loader::new(manifest, loader_config(&cfg), cfg.train.seed);
-    let per_epoch = loader.batches_per_epoch() as u64;
-    if per_epoch == 0 {
-        bail!("{} has fewer samples than one batch ({})", cfg.data.train.display(), cfg.train.batch_size);
+        }
     }
-    let epoch_total = per_epoch * cfg.train.epochs;
-    let total = opts.max_steps.map_or(epoch_total, |m| m.min(epoch_total));
+
+    fn step(&mut self, batch: &Batch, step: u64) -> anyhow::Result<StepOutput> {
+        let t = &self.trainer.cfg.train;
+        self.lr = if t.method.supervised() {
+            let s = &t.supervised;
+            let (lr, beta1) = self.schedule.one_cycle(t.lr, s.base_momentum, s.max_momentum, step);
+            self.trainer.opt.set_beta1(beta1);
+            lr
+        } else {
+            self.schedule.lr(t.lr, step / self.per_epoch)
+        };
+        let out = self.trainer.step(batch, self.lr, step)?;
+        self.translated += batch.translated.iter().filter(|t| t.is_some()).count();
+        self.seen += batch.len();
+        if self.first.is_none() {
+            self.first = Some(out.losses.clone());
+        }
+        self.last = out.losses.clone();
+        Ok(out)
+    }
+
+    fn progress(&self, out: &StepOutput) -> String {
+        format!("loss {:.4}", out.losses.total)
+    }
+
+    fn scalars(&self, out: &StepOutput, step: u64) -> Vec<(&'static str, f64)> {
+        let mut values = out.losses.named(self.trainer.cfg.train.method);
+        values.push(("lr", self.lr));
+        values.push(("epoch", ((step + 1) / self.per_epoch) as f64));
+        values
+    }
+
+    fn sample(&self, batch: &Batch, out: &StepOutput) -> (&'static str, image::RgbImage) {
+        ("samples/key_input_depth", depth_grid(batch, out))
+    }
+
+    fn save(&mut self, path: &Path, steps: u64) -> anyhow::Result<()> {
+        self.trainer.save(path, steps)
+    }
+}
+
+/// The configured learning-rate schedule: one-cycle per iteration for the supervised methods
+/// (over the configured length, not --max-steps, so a resumed run keeps it), StepLR at epoch
+/// ends for the self-supervised ones.
+fn lr_schedule(cfg: &DepthConfig, epoch_total: u64) -> LrSchedule {
     let supervised = &cfg.train.supervised;
-    let schedule = if cfg.train.method.supervised() {
-        // Per iteration over the configured length (not --max-steps), so a resumed run keeps it.
+    if cfg.train.method.supervised() {
         LrSchedule::OneCycle {
             total_steps: epoch_total,
             pct_start: supervised.pct_start,
@@ -606,83 +594,100 @@ pub fn train(config: Option<DepthConfig>, opts: &TrainOptions) -> anyhow::Result
         }
     } else {
         LrSchedule::Step { step_size: cfg.train.lr_step_epochs, gamma: cfg.train.lr_gamma }
+    }
+}
+
+/// A new run's config, validated, with the daytime statistics of its training set computed when
+/// the config asks for them; and the training manifest.
+fn new_run_config(mut cfg: DepthConfig) -> anyhow::Result<(DepthConfig, Manifest)> {
+    cfg.validate().map_err(anyhow::Error::msg)?;
+    let manifest = training_manifest(&cfg)?;
+    if cfg.train.normalization == crate::config::NormalizationMode::Daytime
+        && cfg.train.daytime_stats.is_none()
+    {
+        let stats = md4all_dataset::stats::compute(
+            &manifest,
+            Some(md4all_dataset::normalize::DaytimeStats::nuscenes()),
+        )?;
+        tracing::info!(
+            "daytime statistics: day {:.4}/{:.4}, night {:.4}/{:.4}",
+            stats.day.mean,
+            stats.day.std,
+            stats.night.mean,
+            stats.night.std
+        );
+        cfg.train.daytime_stats = Some(stats);
+    }
+    Ok((cfg, manifest))
+}
+
+/// Trains (or resumes) a run. A new run computes the daytime statistics of its training set
+/// (for AD and DD) and writes the resolved config.
+pub fn train(config: Option<DepthConfig>, opts: &TrainOptions) -> anyhow::Result<TrainReport> {
+    let (cfg, manifest, resumed) = if opts.resume {
+        let (cfg, ck) = read_resumed::<DepthConfig>(&opts.run, KIND)?;
+        let manifest = training_manifest(&cfg)?;
+        (cfg, manifest, Some(ck))
+    } else {
+        let (cfg, manifest) = new_run_config(config.context("a new run needs a config")?)?;
+        (cfg, manifest, None)
     };
-    let bar = md4all_runtime::logging::progress(total, cfg.train.method.name());
-    if !opts.progress {
-        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    md4all_runtime::device::seed_all(cfg.train.seed);
+    // Built before the run folder is written or resumed, so a run that cannot train (DD
+    // without a readable teacher, a bad config) leaves nothing behind.
+    let mut trainer = DepthTrainer::new(&cfg, opts.device)?;
+    let (mut run, start) = match resumed {
+        Some(ck) => {
+            let start = match &ck {
+                Some(ck) => {
+                    check_same_config(ck, &model::checkpoint_config(ck)?, &cfg)?;
+                    trainer.load(ck)?;
+                    tracing::info!("resuming {} from step {}", opts.run.display(), ck.step);
+                    ck.step
+                }
+                None => 0,
+            };
+            (RunDir::resume(&opts.run, start)?, start)
+        }
+        None => (RunDir::create(&opts.run, &toml::to_string(&cfg)?)?, 0),
+    };
+    let loader = Loader::new(manifest, loader_config(&cfg), cfg.train.seed);
+    let per_epoch = loader.batches_per_epoch() as u64;
+    if per_epoch == 0 {
+        bail!("{} has fewer samples than one batch ({})", cfg.data.train.display(), cfg.train.batch_size);
     }
-    bar.set_position(start);
-    let t0 = std::time::Instant::now();
-    let (mut first, mut last) = (None, Losses::default());
-    let (mut data_s, mut step_s) = (0.0, 0.0);
-    let (mut translated, mut seen) = (0usize, 0usize);
-    let mut last_ck = None;
-    let mut step = start;
-    let mut epoch = start / per_epoch;
-    let mut iter = loader.epoch(epoch, (start % per_epoch) as usize);
-    while step < total {
-        let t_data = std::time::Instant::now();
-        let batch = match iter.next() {
-            Some(b) => b?,
-            None => {
-                epoch += 1;
-                iter = loader.epoch(epoch, 0);
-                continue;
-            }
-        };
-        let t_step = std::time::Instant::now();
-        data_s += (t_step - t_data).as_secs_f64();
-        let lr = if cfg.train.method.supervised() {
-            let (lr, beta1) =
-                schedule.one_cycle(cfg.train.lr, supervised.base_momentum, supervised.max_momentum, step);
-            trainer.opt.set_beta1(beta1);
-            lr
-        } else {
-            schedule.lr(cfg.train.lr, step / per_epoch)
-        };
-        let out = trainer.step(&batch, lr, step)?;
-        step_s += t_step.elapsed().as_secs_f64();
-        translated += batch.translated.iter().filter(|t| t.is_some()).count();
-        seen += batch.len();
-        step += 1;
-        bar.inc(1);
-        bar.set_prefix(format!("loss {:.4}", out.losses.total));
-        if first.is_none() {
-            first = Some(out.losses.clone());
-        }
-        if step % cfg.train.log_every == 0 || step == total {
-            let mut values = out.losses.named(cfg.train.method);
-            values.push(("lr", lr));
-            values.push(("epoch", (step / per_epoch) as f64));
-            run.log(step, &values)?;
-        }
-        if step % cfg.train.sample_every == 0 || step == total {
-            run.log_image(step, "samples/key_input_depth", &depth_grid(&batch, &out))?;
-        }
-        if step % cfg.train.checkpoint_every == 0 || step == total {
-            let path = run.checkpoint_path(step);
-            trainer.save(&path, step)?;
-            last_ck = Some(path.display().to_string());
-        }
-        last = out.losses;
-    }
-    bar.finish_and_clear();
-    let secs = t0.elapsed().as_secs_f64();
-    let done = total.saturating_sub(start);
+    let epoch_total = per_epoch * cfg.train.epochs;
+    let total = opts.max_steps.map_or(epoch_total, |m| m.min(epoch_total));
+    let epoch = start / per_epoch;
+    let mut steps = DepthSteps {
+        trainer,
+        loader: &loader,
+        iter: loader.epoch(epoch, (start % per_epoch) as usize),
+        epoch,
+        per_epoch,
+        schedule: lr_schedule(&cfg, epoch_total),
+        lr: 0.0,
+        first: None,
+        last: Losses::default(),
+        translated: 0,
+        seen: 0,
+    };
+    let t = &cfg.train;
+    let every = Every { log: t.log_every, sample: t.sample_every, checkpoint: t.checkpoint_every };
+    let r = run_steps(&mut steps, &mut run, Span { start, total }, every, t.method.name(), opts.progress)?;
     Ok(TrainReport {
         run: opts.run.display().to_string(),
-        method: cfg.train.method.name().into(),
-        steps_done: done,
+        method: t.method.name().into(),
+        steps_done: r.steps_done,
         total_steps: total,
         steps_per_epoch: per_epoch,
-        seconds: secs,
-        samples_per_second: (done as usize * cfg.train.batch_size) as f64 / secs.max(1e-9),
-        data_seconds: data_s,
-        step_seconds: step_s,
-        last_checkpoint: last_ck
-            .or_else(|| RunDir::latest_checkpoint(&opts.run).map(|p| p.display().to_string())),
-        first_losses: first.unwrap_or_default(),
-        last_losses: last,
-        translated_share: translated as f64 / seen.max(1) as f64,
+        seconds: r.seconds,
+        samples_per_second: r.steps_per_second() * t.batch_size as f64,
+        data_seconds: r.data_seconds,
+        step_seconds: r.step_seconds,
+        last_checkpoint: r.last_checkpoint,
+        first_losses: steps.first.unwrap_or_default(),
+        last_losses: steps.last,
+        translated_share: steps.translated as f64 / steps.seen.max(1) as f64,
     })
 }

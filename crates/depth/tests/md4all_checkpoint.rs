@@ -12,7 +12,6 @@ use md4all_dataset::Condition;
 use md4all_depth::config::{DepthConfig, Method, NormalizationMode};
 use md4all_depth::md4all_checkpoint::{export, import, teacher_path, ImportOptions, RAW_FORMAT};
 use md4all_depth::model::{LoadedDepthNet, PoseNet, KIND, POSE_PREFIX};
-use md4all_depth::train::normalize_batch;
 use md4all_runtime::checkpoint::{read_safetensors, write_safetensors, Checkpoint};
 use serde_json::Value;
 use std::collections::{BTreeMap, HashMap};
@@ -156,20 +155,20 @@ fn md4alls_dd_checkpoint_converts_with_its_config_and_gives_md4alls_outputs() {
     let x = key_frame();
     let stats = DaytimeStats::nuscenes();
     for (label, cond) in [("day", Condition::DayClear), ("night", Condition::Night)] {
-        let xn = normalize_batch(&x, &Normalization::Daytime { stats }, &[cond]);
+        let xn = Normalization::Daytime { stats }.apply_batch(&x, &[cond]);
         for (s, d) in scaled_disparities(&net, &xn).iter().enumerate() {
             assert_md4alls(d, &out[format!("depth_{label}")][s], &format!("depth ({label}) scale {s}"));
         }
     }
     // md4all's `Image` mode (test_simple.py): the unbiased std of the whole image.
-    let xi = normalize_batch(&x, &Normalization::Image, &[Condition::DayClear]);
+    let xi = Normalization::Image.apply_batch(&x, &[Condition::DayClear]);
     for (s, d) in scaled_disparities(&net, &xi).iter().enumerate() {
         assert_md4alls(d, &out["depth_image"][s], &format!("depth (image normalization) scale {s}"));
     }
     // The teacher: its own checkpoint, normalized as md4all-DD normalizes it (the day statistics).
     let teacher = LoadedDepthNet::load(&teacher_path(&c.ours), Device::Cpu).unwrap();
     assert_eq!(teacher.config.train.method, Method::Baseline);
-    let xd = normalize_batch(&x, &Normalization::Daytime { stats }, &[Condition::DayClear]);
+    let xd = Normalization::Daytime { stats }.apply_batch(&x, &[Condition::DayClear]);
     for (s, d) in scaled_disparities(&teacher, &xd).iter().enumerate() {
         assert_md4alls(d, &out["teacher_day"][s], &format!("teacher scale {s}"));
     }
@@ -185,7 +184,7 @@ fn the_converted_pose_net_gives_md4alls_poses() {
     ck.load_into(&vs).unwrap();
     vs.freeze();
     let stats = DaytimeStats::nuscenes();
-    let n = |t: &Tensor| normalize_batch(t, &Normalization::Daytime { stats }, &[Condition::DayClear]);
+    let n = |t: &Tensor| Normalization::Daytime { stats }.apply_batch(t, &[Condition::DayClear]);
     let key = n(&key_frame());
     let refs =
         [n(&input(|i| 0.5 + 0.5 * (0.07 * i).cos())), n(&input(|i| 0.5 + 0.5 * (0.05 * i + 1.0).sin()))];

@@ -9,7 +9,7 @@ use md4all_depth::config::{
     DepthConfig, FlipMode, Method, NormalizationMode, TeacherBatchNorm, TeacherNormalization,
 };
 use md4all_depth::model::LoadedDepthNet;
-use md4all_depth::train::{loader_config, normalize_batch, train, training_manifest, DepthTrainer, Networks};
+use md4all_depth::train::{loader_config, train, training_manifest, DepthTrainer, Networks};
 use std::sync::Mutex;
 use tch::{Device, Tensor};
 
@@ -150,7 +150,7 @@ fn the_teacher_runs_in_train_mode_with_the_students_normalization() {
             TeacherNormalization::Student => cfg.train.input_normalization(),
             TeacherNormalization::Own => teacher.config.train.input_normalization(),
         };
-        let input = normalize_batch(&batch.color[0], &normalization, &batch.condition);
+        let input = normalization.apply_batch(&batch.color[0], &batch.condition);
         let want = tch::no_grad(|| {
             tnet.scaled_disparities(&tnet.forward_t(&input, bn == TeacherBatchNorm::Train))[0].reciprocal()
         });

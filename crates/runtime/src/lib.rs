@@ -24,6 +24,7 @@ pub mod optim;
 pub mod run;
 pub mod schedule;
 pub mod tensorboard;
+pub mod train_loop;
 
 pub use checkpoint::{Checkpoint, CheckpointError};
 pub use device::{DeviceSpec, RuntimeInfo};
