@@ -96,17 +96,18 @@ impl AdaBinsConfig {
     }
 
     /// Checks the sizes the network needs, for an input of `height`×`width`.
-    pub fn validate(&self, height: i64, width: i64) -> Result<(), String> {
+    pub fn validate(&self, height: i64, width: i64) -> anyhow::Result<()> {
         self.encoder.blocks()?;
         if self.embedding_dim % self.num_heads != 0 {
-            return Err(format!(
+            return Err(anyhow::anyhow!(
                 "AdaBins: the embedding width {} is not divisible by {} heads",
-                self.embedding_dim, self.num_heads
+                self.embedding_dim,
+                self.num_heads
             ));
         }
         let s = self.tokens(height, width);
         if s < self.n_queries + 1 {
-            return Err(format!(
+            return Err(anyhow::anyhow!(
                 "AdaBins: a {height}×{width} input gives {s} tokens (⌊H/2/{p}⌋·⌊W/2/{p}⌋), fewer than the {} \
                  the mini-ViT needs (1 bins token + {} queries): use a larger input or a smaller patch_size",
                 self.n_queries + 1,
@@ -115,7 +116,7 @@ impl AdaBinsConfig {
             ));
         }
         if !(self.min_depth > 0.0 && self.max_depth > self.min_depth) {
-            return Err(format!("AdaBins: bad depth range {}–{} m", self.min_depth, self.max_depth));
+            return Err(anyhow::anyhow!("AdaBins: bad depth range {}–{} m", self.min_depth, self.max_depth));
         }
         Ok(())
     }
@@ -417,12 +418,12 @@ pub struct AdaBins {
 
 impl AdaBins {
     /// Builds the network under `p` (`encoder`, `decoder`, `adaptive_bins_layer`, `conv_out`).
-    pub fn new(p: &nn::Path, cfg: &AdaBinsConfig) -> Result<Self, String> {
+    pub fn new(p: &nn::Path, cfg: &AdaBinsConfig) -> anyhow::Result<Self> {
         let encoder = ResNet::new(&(p / "encoder"), cfg.encoder, 3)?;
         let taps = cfg.encoder.tap_channels();
         let features = cfg.decoder_features.unwrap_or(taps[4]);
         if features % 16 != 0 {
-            return Err(format!("AdaBins: decoder_features {features} must be a multiple of 16"));
+            return Err(anyhow::anyhow!("AdaBins: decoder_features {features} must be a multiple of 16"));
         }
         let decoder = DecoderBn::new(&(p / "decoder"), taps, features, cfg.decoder_out);
         let vit = MiniVit::new(&(p / "adaptive_bins_layer"), cfg);

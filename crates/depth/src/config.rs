@@ -506,12 +506,12 @@ impl DepthConfig {
         c
     }
 
-    pub fn preset(name: &str) -> Result<Self, String> {
+    pub fn preset(name: &str) -> anyhow::Result<Self> {
         match name {
             "md4all" => Ok(Self::md4all()),
             "demo" => Ok(Self::demo()),
             "tiny" => Ok(Self::tiny()),
-            other => Err(format!("unknown depth preset '{other}' (md4all, demo, tiny)")),
+            other => Err(anyhow::anyhow!("unknown depth preset '{other}' (md4all, demo, tiny)")),
         }
     }
 
@@ -554,33 +554,41 @@ impl DepthConfig {
     }
 
     /// Checks what a config must satisfy before anything is built.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> anyhow::Result<()> {
         self.model.encoder.blocks()?;
         self.model.pose_encoder.blocks()?;
         let (h, w) = (self.train.height, self.train.width);
         if h % 32 != 0 || w % 32 != 0 || h < 64 || w < 64 {
-            return Err(format!(
+            return Err(anyhow::anyhow!(
                 "the input size {h}×{w} must be a multiple of 32 and at least 64 in both sides \
                  (the decoder pads the 1/32 map by reflection, which needs 2 pixels)"
             ));
         }
         if !(self.train.lr > 0.0 && self.train.lr.is_finite()) || self.train.batch_size == 0 {
-            return Err(format!(
+            return Err(anyhow::anyhow!(
                 "the learning rate ({}) must be a positive number and the batch ({}) at least 1",
-                self.train.lr, self.train.batch_size
+                self.train.lr,
+                self.train.batch_size
             ));
         }
         if !(0.0..=1.0).contains(&self.train.mix_probability) {
-            return Err(format!("mix probability {} is not in [0, 1]", self.train.mix_probability));
+            return Err(anyhow::anyhow!("mix probability {} is not in [0, 1]", self.train.mix_probability));
         }
         if !(0.0..=1.0).contains(&self.train.noise.probability) {
-            return Err(format!("noise probability {} is not in [0, 1]", self.train.noise.probability));
+            return Err(anyhow::anyhow!(
+                "noise probability {} is not in [0, 1]",
+                self.train.noise.probability
+            ));
         }
         if self.model.min_depth <= 0.0 || self.model.max_depth <= self.model.min_depth {
-            return Err(format!("bad depth range {}–{} m", self.model.min_depth, self.model.max_depth));
+            return Err(anyhow::anyhow!(
+                "bad depth range {}–{} m",
+                self.model.min_depth,
+                self.model.max_depth
+            ));
         }
         if self.train.conditions.is_empty() {
-            return Err("train.conditions is empty: name the conditions to train on".into());
+            return Err(anyhow::anyhow!("train.conditions is empty: name the conditions to train on"));
         }
         if self.train.method.supervised() {
             self.model.adabins.validate(h as i64, w as i64)?;

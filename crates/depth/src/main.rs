@@ -97,10 +97,7 @@ fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
                     toml::from_str(&text).with_context(|| format!("{}", path.display()))?;
                 (cfg, true)
             }
-            (None, p) => (
-                DepthConfig::preset(p.as_deref().unwrap_or(default_preset)).map_err(anyhow::Error::msg)?,
-                false,
-            ),
+            (None, p) => (DepthConfig::preset(p.as_deref().unwrap_or(default_preset))?, false),
         };
         // A config file keeps its own method and data unless a flag names others; a preset takes
         // the flags' (or their defaults).
@@ -267,7 +264,7 @@ fn export_cmd(rt: &RuntimeArgs, a: &ExportArgs) -> anyhow::Result<()> {
 
 fn bench_cmd(rt: &RuntimeArgs, a: &BenchArgs) -> anyhow::Result<()> {
     let device = rt.device()?;
-    let mut cfg = DepthConfig::preset(&a.preset).map_err(anyhow::Error::msg)?.with_method(a.method);
+    let mut cfg = DepthConfig::preset(&a.preset)?.with_method(a.method);
     if let Some(s) = a.size {
         let (h, w) = s.hw();
         cfg.train.height = h;
@@ -284,7 +281,7 @@ fn bench_cmd(rt: &RuntimeArgs, a: &BenchArgs) -> anyhow::Result<()> {
         cfg.model.pose_encoder.width = w;
         cfg.model.adabins.encoder.width = w;
     }
-    cfg.validate().map_err(anyhow::Error::msg)?;
+    cfg.validate()?;
     let report = md4all_depth::bench::bench(&cfg, a.steps, a.warmup, device)?;
     println!("{}", serde_json::to_string(&report)?);
     Ok(())

@@ -381,7 +381,11 @@ pub fn import(raw: &Path, out: &Path, opts: &ImportOptions) -> Result<Imported, 
             cause: format!("an md4all-DD config without {TEACHER_PREFIX}.* tensors"),
         });
     }
-    let invalid = |cause: String| ConvertError::Config { path: raw.into(), key: "(resolved)".into(), cause };
+    let invalid = |cause: anyhow::Error| ConvertError::Config {
+        path: raw.into(),
+        key: "(resolved)".into(),
+        cause: format!("{cause:#}"),
+    };
     config.validate().map_err(invalid)?;
 
     let vs = VarStore::new(Device::Cpu);
@@ -419,13 +423,13 @@ pub fn import(raw: &Path, out: &Path, opts: &ImportOptions) -> Result<Imported, 
                 take_vars(raw, &tensors, &tvs, &format!("{TEACHER_PREFIX}."), &format!("{DEPTH_PREFIX}."))?;
             let tp = teacher_path(out);
             refuse_existing(&tp)?;
-            let text = toml::to_string(&tc).map_err(|e| invalid(e.to_string()))?;
+            let text = toml::to_string(&tc).map_err(|e| invalid(e.into()))?;
             Checkpoint::save(&tp, KIND, step, &text, &extra, &t)?;
             config.data.teacher = Some(tp.clone());
             Some(tp)
         }
     };
-    let text = toml::to_string(&config).map_err(|e| invalid(e.to_string()))?;
+    let text = toml::to_string(&config).map_err(|e| invalid(e.into()))?;
     Checkpoint::save(out, KIND, step, &text, &extra, &ours)?;
     Ok(Imported { config, step, tensors: ours.len(), teacher })
 }
@@ -512,12 +516,14 @@ fn check_md4all_architecture(path: &Path, c: &DepthConfig, what: &str) -> Result
 }
 
 /// md4all's config (`config/config.py` names) for what `c` trained.
-fn md4all_cfg(c: &DepthConfig) -> Result<Value, String> {
+fn md4all_cfg(c: &DepthConfig) -> anyhow::Result<Value> {
     let mode = match c.train.normalization {
         NormalizationMode::Dataset => "Dataset",
         NormalizationMode::Daytime => "Daytime",
         NormalizationMode::Image => "Image",
-        NormalizationMode::Imagenet => return Err("ImageNet normalization has no md4all equivalent".into()),
+        NormalizationMode::Imagenet => {
+            return Err(anyhow::anyhow!("ImageNet normalization has no md4all equivalent"))
+        }
     };
     let stats = c.train.daytime_stats.unwrap_or_else(DaytimeStats::nuscenes);
     let version = |e: ResNetConfig| format!("resnet-{}", e.layers);
@@ -641,7 +647,8 @@ pub fn export(ours: &Path, out: &Path, teacher: Option<&Path>) -> Result<Exporte
             keys.push((key, v));
         }
     }
-    let cfg = md4all_cfg(&c).map_err(|cause| ConvertError::Unsupported { path: ours.into(), cause })?;
+    let cfg = md4all_cfg(&c)
+        .map_err(|cause| ConvertError::Unsupported { path: ours.into(), cause: format!("{cause:#}") })?;
     let order: Vec<&String> = keys.iter().map(|(k, _)| k).collect();
     let metadata = HashMap::from([
         ("format".to_string(), RAW_FORMAT.to_string()),

@@ -87,13 +87,15 @@ impl Default for Cap {
 }
 
 impl std::str::FromStr for Cap {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> anyhow::Result<Self> {
         let caps = || CAPS.iter().map(|c| cap_key(*c)).collect::<Vec<_>>().join(", ");
-        let m: f32 =
-            s.trim().parse().map_err(|_| format!("cap '{s}': not a number of metres ({})", caps()))?;
+        let m: f32 = s
+            .trim()
+            .parse()
+            .map_err(|_| anyhow::anyhow!("cap '{s}': not a number of metres ({})", caps()))?;
         if !CAPS.contains(&m) {
-            return Err(format!("cap '{s}': the protocol's caps are {} m", caps()));
+            return Err(anyhow::anyhow!("cap '{s}': the protocol's caps are {} m", caps()));
         }
         Ok(Self(m))
     }

@@ -28,7 +28,7 @@ pub struct DepthNet {
 }
 
 impl DepthNet {
-    pub fn new(p: &nn::Path, cfg: &ModelConfig) -> Result<Self, String> {
+    pub fn new(p: &nn::Path, cfg: &ModelConfig) -> anyhow::Result<Self> {
         let encoder = ResNet::new(&(p / "encoder" / "encoder"), cfg.encoder, 3)?;
         let mut decoder =
             DepthDecoder::new(&(p / "decoder"), cfg.encoder.tap_channels(), cfg.decoder_channels);
@@ -60,7 +60,7 @@ pub struct PoseNet {
 }
 
 impl PoseNet {
-    pub fn new(p: &nn::Path, cfg: &ModelConfig) -> Result<Self, String> {
+    pub fn new(p: &nn::Path, cfg: &ModelConfig) -> anyhow::Result<Self> {
         let encoder = ResNet::new(&(p / "encoder" / "encoder"), cfg.pose_encoder, 6)?;
         let decoder = PoseDecoder::new(&(p / "decoder"), cfg.pose_encoder.tap_channels()[4], 2);
         Ok(Self { encoder, decoder })
@@ -105,7 +105,7 @@ pub enum DepthModel {
 
 impl DepthModel {
     /// The depth model of `cfg` (AdaBins for `--method supervised`) under `root`.
-    pub fn new(root: &nn::Path, cfg: &DepthConfig) -> Result<Self, String> {
+    pub fn new(root: &nn::Path, cfg: &DepthConfig) -> anyhow::Result<Self> {
         Ok(if cfg.train.method.supervised() {
             Self::AdaBins(AdaBins::new(root, &cfg.model.adabins)?)
         } else {
@@ -142,7 +142,7 @@ impl DepthModel {
 }
 
 /// Builds a depth model alone (teacher, evaluation) in a fresh VarStore.
-pub fn depth_model(cfg: &DepthConfig, device: Device) -> Result<(VarStore, DepthModel), String> {
+pub fn depth_model(cfg: &DepthConfig, device: Device) -> anyhow::Result<(VarStore, DepthModel)> {
     let vs = VarStore::new(device);
     let net = DepthModel::new(&vs.root(), cfg)?;
     Ok((vs, net))
@@ -168,7 +168,7 @@ impl LoadedDepthNet {
         let (mut vs, net) = depth_model(&config, device).map_err(|cause| CheckpointError::Metadata {
             path: path.into(),
             key: "config".into(),
-            cause,
+            cause: format!("{cause:#}"),
         })?;
         // The `depth_model.*` tensors; a full training checkpoint also holds pose and optimizer.
         ck.load_into(&vs)?;

@@ -28,14 +28,14 @@ impl Default for ResNetConfig {
 
 impl ResNetConfig {
     /// Blocks per stage and whether the block is a bottleneck (expansion 4).
-    pub fn blocks(&self) -> Result<([usize; 4], bool), String> {
+    pub fn blocks(&self) -> anyhow::Result<([usize; 4], bool)> {
         Ok(match self.layers {
             18 => ([2, 2, 2, 2], false),
             34 => ([3, 4, 6, 3], false),
             50 => ([3, 4, 6, 3], true),
             101 => ([3, 4, 23, 3], true),
             152 => ([3, 8, 36, 3], true),
-            n => return Err(format!("ResNet-{n} does not exist (use 18, 34, 50, 101 or 152)")),
+            n => return Err(anyhow::anyhow!("ResNet-{n} does not exist (use 18, 34, 50, 101 or 152)")),
         })
     }
 
@@ -132,10 +132,10 @@ pub struct ResNet {
 
 impl ResNet {
     /// Builds the encoder under `p` (torchvision names directly below it).
-    pub fn new(p: &nn::Path, config: ResNetConfig, in_channels: i64) -> Result<Self, String> {
+    pub fn new(p: &nn::Path, config: ResNetConfig, in_channels: i64) -> anyhow::Result<Self> {
         let (blocks, bottleneck) = config.blocks()?;
         if config.width < 1 {
-            return Err(format!("ResNet width must be positive, got {}", config.width));
+            return Err(anyhow::anyhow!("ResNet width must be positive, got {}", config.width));
         }
         let w = config.width;
         let expansion = if bottleneck { 4 } else { 1 };

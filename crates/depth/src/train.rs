@@ -181,16 +181,15 @@ pub struct DepthTrainer {
 
 impl DepthTrainer {
     pub fn new(cfg: &DepthConfig, device: Device) -> anyhow::Result<Self> {
-        cfg.validate().map_err(anyhow::Error::msg)?;
+        cfg.validate()?;
         if cfg.train.method.supervised() {
             return Self::supervised(cfg, device);
         }
         let vs = VarStore::new(device);
-        let depth = DepthNet::new(&(vs.root() / DEPTH_PREFIX), &cfg.model).map_err(anyhow::Error::msg)?;
+        let depth = DepthNet::new(&(vs.root() / DEPTH_PREFIX), &cfg.model)?;
         let pose = (cfg.train.method != Method::Dd)
             .then(|| PoseNet::new(&(vs.root() / POSE_PREFIX), &cfg.model))
-            .transpose()
-            .map_err(anyhow::Error::msg)?;
+            .transpose()?;
         if let Some(w) = &cfg.data.encoder_weights {
             let n = model::load_torchvision_encoder(w, &vs, &format!("{DEPTH_PREFIX}.encoder.encoder"))?;
             if pose.is_some() {
@@ -230,7 +229,7 @@ impl DepthTrainer {
     /// §6.3) and a group of everything else.
     fn supervised(cfg: &DepthConfig, device: Device) -> anyhow::Result<Self> {
         let vs = VarStore::new(device);
-        let net = AdaBins::new(&vs.root(), &cfg.model.adabins).map_err(anyhow::Error::msg)?;
+        let net = AdaBins::new(&vs.root(), &cfg.model.adabins)?;
         if let Some(w) = &cfg.data.encoder_weights {
             let n = model::load_torchvision_encoder(w, &vs, "encoder")?;
             tracing::info!("encoder initialised from {} ({n} tensors)", w.display());
@@ -600,7 +599,7 @@ fn lr_schedule(cfg: &DepthConfig, epoch_total: u64) -> LrSchedule {
 /// A new run's config, validated, with the daytime statistics of its training set computed when
 /// the config asks for them; and the training manifest.
 fn new_run_config(mut cfg: DepthConfig) -> anyhow::Result<(DepthConfig, Manifest)> {
-    cfg.validate().map_err(anyhow::Error::msg)?;
+    cfg.validate()?;
     let manifest = training_manifest(&cfg)?;
     if cfg.train.normalization == crate::config::NormalizationMode::Daytime
         && cfg.train.daytime_stats.is_none()

@@ -123,7 +123,7 @@ fn positional_table_is_resampled_above_its_length_and_shapes_hold_at_three_sizes
 #[test]
 fn too_few_tokens_is_refused_with_a_clear_message() {
     let cfg = small(500);
-    let e = cfg.validate(32, 32).unwrap_err();
+    let e = cfg.validate(32, 32).unwrap_err().to_string();
     assert!(e.contains("16 tokens") && e.contains("17"), "{e}");
     let paper = AdaBinsConfig::default();
     // 320×576 gives 10×18 = 180 tokens (docs/design/depth.md §1.7); 352×704 242; 128×128 only 16.
