@@ -345,15 +345,7 @@ pub fn import(raw: &Path, out: &Path, opts: &ImportOptions) -> Result<Imported, 
     }) {
         return Err(ConvertError::UnknownKey { path: raw.into(), key: k.clone() });
     }
-    let cfg_value = match meta.get("md4all_cfg") {
-        Some(text) => Some(serde_json::from_str::<Value>(text).map_err(|e| ConvertError::Config {
-            path: raw.into(),
-            key: "md4all_cfg".into(),
-            cause: e.to_string(),
-        })?),
-        None => None,
-    };
-    let cfg = Md4allCfg { path: raw, value: cfg_value };
+    let cfg = Md4allCfg { path: raw, value: md4all_cfg_of(raw, &meta)? };
     let mut config = config_from_md4all(&cfg, opts, !teacher_keys.is_empty())?;
     let enc = |p: &str| format!("{p}.encoder.encoder");
     config.model.encoder = infer_resnet(raw, &tensors, &enc(DEPTH_PREFIX), "depth encoder")?;
@@ -381,11 +373,7 @@ pub fn import(raw: &Path, out: &Path, opts: &ImportOptions) -> Result<Imported, 
             cause: format!("an md4all-DD config without {TEACHER_PREFIX}.* tensors"),
         });
     }
-    let invalid = |cause: anyhow::Error| ConvertError::Config {
-        path: raw.into(),
-        key: "(resolved)".into(),
-        cause: format!("{cause:#}"),
-    };
+    let invalid = |cause: anyhow::Error| invalid_config(raw, cause);
     config.validate().map_err(invalid)?;
 
     let vs = VarStore::new(Device::Cpu);
@@ -412,19 +400,8 @@ pub fn import(raw: &Path, out: &Path, opts: &ImportOptions) -> Result<Imported, 
     let teacher = match teacher_config {
         None => None,
         Some(tc) => {
-            let tvs = VarStore::new(Device::Cpu);
-            DepthNet::new(&(tvs.root() / DEPTH_PREFIX), &tc.model).map_err(invalid)?;
-            let used: std::collections::BTreeSet<String> =
-                tvs.variables().into_keys().map(|n| n.replacen(DEPTH_PREFIX, TEACHER_PREFIX, 1)).collect();
-            if let Some(key) = first_unused(&teacher_keys, &used, &[enc(TEACHER_PREFIX)]) {
-                return Err(ConvertError::UnknownKey { path: raw.into(), key });
-            }
-            let t =
-                take_vars(raw, &tensors, &tvs, &format!("{TEACHER_PREFIX}."), &format!("{DEPTH_PREFIX}."))?;
             let tp = teacher_path(out);
-            refuse_existing(&tp)?;
-            let text = toml::to_string(&tc).map_err(|e| invalid(e.into()))?;
-            Checkpoint::save(&tp, KIND, step, &text, &extra, &t)?;
+            write_teacher(raw, &tensors, &teacher_keys, &tc, &tp, step, &extra)?;
             config.data.teacher = Some(tp.clone());
             Some(tp)
         }
@@ -432,6 +409,48 @@ pub fn import(raw: &Path, out: &Path, opts: &ImportOptions) -> Result<Imported, 
     let text = toml::to_string(&config).map_err(|e| invalid(e.into()))?;
     Checkpoint::save(out, KIND, step, &text, &extra, &ours)?;
     Ok(Imported { config, step, tensors: ours.len(), teacher })
+}
+
+/// md4all's config (JSON) stored in the raw file's metadata, if there is one.
+fn md4all_cfg_of(raw: &Path, meta: &BTreeMap<String, String>) -> Result<Option<Value>, ConvertError> {
+    meta.get("md4all_cfg")
+        .map(|text| {
+            serde_json::from_str::<Value>(text).map_err(|e| ConvertError::Config {
+                path: raw.into(),
+                key: "md4all_cfg".into(),
+                cause: e.to_string(),
+            })
+        })
+        .transpose()
+}
+
+/// A resolved config that fails to validate or to build its networks.
+fn invalid_config(raw: &Path, cause: anyhow::Error) -> ConvertError {
+    ConvertError::Config { path: raw.into(), key: "(resolved)".into(), cause: format!("{cause:#}") }
+}
+
+/// md4all-DD's teacher (`teacher.*` tensors) as a baseline checkpoint of its own at `tp`.
+fn write_teacher(
+    raw: &Path,
+    tensors: &BTreeMap<String, Tensor>,
+    teacher_keys: &[&String],
+    tc: &DepthConfig,
+    tp: &Path,
+    step: u64,
+    extra: &BTreeMap<String, String>,
+) -> Result<(), ConvertError> {
+    let tvs = VarStore::new(Device::Cpu);
+    DepthNet::new(&(tvs.root() / DEPTH_PREFIX), &tc.model).map_err(|e| invalid_config(raw, e))?;
+    let used: std::collections::BTreeSet<String> =
+        tvs.variables().into_keys().map(|n| n.replacen(DEPTH_PREFIX, TEACHER_PREFIX, 1)).collect();
+    if let Some(key) = first_unused(teacher_keys, &used, &[format!("{TEACHER_PREFIX}.encoder.encoder")]) {
+        return Err(ConvertError::UnknownKey { path: raw.into(), key });
+    }
+    let t = take_vars(raw, tensors, &tvs, &format!("{TEACHER_PREFIX}."), &format!("{DEPTH_PREFIX}."))?;
+    refuse_existing(tp)?;
+    let text = toml::to_string(tc).map_err(|e| invalid_config(raw, e.into()))?;
+    Checkpoint::save(tp, KIND, step, &text, extra, &t)?;
+    Ok(())
 }
 
 /// A BatchNorm's five entries in torchvision's order.
