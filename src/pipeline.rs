@@ -45,6 +45,10 @@ pub struct Pipeline {
     pub depth: Vec<DepthRun>,
     #[serde(default)]
     pub report: Report,
+    /// The file's inputs by name (`nuscenes = "${MD4ALL_NUSCENES}"`), after expansion; every other
+    /// string of the file may use them as `${nuscenes}`. Each must exist before anything runs.
+    #[serde(default)]
+    pub paths: BTreeMap<String, PathBuf>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -222,12 +226,96 @@ fn gt_name(g: GroundTruth) -> &'static str {
     }
 }
 
+/// Expands `${NAME}` and `${NAME:-default}` in `s` with `lookup(NAME)`; an unset name without a
+/// default is an error naming it.
+fn expand(s: &str, lookup: &dyn Fn(&str) -> Option<String>) -> anyhow::Result<String> {
+    let mut out = String::new();
+    let mut rest = s;
+    while let Some(i) = rest.find("${") {
+        out.push_str(&rest[..i]);
+        let end = rest[i..].find('}').with_context(|| format!("'{s}': a `${{` without its `}}`"))? + i;
+        let inner = &rest[i + 2..end];
+        let (name, default) = match inner.split_once(":-") {
+            Some((n, d)) => (n, Some(d)),
+            None => (inner, None),
+        };
+        match (lookup(name), default) {
+            (Some(v), _) => out.push_str(&v),
+            (None, Some(d)) => out.push_str(d),
+            (None, None) => bail!("'{s}': `{name}` is not set"),
+        }
+        rest = &rest[end + 1..];
+    }
+    out.push_str(rest);
+    Ok(out)
+}
+
+/// Replaces `${name}` in every string of `value` by the file's `[paths]` entry `name`.
+fn substitute(value: &mut toml::Value, paths: &BTreeMap<String, String>, at: &str) -> anyhow::Result<()> {
+    match value {
+        toml::Value::String(s) => {
+            *s = expand(s, &|n| paths.get(n).cloned()).with_context(|| {
+                format!(
+                    "{at}: use a name of [paths] ({})",
+                    paths.keys().cloned().collect::<Vec<_>>().join(", ")
+                )
+            })?
+        }
+        toml::Value::Array(items) => {
+            for v in items {
+                substitute(v, paths, at)?;
+            }
+        }
+        toml::Value::Table(t) => {
+            for (k, v) in t.iter_mut() {
+                substitute(v, paths, &format!("{at}.{k}"))?;
+            }
+        }
+        _ => {}
+    }
+    Ok(())
+}
+
 impl Pipeline {
     pub fn read(path: &Path) -> anyhow::Result<Self> {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let p: Self = toml::from_str(&text).with_context(|| format!("{}", path.display()))?;
+        let p =
+            Self::parse(&text, &|n| std::env::var(n).ok()).with_context(|| format!("{}", path.display()))?;
         p.validate().with_context(|| format!("{}", path.display()))?;
         Ok(p)
+    }
+
+    /// Parses a pipeline file: `[paths]` expanded from the environment (`env`), then its names
+    /// substituted into every other string.
+    pub fn parse(text: &str, env: &dyn Fn(&str) -> Option<String>) -> anyhow::Result<Self> {
+        let mut doc: toml::Table = toml::from_str(text)?;
+        let mut paths = BTreeMap::new();
+        if let Some(table) = doc.remove("paths") {
+            let toml::Value::Table(table) = table else {
+                bail!("[paths] must be a table of names and paths")
+            };
+            for (name, v) in table {
+                let toml::Value::String(s) = v else { bail!("[paths] {name}: a path is a string") };
+                let value = expand(&s, env)
+                    .with_context(|| format!("[paths] {name}: set the environment variable"))?;
+                paths.insert(name, value);
+            }
+        }
+        for (k, v) in doc.iter_mut() {
+            substitute(v, &paths, k)?;
+        }
+        doc.insert("paths".into(), toml::Value::try_from(&paths)?);
+        Ok(doc.try_into()?)
+    }
+
+    /// Refuses a file whose `[paths]` inputs do not exist, naming the first missing one.
+    pub fn check_inputs(&self) -> anyhow::Result<()> {
+        for (name, p) in &self.paths {
+            if !p.exists() {
+                bail!("[paths] {name}: {} does not exist", p.display());
+            }
+        }
+        Ok(())
     }
 
     /// Checks the file before anything runs: one data source, teachers that come earlier,
@@ -459,8 +547,9 @@ fn shell_word(a: &str) -> String {
     }
 }
 
-/// Every stage of `p`, in order, each checked by its tool's parser.
+/// Every stage of `p`, in order, each checked by its tool's parser, after its inputs are found.
 pub fn plan(p: &Pipeline) -> anyhow::Result<Vec<Stage>> {
+    p.check_inputs()?;
     let mut stages = plan_data(p)?;
     stages.extend(plan_forkgan(p)?);
     for r in &p.depth {
@@ -727,7 +816,7 @@ mod tests {
     use super::*;
 
     fn parse(text: &str) -> anyhow::Result<Pipeline> {
-        let p: Pipeline = toml::from_str(text)?;
+        let p = Pipeline::parse(text, &|_| None)?;
         p.validate()?;
         Ok(p)
     }
@@ -818,6 +907,25 @@ mod tests {
             "{lines:#?}"
         );
         assert!(!lines.iter().any(|l| l.contains(" synth")), "no world is rendered: {lines:#?}");
+    }
+
+    #[test]
+    fn paths_come_from_the_environment_and_fill_the_file() {
+        let text = "out = \"${root}/out\"\n[paths]\nroot = \"${MD4ALL_X}\"\nweights = \"${MD4ALL_W:-w.safetensors}\"\n\
+                    [data]\ntrain = \"${root}/train.jsonl\"\ntest = \"${root}/val.jsonl\"\n\
+                    [[depth]]\nname = \"b\"\nmethod = \"baseline\"\nargs = [\"--encoder-weights\", \"${weights}\"]\n";
+        let env = |n: &str| (n == "MD4ALL_X").then(|| "/data/x".to_string());
+        let p = Pipeline::parse(text, &env).unwrap();
+        assert_eq!(p.out, PathBuf::from("/data/x/out"));
+        assert_eq!(p.data.as_ref().unwrap().test, PathBuf::from("/data/x/val.jsonl"));
+        assert_eq!(p.depth[0].args, ["--encoder-weights", "w.safetensors"]);
+        let e = format!("{:#}", Pipeline::parse(text, &|_| None).unwrap_err());
+        assert!(e.contains("[paths] root") && e.contains("`MD4ALL_X` is not set"), "{e}");
+        let e = format!("{:#}", Pipeline::parse("out = \"${nowhere}\"\n", &env).unwrap_err());
+        assert!(e.contains("out") && e.contains("`nowhere` is not set"), "{e}");
+        // A missing input stops the plan (and a dry run) before any stage, naming it.
+        let e = plan(&p).unwrap_err().to_string();
+        assert_eq!(e, "[paths] root: /data/x does not exist");
     }
 
     #[test]
