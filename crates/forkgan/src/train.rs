@@ -1,7 +1,7 @@
 //! `forkgan train`: the training loop around [`ForkGan::train_step`] — unpaired day and adverse
 //! loaders, the learning-rate schedule (the port's or TF's), logs, sample grids, checkpoints, exact resume.
 use crate::config::{EpochLength, ForkGanConfig, LrScheduleKind};
-use crate::model::{checkpoint_config, ForkGan, Visuals, KIND};
+use crate::model::{checkpoint_config, ForkGan, StepLosses, Visuals, KIND};
 use anyhow::{bail, Context};
 use md4all_dataset::loader::{BatchIter, Loader, LoaderConfig};
 use md4all_dataset::manifest::Manifest;
@@ -9,6 +9,9 @@ use md4all_dataset::normalize::Normalization;
 use md4all_dataset::Condition;
 use md4all_runtime::checkpoint::Checkpoint;
 use md4all_runtime::images::{grid, tensor_to_rgb};
+use md4all_runtime::train_loop::{
+    check_same_config, ensure_finite, read_resumed, run_steps, Every, Span, Steps,
+};
 use md4all_runtime::{LrSchedule, RunDir};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -245,41 +248,170 @@ pub fn check_amp(cfg: &ForkGanConfig, device: tch::Device) -> anyhow::Result<()>
     Ok(())
 }
 
-/// Trains (or resumes) a run.
-pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<TrainReport> {
-    if let Some(rc) = &config {
-        check_amp(&rc.model, opts.device)?; // before the run folder is written
+/// What one ForkGAN step produced: its losses and sample images, the learning rate and epoch,
+/// and the pixel spread of each direction's translation and reconstruction.
+pub struct StepOutput {
+    pub losses: StepLosses,
+    pub visuals: Visuals,
+    pub lr: f64,
+    pub epoch: u64,
+    pub spread: [f64; 2],
+    pub rec_spread: [f64; 2],
+}
+
+/// ForkGAN's steps for the shared loop (`md4all_runtime::train_loop`): unpaired day and adverse
+/// batches, one generator and discriminator update, the collapse watches, and the names the
+/// report keeps.
+struct GanSteps {
+    model: ForkGan,
+    cfg: ForkGanConfig,
+    domain: Condition,
+    device: Device,
+    steps_per_epoch: u64,
+    xs: Stream,
+    ys: Stream,
+    watch: CollapseWatch,
+    rec_watch: CollapseWatch,
+    /// The newest checkpoint saved while no direction was collapsing.
+    last_good: Option<String>,
+    first: BTreeMap<String, f64>,
+    last: BTreeMap<String, f64>,
+}
+
+impl GanSteps {
+    /// A constant reconstruction is reported once per streak; it can recover, so it does not
+    /// stop the run.
+    fn watch_reconstruction(&mut self, step: u64, rec_spread: [f64; 2]) {
+        if let Some((d, since)) = self.rec_watch.observe(step, rec_spread) {
+            if step + 1 - since == COLLAPSE_STEPS {
+                let domain = [Condition::DayClear, self.domain][d];
+                tracing::warn!(
+                    "step {step}: the {domain} reconstruction has been one constant image since step {since} \
+                     (std {:.1e}; its tanh saturated), so the encoder gets no reconstruction gradient while it \
+                     lasts. If it stays so (train/reconstruction_std{} in the logs), train with a lower --lr or \
+                     set lambda_saturation.",
+                    rec_spread[d],
+                    ["", "_back"][d]
+                );
+            }
+        }
     }
-    let (rc, mut run, start_ck) = if opts.resume {
-        let latest = RunDir::latest_checkpoint(&opts.run);
-        let text = RunDir::read_config(&opts.run)?;
-        let rc: RunConfig =
-            toml::from_str(&text).with_context(|| format!("{}/config.toml", opts.run.display()))?;
-        let ck = match latest {
-            Some(p) => Some(Checkpoint::load(&p, Some(KIND))?),
-            None => None,
-        };
+
+    /// A translation constant for [`COLLAPSE_STEPS`] steps cannot recover: the run stops, naming
+    /// the newest checkpoint from before.
+    fn watch_translation(&mut self, step: u64, spread: [f64; 2]) -> anyhow::Result<()> {
+        if let Some((direction, since)) = self.watch.observe(step, spread) {
+            let names = [format!("day-clear→{}", self.domain), format!("{}→day-clear", self.domain)];
+            let advice = match &self.last_good {
+                Some(p) => format!(
+                    "The newest checkpoint from before: {p}. Start a new run from it with --init-from \
+                     and a lower --lr, or start again with another --seed."
+                ),
+                None => "Start again with a lower --lr or another --seed.".to_string(),
+            };
+            bail!(
+                "step {step}: the {} translation has been one constant image since step {since} (std {:.1e} \
+                 in [-1, 1]; the generator's tanh output saturated) and cannot recover, so training stops. \
+                 {advice}",
+                names[direction],
+                spread[direction],
+            );
+        }
+        Ok(())
+    }
+}
+
+impl Steps for GanSteps {
+    type Batch = (Tensor, Tensor);
+    type Output = StepOutput;
+
+    fn batch(&mut self) -> anyhow::Result<(Tensor, Tensor)> {
+        let x = (self.xs.next()? * 2.0 - 1.0).to_device(self.device);
+        let y = (self.ys.next()? * 2.0 - 1.0).to_device(self.device);
+        Ok((x, y))
+    }
+
+    fn step(&mut self, (x, y): &(Tensor, Tensor), step: u64) -> anyhow::Result<StepOutput> {
+        let epoch = step / self.steps_per_epoch;
+        let lr = epoch_lr(&self.cfg, epoch);
+        let (losses, visuals) = self.model.train_step(x, y, step, lr);
+        ensure_finite(
+            step,
+            &[("generator loss", losses.g_total), ("translation discriminator loss", losses.d_translation)],
+            "the last good checkpoint is kept",
+        )?;
+        let spread = [&visuals.rows[0][1], &visuals.rows[1][1]].map(|t| t.std(false).double_value(&[]));
+        let rec_spread = [&visuals.rows[0][2], &visuals.rows[1][2]].map(|t| t.std(false).double_value(&[]));
+        self.watch_reconstruction(step, rec_spread);
+        self.watch_translation(step, spread)?;
+        let named: BTreeMap<String, f64> = losses.named().iter().map(|(k, v)| (k.to_string(), *v)).collect();
+        if self.first.is_empty() {
+            self.first = named.clone();
+        }
+        self.last = named;
+        Ok(StepOutput { losses, visuals, lr, epoch, spread, rec_spread })
+    }
+
+    fn progress(&self, out: &StepOutput) -> String {
+        let l = &out.losses;
+        format!("G {:.3} cyc {:.3} rec {:.3} D {:.3}", l.g_total, l.cycle, l.reconstruction, l.d_translation)
+    }
+
+    fn scalars(&self, out: &StepOutput, _step: u64) -> Vec<(&'static str, f64)> {
+        let mut values: Vec<(&str, f64)> = out.losses.named().to_vec();
+        values.push(("lr", out.lr));
+        values.push(("epoch", out.epoch as f64));
+        values.push(("train/translation_std", out.spread[0]));
+        values.push(("train/translation_std_back", out.spread[1]));
+        values.push(("train/reconstruction_std", out.rec_spread[0]));
+        values.push(("train/reconstruction_std_back", out.rec_spread[1]));
+        values
+    }
+
+    fn sample(&self, _: &(Tensor, Tensor), out: &StepOutput) -> (&'static str, image::RgbImage) {
+        ("samples/x_translation_reconstruction_cycle", visuals_grid(&out.visuals))
+    }
+
+    fn save(&mut self, path: &Path, steps: u64) -> anyhow::Result<()> {
+        let meta = BTreeMap::from([("domain".to_string(), self.domain.to_string())]);
+        self.model.save(path, steps, &meta)?;
+        if !self.watch.collapsing() {
+            self.last_good = Some(path.display().to_string());
+        }
+        Ok(())
+    }
+}
+
+/// The run's config and folder: a new run writes its config, a resumed one reads it and its
+/// newest checkpoint.
+fn open_run(
+    config: Option<RunConfig>,
+    opts: &TrainOptions,
+) -> anyhow::Result<(RunConfig, RunDir, Option<Checkpoint>)> {
+    if opts.resume {
+        let (rc, ck) = read_resumed::<RunConfig>(&opts.run, KIND)?;
         let step = ck.as_ref().map_or(0, |c| c.step);
-        (rc, RunDir::resume(&opts.run, step)?, ck)
+        Ok((rc, RunDir::resume(&opts.run, step)?, ck))
     } else {
         let rc = config.context("a new run needs a config")?;
         let text = toml::to_string(&rc)?;
-        (rc.clone(), RunDir::create(&opts.run, &text)?, None)
-    };
-    let cfg = rc.model.clone();
-    cfg.validate().map_err(|e| anyhow::anyhow!("{}: {e}", opts.run.join("config.toml").display()))?;
-    check_amp(&cfg, opts.device)?;
-    md4all_runtime::device::seed_all(cfg.seed);
-    let mut model = ForkGan::new(&cfg, opts.device);
-    let start = match &start_ck {
+        Ok((rc.clone(), RunDir::create(&opts.run, &text)?, None))
+    }
+}
+
+/// Loads the run's checkpoint (or the `--init-from` weights) into `model`; returns the steps done.
+fn restore(
+    model: &mut ForkGan,
+    cfg: &ForkGanConfig,
+    ck: Option<&Checkpoint>,
+    opts: &TrainOptions,
+) -> anyhow::Result<u64> {
+    match ck {
         Some(ck) => {
-            let saved = checkpoint_config(ck)?;
-            if saved != cfg {
-                bail!("{}: the checkpoint's config differs from the run's config.toml", ck.path.display());
-            }
+            check_same_config(ck, &checkpoint_config(ck)?, cfg)?;
             model.load(ck)?;
             tracing::info!("resuming {} from step {}", opts.run.display(), ck.step);
-            ck.step
+            Ok(ck.step)
         }
         None => {
             if let Some(init) = &opts.init_from {
@@ -287,9 +419,23 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
                 model.load_weights(&ck).with_context(|| format!("--init-from {}", init.display()))?;
                 tracing::info!("initialised from {}", init.display());
             }
-            0
+            Ok(0)
         }
-    };
+    }
+}
+
+/// Trains (or resumes) a run.
+pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<TrainReport> {
+    if let Some(rc) = &config {
+        check_amp(&rc.model, opts.device)?; // before the run folder is written
+    }
+    let (rc, mut run, start_ck) = open_run(config, opts)?;
+    let cfg = rc.model.clone();
+    cfg.validate().map_err(|e| anyhow::anyhow!("{}: {e}", opts.run.join("config.toml").display()))?;
+    check_amp(&cfg, opts.device)?;
+    md4all_runtime::device::seed_all(cfg.seed);
+    let mut model = ForkGan::new(&cfg, opts.device);
+    let start = restore(&mut model, &cfg, start_ck.as_ref(), opts)?;
     let day = read_domain(&rc.data.day, Condition::DayClear)?;
     let adverse = read_domain(&rc.data.adverse, rc.data.domain)?;
     let batches = |n: usize| (n / cfg.batch_size.max(1)) as u64;
@@ -316,120 +462,39 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
             sy[1]
         );
     }
-    let mut xs = Stream::new(day, &cfg, cfg.seed ^ 0xD4, start)?;
-    let mut ys = Stream::new(adverse, &cfg, cfg.seed ^ 0xAD, start)?;
-    let bar = md4all_runtime::logging::progress(total, "forkgan");
-    if !opts.progress {
-        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
-    }
-    bar.set_position(start);
-    let t0 = std::time::Instant::now();
-    let mut first = BTreeMap::new();
-    let mut last = BTreeMap::new();
-    let mut last_ck = None;
-    let mut last_good = None;
-    let mut watch = CollapseWatch::default();
-    let mut rec_watch = CollapseWatch::default();
-    let (mut data_s, mut step_s, mut io_s) = (0.0, 0.0, 0.0);
-    for step in start..total {
-        let epoch = step / steps_per_epoch;
-        let lr = epoch_lr(&cfg, epoch);
-        let t_data = std::time::Instant::now();
-        let x = (xs.next()? * 2.0 - 1.0).to_device(opts.device);
-        let y = (ys.next()? * 2.0 - 1.0).to_device(opts.device);
-        let t_step = std::time::Instant::now();
-        data_s += (t_step - t_data).as_secs_f64();
-        let (losses, visuals) = model.train_step(&x, &y, step, lr);
-        let t_io = std::time::Instant::now();
-        step_s += (t_io - t_step).as_secs_f64();
-        if !losses.g_total.is_finite() || !losses.d_translation.is_finite() {
-            bail!("step {step}: the losses are not finite ({losses:?}); the last good checkpoint is kept");
-        }
-        let spread = [&visuals.rows[0][1], &visuals.rows[1][1]].map(|t| t.std(false).double_value(&[]));
-        let rec_spread = [&visuals.rows[0][2], &visuals.rows[1][2]].map(|t| t.std(false).double_value(&[]));
-        // A constant reconstruction is reported once per streak; it can recover, so it does not stop the run.
-        if let Some((d, since)) = rec_watch.observe(step, rec_spread) {
-            if step + 1 - since == COLLAPSE_STEPS {
-                let domain = [Condition::DayClear, rc.data.domain][d];
-                tracing::warn!(
-                    "step {step}: the {domain} reconstruction has been one constant image since step {since} \
-                     (std {:.1e}; its tanh saturated), so the encoder gets no reconstruction gradient while it \
-                     lasts. If it stays so (train/reconstruction_std{} in the logs), train with a lower --lr or \
-                     set lambda_saturation.",
-                    rec_spread[d],
-                    ["", "_back"][d]
-                );
-            }
-        }
-        if let Some((direction, since)) = watch.observe(step, spread) {
-            let names = [format!("day-clear→{}", rc.data.domain), format!("{}→day-clear", rc.data.domain)];
-            let advice = match &last_good {
-                Some(p) => format!(
-                    "The newest checkpoint from before: {p}. Start a new run from it with --init-from \
-                     and a lower --lr, or start again with another --seed."
-                ),
-                None => "Start again with a lower --lr or another --seed.".to_string(),
-            };
-            bail!(
-                "step {step}: the {} translation has been one constant image since step {since} (std {:.1e} \
-                 in [-1, 1]; the generator's tanh output saturated) and cannot recover, so training stops. \
-                 {advice}",
-                names[direction],
-                spread[direction],
-            );
-        }
-        let named: BTreeMap<String, f64> = losses.named().iter().map(|(k, v)| (k.to_string(), *v)).collect();
-        if first.is_empty() {
-            first = named.clone();
-        }
-        last = named;
-        let done = step + 1;
-        bar.inc(1);
-        bar.set_prefix(format!(
-            "G {:.3} cyc {:.3} rec {:.3} D {:.3}",
-            losses.g_total, losses.cycle, losses.reconstruction, losses.d_translation
-        ));
-        if done % cfg.log_every == 0 || done == total {
-            let mut values: Vec<(&str, f64)> = losses.named().to_vec();
-            values.push(("lr", lr));
-            values.push(("epoch", epoch as f64));
-            values.push(("train/translation_std", spread[0]));
-            values.push(("train/translation_std_back", spread[1]));
-            values.push(("train/reconstruction_std", rec_spread[0]));
-            values.push(("train/reconstruction_std_back", rec_spread[1]));
-            run.log(done, &values)?;
-        }
-        if done % cfg.sample_every == 0 || done == total {
-            run.log_image(done, "samples/x_translation_reconstruction_cycle", &visuals_grid(&visuals))?;
-        }
-        if done % cfg.checkpoint_every == 0 || done == total {
-            let path = run.checkpoint_path(done);
-            let meta = BTreeMap::from([("domain".to_string(), rc.data.domain.to_string())]);
-            model.save(&path, done, &meta)?;
-            last_ck = Some(path.display().to_string());
-            if !watch.collapsing() {
-                last_good.clone_from(&last_ck);
-            }
-        }
-        io_s += t_io.elapsed().as_secs_f64();
-    }
-    bar.finish_and_clear();
-    let secs = t0.elapsed().as_secs_f64();
-    let done = total.saturating_sub(start);
+    let mut steps = GanSteps {
+        xs: Stream::new(day, &cfg, cfg.seed ^ 0xD4, start)?,
+        ys: Stream::new(adverse, &cfg, cfg.seed ^ 0xAD, start)?,
+        model,
+        domain: rc.data.domain,
+        device: opts.device,
+        steps_per_epoch,
+        watch: CollapseWatch::default(),
+        rec_watch: CollapseWatch::default(),
+        last_good: None,
+        first: BTreeMap::new(),
+        last: BTreeMap::new(),
+        cfg,
+    };
+    let every = Every {
+        log: steps.cfg.log_every,
+        sample: steps.cfg.sample_every,
+        checkpoint: steps.cfg.checkpoint_every,
+    };
+    let r = run_steps(&mut steps, &mut run, Span { start, total }, every, "forkgan", opts.progress)?;
     Ok(TrainReport {
         run: opts.run.display().to_string(),
-        steps_done: done,
+        steps_done: r.steps_done,
         total_steps: total,
         steps_per_epoch,
-        seconds: secs,
-        steps_per_second: done as f64 / secs.max(1e-9),
-        data_seconds: data_s,
-        step_seconds: step_s,
-        io_seconds: io_s,
-        last_checkpoint: last_ck
-            .or_else(|| RunDir::latest_checkpoint(&opts.run).map(|p| p.display().to_string())),
-        first_losses: first,
-        last_losses: last,
+        seconds: r.seconds,
+        steps_per_second: r.steps_per_second(),
+        data_seconds: r.data_seconds,
+        step_seconds: r.step_seconds,
+        io_seconds: r.io_seconds,
+        last_checkpoint: r.last_checkpoint,
+        first_losses: steps.first,
+        last_losses: steps.last,
     })
 }
 
