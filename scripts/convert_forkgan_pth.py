@@ -27,11 +27,13 @@ port's MultiscaleDiscriminator stores each scale's Sequential directly as `layer
 is refused with the file and key named.
 
 The config: our checkpoints carry the resolved ForkGanConfig as TOML, exactly as Rust's
-`toml::to_string` writes it. This script takes it from `forkgan config --preset P [--size S]
+`toml::to_string` writes it: `preset` and `seed`, then the tables `[net]`, `[loss]`, `[train]`,
+`[image]` and `[log]` (older checkpoints list every field at the top level; both forms are read,
+docs/design/forkgan.md §5.2). This script takes it from `forkgan config --preset P [--size S]
 [--config F]`, which prints the resolved config as `train` would resolve it. Build the binary
 first (`cargo build --release -p md4all-forkgan`; the newer of target/{release,debug}/forkgan is
 used, `--forkgan-bin` picks another), or pass `--config-toml FILE` (a run's config.toml, whose
-`[model]` section is used, or a flat ForkGanConfig TOML) instead.
+`[model]` table is used, or a ForkGanConfig TOML) instead.
 
 Needs torch and safetensors (`pip install torch safetensors`), for this script only; the
 toolkit itself never reads .pth files.
@@ -73,12 +75,28 @@ os.umask(UMASK)
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+# The tables of a ForkGanConfig (crates/forkgan/src/config.rs); a field's name is the same in
+# every table and in the flat form.
+CONFIG_PARTS = ("net", "loss", "train", "image", "log")
+
+
 class ConvertError(Exception):
     pass
 
 
+def flat_config(table):
+    """A ForkGanConfig table with its parts' fields at the top level, as in the flat form (which
+    is returned as it is)."""
+    flat = {k: v for k, v in table.items() if not (k in CONFIG_PARTS and isinstance(v, dict))}
+    for part in CONFIG_PARTS:
+        if isinstance(table.get(part), dict):
+            flat.update(table[part])
+    return flat
+
+
 def port_layout(cfg):
-    """{net: [(port key, shape)]} in the port's state_dict order, for a ForkGanConfig table."""
+    """{net: [(port key, shape)]} in the port's state_dict order, for a flat ForkGanConfig table
+    (`flat_config`)."""
     bad = {k: cfg.get(k) for k, v in PORT_ARCH.items() if cfg.get(k) != v}
     if bad:
         raise ConvertError(
@@ -146,24 +164,29 @@ def our_name(net, key):
 # ------------------------------------------------------------------------------------------
 
 def model_section(text, source):
-    """The `[model]` section of a run's config.toml, as `toml::to_string(&ForkGanConfig)`
-    writes the flat config (its lines, without the header), or `text` itself if it is flat."""
+    """The `[model]` table of a run's config.toml as a ForkGanConfig TOML: its lines, with
+    `[model]` dropped and `[model.X]` headers written `[X]` (`toml::to_string(&ForkGanConfig)`'s
+    text), or `text` itself if it has no `[model]` table."""
     table = tomllib.loads(text)
     if "model" not in table:
         return text, None
     lines, inside = [], False
     for line in text.splitlines(keepends=True):
-        if line.startswith("["):
-            inside = line.strip() == "[model]"
+        header = re.fullmatch(r"\[([^\[\]]+)\]\s*", line)
+        if header:
+            name = header.group(1).strip()
+            inside = name == "model" or name.startswith("model.")
+            if inside and name != "model":
+                lines.append(f"[{name[len('model.'):]}]\n")
             continue
         if inside:
             lines.append(line)
     while lines and not lines[-1].strip():
         lines.pop()
-    flat = "".join(lines)
-    if tomllib.loads(flat) != table["model"]:
-        raise ConvertError(f"{source}: could not cut the [model] section out of the file")
-    return flat, table.get("data", {}).get("domain")
+    model = "".join(lines)
+    if tomllib.loads(model) != table["model"]:
+        raise ConvertError(f"{source}: could not cut the [model] table out of the file")
+    return model, table.get("data", {}).get("domain")
 
 
 def canonical_domain(name):
@@ -260,7 +283,7 @@ def check_net(path, sd, expected, preset):
 
 def port_to_ours(a):
     text, domain = resolved_config(a)
-    cfg = tomllib.loads(text)
+    cfg = flat_config(tomllib.loads(text))
     layout = port_layout(cfg)
     epoch = a.epoch or detect_epoch(a.port_dir)
     tensors, used = {}, []
@@ -339,7 +362,7 @@ def ours_to_port(a):
         if meta.get("model_kind") != KIND:
             raise ConvertError(f"{a.checkpoint}: a '{meta.get('model_kind')}' checkpoint, "
                                f"not '{KIND}'")
-        cfg = tomllib.loads(meta.get("config", ""))
+        cfg = flat_config(tomllib.loads(meta.get("config", "")))
         if cfg.get("translation_residual"):
             raise ConvertError(f"{a.checkpoint}: trained with translation_residual (our skip "
                                f"from the input, not in the port): it has no port counterpart")
@@ -397,7 +420,7 @@ def main(argv=None):
     ap.add_argument("--size", help="port -> ours: the training size HxW (e.g. 320x544 RobotCar)")
     ap.add_argument("--config", help="port -> ours: a TOML of ForkGanConfig overrides")
     ap.add_argument("--config-toml", help="port -> ours: the resolved config (a run's "
-                                          "config.toml or a flat one) instead of the binary")
+                                          "config.toml or a ForkGanConfig TOML) instead of the binary")
     ap.add_argument("--forkgan-bin", help="the forkgan binary (default target/release/forkgan)")
     ap.add_argument("--checkpoint", help="ours -> port: our checkpoint to read")
     ap.add_argument("--ddp", action="store_true", help="ours -> port: prefix keys with module.")

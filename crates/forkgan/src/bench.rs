@@ -26,14 +26,14 @@ pub struct BenchReport {
 pub fn bench(cfg: &ForkGanConfig, batch: usize, steps: usize, device: Device) -> BenchReport {
     tch::manual_seed(0);
     let mut model = ForkGan::new(cfg, device);
-    let (h, w) = (cfg.height as i64, cfg.width as i64);
+    let (h, w) = (cfg.image.height as i64, cfg.image.width as i64);
     let x = Tensor::rand([batch as i64, 3, h, w], (Kind::Float, device)) * 2.0 - 1.0;
     let y = Tensor::rand([batch as i64, 3, h, w], (Kind::Float, device)) * 2.0 - 1.0;
-    model.train_step(&x, &y, 0, cfg.lr);
+    model.train_step(&x, &y, 0, cfg.train.lr);
     synchronize(device);
     let t0 = std::time::Instant::now();
     for s in 0..steps {
-        model.train_step(&x, &y, s as u64 + 1, cfg.lr);
+        model.train_step(&x, &y, s as u64 + 1, cfg.train.lr);
     }
     synchronize(device);
     let train = t0.elapsed().as_secs_f64() / steps.max(1) as f64;
@@ -47,7 +47,7 @@ pub fn bench(cfg: &ForkGanConfig, batch: usize, steps: usize, device: Device) ->
     let translate = t1.elapsed().as_secs_f64() / steps.max(1) as f64;
     BenchReport {
         preset: cfg.preset.clone(),
-        size: [cfg.height, cfg.width],
+        size: [cfg.image.height, cfg.image.width],
         batch,
         device: format!("{device:?}"),
         train_steps: steps,

@@ -48,7 +48,8 @@ pub enum Command {
 pub struct ConfigArgs {
     #[arg(long, default_value = "md4all")]
     pub preset: String,
-    /// A TOML file of ForkGanConfig fields overriding the preset.
+    /// A TOML file of ForkGanConfig fields overriding the preset, flat (`lr = 2e-4`) or in their
+    /// tables (`[train]` with `lr = 2e-4`).
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Training size HxW (also the load size).
@@ -138,7 +139,8 @@ pub struct TrainArgs {
     /// (tests).
     #[arg(long)]
     pub preset: Option<String>,
-    /// A TOML file of ForkGanConfig fields overriding the preset.
+    /// A TOML file of ForkGanConfig fields overriding the preset, flat (`lr = 2e-4`) or in their
+    /// tables (`[train]` with `lr = 2e-4`).
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Training size HxW (also the load size: no random crop).

@@ -1,7 +1,9 @@
 //! ForkGAN's typed config (docs/design/forkgan.md §5): every hyper-parameter a serde field, its
-//! default set by the preset. The resolved config is written into the run folder and every
+//! default set by the preset, grouped in parts ([`NetConfig`], [`LossConfig`], [`TrainConfig`],
+//! [`ImageConfig`], [`LogConfig`]). The resolved config is written into the run folder and every
 //! checkpoint, and `translate` and `--resume` read it back, so a checkpoint never runs with another
-//! architecture.
+//! architecture. The flat form (every field at the top level, as older run folders and checkpoints
+//! hold it) still reads ([`ForkGanConfig`], docs/design/forkgan.md §5.2).
 use md4all_dataset::augment::Crop;
 use serde::{Deserialize, Serialize};
 
@@ -178,11 +180,33 @@ mod md4all_default {
     }
 }
 
+/// A whole ForkGAN configuration, in parts: the networks ([`NetConfig`]), the objective
+/// ([`LossConfig`]), the optimization ([`TrainConfig`]), the training images ([`ImageConfig`]) and
+/// the outputs ([`LogConfig`]), plus the preset's name and the run's seed. Written as TOML, each
+/// part is a table (`[net]`, `[loss]`, `[train]`, `[image]`, `[log]`).
+///
+/// Older run folders and checkpoints list every field at the top level (the flat form), and
+/// `--config` files may too: a field's name is the same in both forms, and reading moves each flat
+/// field into its part (docs/design/forkgan.md §5.2). A name that no part has is refused.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(try_from = "toml::Table")]
 pub struct ForkGanConfig {
     /// The preset these values started from (`md4all`, `official`, or a narrow CPU preset).
     pub preset: String,
+    /// Seeds the run: weight init, the loaders' order and augmentation, the pools, the noise.
+    pub seed: u64,
+    pub net: NetConfig,
+    pub loss: LossConfig,
+    pub train: TrainConfig,
+    pub image: ImageConfig,
+    pub log: LogConfig,
+}
+
+/// The networks: the two fork generators, the image discriminators and the latent domain
+/// classifier (docs/design/forkgan.md §1, §2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NetConfig {
     /// Generator base width. 64.
     pub ngf: i64,
     /// Discriminator base width. 64 (under `official` split over the n_d copies: 32 each).
@@ -228,10 +252,6 @@ pub struct ForkGanConfig {
     /// to encode the scene. The port has no skip: such checkpoints do not convert to it.
     #[serde(default)]
     pub translation_residual: bool,
-    /// Whether the perceptual loss and the classifier see the noisy latent z ⊕ ν (TF) instead of
-    /// the clean one (the port); docs/design/forkgan.md §1.3. md4all: false, official: true.
-    #[serde(default)]
-    pub losses_on_noisy_latent: bool,
     /// Discriminator scales. md4all: 3 (PatchGAN pyramid), official: 2 (crossing).
     pub disc_scales: i64,
     /// Independent copies of each of the 6 image discriminators, each ndf/n_d wide, all fed
@@ -244,16 +264,15 @@ pub struct ForkGanConfig {
     /// Discriminator norm. md4all: none, official: instance (every layer but the heads).
     #[serde(default = "md4all_default::disc_norm")]
     pub disc_norm: Norm,
-    /// The LSGAN terms over a discriminator's scales. md4all: sum (port), official: mean (TF).
-    #[serde(default = "md4all_default::sum")]
-    pub disc_scale_reduction: Reduction,
-    /// The generator's adversarial terms over the two domains of a kind. md4all: sum (the port's
-    /// plain sum of 6), official: mean (TF's ½ per kind).
-    #[serde(default = "md4all_default::sum")]
-    pub adv_domain_reduction: Reduction,
-    /// md4all: port, official: tf.
+    /// The domain classifier's layers, reduction and label sets. md4all: port, official: tf.
     #[serde(default = "md4all_default::classifier")]
     pub classifier: ClassifierForm,
+}
+
+/// The objective: the loss weights and how the terms are combined (docs/design/forkgan.md §3).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LossConfig {
     /// λ of the cycle L1. 10.
     pub lambda_cycle: f64,
     /// λ of the reconstruction L1. 10.
@@ -280,6 +299,24 @@ pub struct ForkGanConfig {
     /// output back at a rate that does not vanish. 0 (off).
     #[serde(default)]
     pub lambda_saturation: f64,
+    /// Whether the perceptual loss and the classifier see the noisy latent z ⊕ ν (TF) instead of
+    /// the clean one (the port); docs/design/forkgan.md §1.3. md4all: false, official: true.
+    #[serde(default)]
+    pub losses_on_noisy_latent: bool,
+    /// The LSGAN terms over a discriminator's scales. md4all: sum (port), official: mean (TF).
+    #[serde(default = "md4all_default::sum")]
+    pub disc_scale_reduction: Reduction,
+    /// The generator's adversarial terms over the two domains of a kind. md4all: sum (the port's
+    /// plain sum of 6), official: mean (TF's ½ per kind).
+    #[serde(default = "md4all_default::sum")]
+    pub adv_domain_reduction: Reduction,
+}
+
+/// The optimization: Adam, the learning-rate schedule, what an epoch is, batches, history pools
+/// and mixed precision (docs/design/forkgan.md §4).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
     /// Adam learning rate. md4all (port README with --norm none): 1e-4, official: 2e-4.
     pub lr: f64,
     pub beta1: f64,
@@ -304,23 +341,6 @@ pub struct ForkGanConfig {
     /// pool; TF's one pool for all kinds is not reproduced). 50.
     pub pool_size: usize,
     pub batch_size: usize,
-    pub flip_probability: f64,
-    /// Cut away from every training image before it is resized (md4all on RobotCar: the bottom
-    /// 20 %, the top 1280×768 of 1280×960 kept). `forkgan translate` cuts the same by default.
-    /// None by default.
-    #[serde(default)]
-    pub crop: Crop,
-    /// Images are resized to `load_*`, then randomly cropped to the training size.
-    pub load_height: u32,
-    pub load_width: u32,
-    /// Training (crop) size. md4all: 320×576 (nuScenes), no crop; official: 256×512 from 286×572.
-    pub height: u32,
-    pub width: u32,
-    /// Steps between logged scalars, sample grids and checkpoints.
-    pub log_every: u64,
-    pub sample_every: u64,
-    pub checkpoint_every: u64,
-    pub seed: u64,
     /// fp16 autocast with dynamic loss scaling (`--amp`, the port's `--amp`): the forward passes
     /// run in mixed precision, each loss is scaled before backward and unscaled before its
     /// optimizer's step, and a step with an inf/NaN gradient is skipped. CUDA only. Default off.
@@ -331,62 +351,240 @@ pub struct ForkGanConfig {
     pub amp_update: AmpUpdate,
 }
 
+/// What the loader makes of each training image: cut, resized to `load_*`, randomly cropped to
+/// the training size, flipped.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ImageConfig {
+    /// Probability of a horizontal flip. 0.5.
+    pub flip_probability: f64,
+    /// Images are resized to `load_*`, then randomly cropped to the training size.
+    pub load_height: u32,
+    pub load_width: u32,
+    /// Training (crop) size. md4all: 320×576 (nuScenes), no crop; official: 256×512 from 286×572.
+    pub height: u32,
+    pub width: u32,
+    /// Cut away from every training image before it is resized (md4all on RobotCar: the bottom
+    /// 20 %, the top 1280×768 of 1280×960 kept). `forkgan translate` cuts the same by default.
+    /// None by default.
+    #[serde(default)]
+    pub crop: Crop,
+}
+
+/// Steps between logged scalars, sample grids and checkpoints.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LogConfig {
+    pub log_every: u64,
+    pub sample_every: u64,
+    pub checkpoint_every: u64,
+}
+
+/// The field names of each part, as TOML writes them: where a flat field belongs. A test checks
+/// them against what each part serializes.
+const PARTS: [(&str, &[&str]); 5] = [
+    (
+        "net",
+        &[
+            "ngf",
+            "ndf",
+            "n_blocks",
+            "res_dilation",
+            "res_padding",
+            "upsample",
+            "norm",
+            "init",
+            "noise_std",
+            "noise_branch",
+            "inference_noise",
+            "translation_residual",
+            "disc_scales",
+            "n_d",
+            "disc_arch",
+            "disc_norm",
+            "classifier",
+        ],
+    ),
+    (
+        "loss",
+        &[
+            "lambda_cycle",
+            "lambda_rec",
+            "lambda_perc",
+            "lambda_cls",
+            "lambda_identity",
+            "lambda_change",
+            "lambda_saturation",
+            "losses_on_noisy_latent",
+            "disc_scale_reduction",
+            "adv_domain_reduction",
+        ],
+    ),
+    (
+        "train",
+        &[
+            "lr",
+            "beta1",
+            "beta2",
+            "adam_eps",
+            "lr_schedule",
+            "lr_stepped_at_epoch_start",
+            "n_epochs",
+            "n_epochs_decay",
+            "epoch_length",
+            "pool_size",
+            "batch_size",
+            "amp",
+            "amp_update",
+        ],
+    ),
+    ("image", &["flip_probability", "load_height", "load_width", "height", "width", "crop"]),
+    ("log", &["log_every", "sample_every", "checkpoint_every"]),
+];
+
+/// The fields outside the parts.
+const TOP: [&str; 2] = ["preset", "seed"];
+
+/// The part a flat field belongs in.
+fn part_of(field: &str) -> Option<&'static str> {
+    PARTS.iter().find(|(_, fields)| fields.contains(&field)).map(|(part, _)| *part)
+}
+
+/// The form [`ForkGanConfig`] is read in once [`nest`] has moved the flat fields.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Nested {
+    preset: String,
+    seed: u64,
+    net: NetConfig,
+    loss: LossConfig,
+    train: TrainConfig,
+    image: ImageConfig,
+    log: LogConfig,
+}
+
+/// A config table in the nested form: each flat field moved into its part (a part absent is an
+/// empty table, so a missing field is named). Refused: a name that is neither a part, nor
+/// `preset`/`seed`, nor a field of a part; a field in the wrong part; a field given twice (flat
+/// and in its part).
+fn nest(table: toml::Table) -> Result<toml::Table, String> {
+    let mut out = toml::Table::new();
+    for (part, _) in PARTS {
+        out.insert(part.into(), toml::Value::Table(toml::Table::new()));
+    }
+    let mut flat = Vec::new();
+    for (key, value) in table {
+        if TOP.contains(&key.as_str()) {
+            out.insert(key, value);
+        } else if let Some(part) = PARTS.iter().map(|(p, _)| p).find(|p| **p == key) {
+            let toml::Value::Table(given) = value else {
+                // Not a table: serde names the type it expected.
+                out.insert(key, value);
+                continue;
+            };
+            let misplaced = given.keys().find_map(|k| part_of(k).filter(|home| home != part).map(|h| (k, h)));
+            if let Some((k, home)) = misplaced {
+                return Err(format!("field `{k}` belongs in [{home}], not [{part}]"));
+            }
+            out.insert(key, toml::Value::Table(given));
+        } else if let Some(part) = part_of(&key) {
+            flat.push((part, key, value));
+        } else {
+            return Err(format!("unknown field `{key}`: a ForkGAN config has no such field"));
+        }
+    }
+    for (part, key, value) in flat {
+        let Some(toml::Value::Table(t)) = out.get_mut(part) else {
+            return Err(format!("field `{key}` is given flat, but `{part}` is not a table"));
+        };
+        if t.contains_key(&key) {
+            return Err(format!("field `{key}` is given twice: flat and in [{part}]"));
+        }
+        t.insert(key, value);
+    }
+    Ok(out)
+}
+
+impl TryFrom<toml::Table> for ForkGanConfig {
+    type Error = String;
+
+    /// Reads the nested form, the flat one, or a mix of both (see [`nest`]).
+    fn try_from(table: toml::Table) -> Result<Self, String> {
+        let n: Nested = nest(table)?.try_into().map_err(|e: toml::de::Error| e.message().to_string())?;
+        Ok(Self {
+            preset: n.preset,
+            seed: n.seed,
+            net: n.net,
+            loss: n.loss,
+            train: n.train,
+            image: n.image,
+            log: n.log,
+        })
+    }
+}
+
 impl ForkGanConfig {
     /// md4all's translators: the PyTorch port with `--norm none` (demodulated convs), dilated
     /// residual blocks, bilinear up-sampling, ms3 PatchGAN discriminators, λ 10/10/20/1.
     pub fn md4all() -> Self {
         Self {
             preset: "md4all".into(),
-            ngf: 64,
-            ndf: 64,
-            n_blocks: 9,
-            res_dilation: 2,
-            res_padding: ResPadding::Reflect,
-            upsample: Upsample::Bilinear,
-            norm: Norm::None,
-            init: WeightInit::Normal,
-            noise_std: 0.02,
-            noise_branch: NoiseBranch::Translation,
-            inference_noise: false,
-            translation_residual: false,
-            losses_on_noisy_latent: false,
-            disc_scales: 3,
-            n_d: 1,
-            disc_arch: DiscArch::PatchGan,
-            disc_norm: Norm::None,
-            disc_scale_reduction: Reduction::Sum,
-            adv_domain_reduction: Reduction::Sum,
-            classifier: ClassifierForm::Port,
-            lambda_cycle: 10.0,
-            lambda_rec: 10.0,
-            lambda_perc: 20.0,
-            lambda_cls: 1.0,
-            lambda_identity: 0.0,
-            lambda_change: 0.0,
-            lambda_saturation: 0.0,
-            lr: 1e-4,
-            beta1: 0.5,
-            beta2: 0.999,
-            adam_eps: 1e-4,
-            lr_schedule: LrScheduleKind::Linear,
-            lr_stepped_at_epoch_start: true,
-            n_epochs: 10,
-            n_epochs_decay: 10,
-            epoch_length: EpochLength::Longer,
-            pool_size: 50,
-            batch_size: 1,
-            flip_probability: 0.5,
-            crop: Crop::default(),
-            load_height: 320,
-            load_width: 576,
-            height: 320,
-            width: 576,
-            log_every: 50,
-            sample_every: 500,
-            checkpoint_every: 2000,
             seed: 0,
-            amp: false,
-            amp_update: AmpUpdate::PerOptimizer,
+            net: NetConfig {
+                ngf: 64,
+                ndf: 64,
+                n_blocks: 9,
+                res_dilation: 2,
+                res_padding: ResPadding::Reflect,
+                upsample: Upsample::Bilinear,
+                norm: Norm::None,
+                init: WeightInit::Normal,
+                noise_std: 0.02,
+                noise_branch: NoiseBranch::Translation,
+                inference_noise: false,
+                translation_residual: false,
+                disc_scales: 3,
+                n_d: 1,
+                disc_arch: DiscArch::PatchGan,
+                disc_norm: Norm::None,
+                classifier: ClassifierForm::Port,
+            },
+            loss: LossConfig {
+                lambda_cycle: 10.0,
+                lambda_rec: 10.0,
+                lambda_perc: 20.0,
+                lambda_cls: 1.0,
+                lambda_identity: 0.0,
+                lambda_change: 0.0,
+                lambda_saturation: 0.0,
+                losses_on_noisy_latent: false,
+                disc_scale_reduction: Reduction::Sum,
+                adv_domain_reduction: Reduction::Sum,
+            },
+            train: TrainConfig {
+                lr: 1e-4,
+                beta1: 0.5,
+                beta2: 0.999,
+                adam_eps: 1e-4,
+                lr_schedule: LrScheduleKind::Linear,
+                lr_stepped_at_epoch_start: true,
+                n_epochs: 10,
+                n_epochs_decay: 10,
+                epoch_length: EpochLength::Longer,
+                pool_size: 50,
+                batch_size: 1,
+                amp: false,
+                amp_update: AmpUpdate::PerOptimizer,
+            },
+            image: ImageConfig {
+                flip_probability: 0.5,
+                load_height: 320,
+                load_width: 576,
+                height: 320,
+                width: 576,
+                crop: Crop::default(),
+            },
+            log: LogConfig { log_every: 50, sample_every: 500, checkpoint_every: 2000 },
         }
     }
 
@@ -402,58 +600,48 @@ impl ForkGanConfig {
     /// the truncated init for its atrous convs (truncated for every conv here), and one crop offset
     /// and flip shared by the X/Y pair (the two domains are loaded independently).
     pub fn official() -> Self {
-        Self {
-            preset: "official".into(),
-            res_dilation: 1,
-            res_padding: ResPadding::Zeros,
-            upsample: Upsample::Transposed,
-            norm: Norm::Instance,
-            init: WeightInit::TruncatedNormal,
-            noise_branch: NoiseBranch::Reconstruction,
-            losses_on_noisy_latent: true,
-            disc_scales: 2,
-            n_d: 2,
-            disc_arch: DiscArch::Crossing,
-            disc_norm: Norm::Instance,
-            disc_scale_reduction: Reduction::Mean,
-            adv_domain_reduction: Reduction::Mean,
-            classifier: ClassifierForm::Tf,
-            lambda_perc: 1.0,
-            lr: 2e-4,
-            adam_eps: 1e-8,
-            lr_schedule: LrScheduleKind::TfLinear,
-            lr_stepped_at_epoch_start: false,
-            n_epochs: 10,
-            n_epochs_decay: 10,
-            epoch_length: EpochLength::Shorter,
-            load_height: 286,
-            load_width: 572,
-            height: 256,
-            width: 512,
-            ..Self::md4all()
-        }
+        let mut c = Self::md4all();
+        c.preset = "official".into();
+        let n = &mut c.net;
+        n.res_dilation = 1;
+        n.res_padding = ResPadding::Zeros;
+        n.upsample = Upsample::Transposed;
+        n.norm = Norm::Instance;
+        n.init = WeightInit::TruncatedNormal;
+        n.noise_branch = NoiseBranch::Reconstruction;
+        n.disc_scales = 2;
+        n.n_d = 2;
+        n.disc_arch = DiscArch::Crossing;
+        n.disc_norm = Norm::Instance;
+        n.classifier = ClassifierForm::Tf;
+        let l = &mut c.loss;
+        l.losses_on_noisy_latent = true;
+        l.disc_scale_reduction = Reduction::Mean;
+        l.adv_domain_reduction = Reduction::Mean;
+        l.lambda_perc = 1.0;
+        let t = &mut c.train;
+        t.lr = 2e-4;
+        t.adam_eps = 1e-8;
+        t.lr_schedule = LrScheduleKind::TfLinear;
+        t.lr_stepped_at_epoch_start = false;
+        t.n_epochs = 10;
+        t.n_epochs_decay = 10;
+        t.epoch_length = EpochLength::Shorter;
+        c.image.set_size(286, 572, 256, 512);
+        c
     }
 
     /// The official architecture at test size: ngf 4, ndf 8 (4 per copy), 3 residual blocks,
     /// 64×128 (the crossing discriminator and the TF classifier pad "SAME", so any size works).
     pub fn official_tiny() -> Self {
-        Self {
-            preset: "official-tiny".into(),
-            ngf: 4,
-            ndf: 8,
-            n_blocks: 3,
-            load_height: 64,
-            load_width: 128,
-            height: 64,
-            width: 128,
-            pool_size: 4,
-            n_epochs: 1,
-            n_epochs_decay: 1,
-            log_every: 1,
-            sample_every: 5,
-            checkpoint_every: 5,
-            ..Self::official()
-        }
+        let mut c = Self::official();
+        c.preset = "official-tiny".into();
+        (c.net.ngf, c.net.ndf, c.net.n_blocks) = (4, 8, 3);
+        c.image.set_size(64, 128, 64, 128);
+        c.train.pool_size = 4;
+        (c.train.n_epochs, c.train.n_epochs_decay) = (1, 1);
+        c.log = LogConfig { log_every: 1, sample_every: 5, checkpoint_every: 5 };
+        c
     }
 
     /// The md4all architecture narrowed for the CPU demo (docs/design/forkgan.md §5.3): ngf/ndf 16,
@@ -462,46 +650,27 @@ impl ForkGanConfig {
     /// image at some step of all 4 runs of 150 demo steps, for good in one, and the decoder's
     /// change added less.)
     pub fn demo() -> Self {
-        Self {
-            preset: "demo".into(),
-            ngf: 16,
-            ndf: 16,
-            disc_scales: 2,
-            load_height: 64,
-            load_width: 192,
-            height: 64,
-            width: 192,
-            n_epochs: 4,
-            n_epochs_decay: 4,
-            log_every: 10,
-            sample_every: 100,
-            checkpoint_every: 200,
-            ..Self::md4all()
-        }
+        let mut c = Self::md4all();
+        c.preset = "demo".into();
+        (c.net.ngf, c.net.ndf, c.net.disc_scales) = (16, 16, 2);
+        c.image.set_size(64, 192, 64, 192);
+        (c.train.n_epochs, c.train.n_epochs_decay) = (4, 4);
+        c.log = LogConfig { log_every: 10, sample_every: 100, checkpoint_every: 200 };
+        c
     }
 
     /// The smallest working network, for tests: ngf/ndf 4, 3 residual blocks, 64×128 (the
     /// classifier's three unpadded stride-2 convs need a latent of 15, i.e. 60 px; a PatchGAN
     /// needs 32 px on its coarsest scale), two discriminator scales.
     pub fn tiny() -> Self {
-        Self {
-            preset: "tiny".into(),
-            ngf: 4,
-            ndf: 4,
-            n_blocks: 3,
-            disc_scales: 2,
-            load_height: 64,
-            load_width: 128,
-            height: 64,
-            width: 128,
-            pool_size: 4,
-            n_epochs: 1,
-            n_epochs_decay: 1,
-            log_every: 1,
-            sample_every: 5,
-            checkpoint_every: 5,
-            ..Self::md4all()
-        }
+        let mut c = Self::md4all();
+        c.preset = "tiny".into();
+        (c.net.ngf, c.net.ndf, c.net.n_blocks, c.net.disc_scales) = (4, 4, 3, 2);
+        c.image.set_size(64, 128, 64, 128);
+        c.train.pool_size = 4;
+        (c.train.n_epochs, c.train.n_epochs_decay) = (1, 1);
+        c.log = LogConfig { log_every: 1, sample_every: 5, checkpoint_every: 5 };
+        c
     }
 
     pub fn preset(name: &str) -> Option<Self> {
@@ -518,43 +687,68 @@ impl ForkGanConfig {
     /// The preset names [`Self::preset`] knows.
     pub const PRESETS: [&'static str; 5] = ["md4all", "demo", "tiny", "official", "official-tiny"];
 
+    /// This config changed by `f` (for one-line variants: `ForkGanConfig::tiny().with(|c| c.train.pool_size = 2)`).
+    pub fn with(mut self, f: impl FnOnce(&mut Self)) -> Self {
+        f(&mut self);
+        self
+    }
+
+    /// This config with the fields of `overrides` (a `--config` file) set; the rest kept. The
+    /// file may name fields flat (`lr = 2e-4`), in their parts (`[train]` `lr = 2e-4`), or both;
+    /// a part's table sets only the fields it names.
+    pub fn with_overrides(&self, overrides: toml::Table) -> Result<Self, String> {
+        let mut table = nest(toml::Table::try_from(self).map_err(|e| e.to_string())?)?;
+        for (key, value) in nest(overrides)? {
+            match (table.get_mut(&key), value) {
+                (Some(toml::Value::Table(base)), toml::Value::Table(set)) => base.extend(set),
+                (_, value) => {
+                    table.insert(key, value);
+                }
+            }
+        }
+        Self::try_from(table)
+    }
+
     /// Refuses combinations no reference defines (and this crate does not build).
     pub fn validate(&self) -> Result<(), String> {
-        if self.norm == Norm::None && self.upsample == Upsample::Transposed {
+        let (n, l) = (&self.net, &self.loss);
+        if n.norm == Norm::None && n.upsample == Upsample::Transposed {
             return Err("upsample = \"transposed\" needs norm = \"instance\" (there is no demodulated \
                         transposed conv)"
                 .into());
         }
-        if self.disc_arch == DiscArch::PatchGan && self.disc_norm != Norm::None {
+        if n.disc_arch == DiscArch::PatchGan && n.disc_norm != Norm::None {
             return Err("disc_norm = \"instance\" is built for disc_arch = \"crossing\" only".into());
         }
-        if self.res_dilation < 1 {
-            return Err(format!("res_dilation = {}: must be at least 1", self.res_dilation));
+        if n.res_dilation < 1 {
+            return Err(format!("res_dilation = {}: must be at least 1", n.res_dilation));
         }
-        if self.n_d < 1 || self.ndf % self.n_d != 0 {
-            return Err(format!("n_d = {} must be at least 1 and divide ndf = {}", self.n_d, self.ndf));
+        if n.n_d < 1 || n.ndf % n.n_d != 0 {
+            return Err(format!("n_d = {} must be at least 1 and divide ndf = {}", n.n_d, n.ndf));
         }
-        if self.lambda_change < 0.0 || (self.lambda_change > 0.0 && !self.translation_residual) {
+        if l.lambda_change < 0.0 || (l.lambda_change > 0.0 && !n.translation_residual) {
             return Err(format!(
                 "lambda_change = {} needs translation_residual = true and must not be negative (it \
                  measures a translation against the residual skip's tone match)",
-                self.lambda_change
+                l.lambda_change
             ));
         }
-        if self.lambda_saturation < 0.0 || self.lambda_saturation.is_nan() {
-            return Err(format!("lambda_saturation = {}: must not be negative", self.lambda_saturation));
+        if l.lambda_saturation < 0.0 || l.lambda_saturation.is_nan() {
+            return Err(format!("lambda_saturation = {}: must not be negative", l.lambda_saturation));
         }
-        if self.disc_scales < 1 {
-            return Err(format!("disc_scales = {}: must be at least 1", self.disc_scales));
+        if n.disc_scales < 1 {
+            return Err(format!("disc_scales = {}: must be at least 1", n.disc_scales));
         }
-        if self.inference_noise && self.noise_branch != NoiseBranch::Translation {
+        if n.inference_noise && n.noise_branch != NoiseBranch::Translation {
             return Err("inference_noise = true needs noise_branch = \"translation\" (the port's noisy \
                         translation decoder)"
                 .into());
         }
         Ok(())
     }
+}
 
+impl NetConfig {
     /// The base width of one discriminator copy: ndf/n_d.
     pub fn disc_width(&self) -> i64 {
         self.ndf / self.n_d
@@ -565,6 +759,14 @@ impl ForkGanConfig {
     }
     pub fn decoder_blocks(&self) -> i64 {
         self.n_blocks / 2
+    }
+}
+
+impl ImageConfig {
+    /// Sets the load size and the training (crop) size.
+    pub fn set_size(&mut self, load_height: u32, load_width: u32, height: u32, width: u32) {
+        (self.load_height, self.load_width, self.height, self.width) =
+            (load_height, load_width, height, width);
     }
 }
 
@@ -590,12 +792,53 @@ mod tests {
         "epoch_length",
     ];
 
+    /// `cfg`'s TOML table in the flat form (every field at the top level).
+    fn flat(cfg: &ForkGanConfig) -> toml::Table {
+        let mut flat = toml::Table::new();
+        for (k, v) in toml::Table::try_from(cfg).unwrap() {
+            match v {
+                toml::Value::Table(part) if PARTS.iter().any(|(p, _)| *p == k) => flat.extend(part),
+                v => {
+                    flat.insert(k, v);
+                }
+            }
+        }
+        flat
+    }
+
+    #[test]
+    fn each_part_lists_the_fields_it_serializes() {
+        let cfg = ForkGanConfig::official();
+        let table = toml::Table::try_from(&cfg).unwrap();
+        let sorted = |keys: Vec<&str>| {
+            let mut keys: Vec<String> = keys.into_iter().map(String::from).collect();
+            keys.sort();
+            keys
+        };
+        let mut want: Vec<&str> = TOP.to_vec();
+        want.extend(PARTS.iter().map(|(p, _)| *p));
+        assert_eq!(sorted(table.keys().map(String::as_str).collect()), sorted(want));
+        for (part, fields) in PARTS {
+            let keys = table[part].as_table().unwrap().keys().map(String::as_str).collect();
+            assert_eq!(sorted(keys), sorted(fields.to_vec()), "[{part}]");
+        }
+    }
+
     #[test]
     fn configs_written_before_the_official_preset_read_back_as_md4all() {
         for cfg in [ForkGanConfig::md4all(), ForkGanConfig::demo(), ForkGanConfig::tiny()] {
-            let mut table = toml::Table::try_from(&cfg).unwrap();
+            // Flat, as those configs were written.
+            let mut table = flat(&cfg);
             for k in ADDED {
                 assert!(table.remove(k).is_some(), "{k}");
+            }
+            let old: ForkGanConfig = toml::from_str(&toml::to_string(&table).unwrap()).unwrap();
+            assert_eq!(old, cfg);
+            // And in the nested form.
+            let mut table = toml::Table::try_from(&cfg).unwrap();
+            for k in ADDED {
+                let part = table[part_of(k).unwrap()].as_table_mut().unwrap();
+                assert!(part.remove(k).is_some(), "{k}");
             }
             let old: ForkGanConfig = toml::from_str(&toml::to_string(&table).unwrap()).unwrap();
             assert_eq!(old, cfg);
@@ -606,16 +849,15 @@ mod tests {
             cfg.validate().unwrap();
             assert_eq!(toml::from_str::<ForkGanConfig>(&toml::to_string(&cfg).unwrap()).unwrap(), cfg);
         }
-        let (m, o) = (
-            toml::Table::try_from(ForkGanConfig::md4all()).unwrap(),
-            toml::Table::try_from(ForkGanConfig::official()).unwrap(),
-        );
+        let (m, o) = (flat(&ForkGanConfig::md4all()), flat(&ForkGanConfig::official()));
         for k in ADDED {
             assert_ne!(m[k], o[k], "{k}");
         }
         let text = toml::to_string(&ForkGanConfig::official()).unwrap();
         assert!(
-            text.contains("upsample = \"transposed\"") && text.contains("lr_schedule = \"tf_linear\""),
+            text.contains("[net]")
+                && text.contains("upsample = \"transposed\"")
+                && text.contains("lr_schedule = \"tf_linear\""),
             "{text}"
         );
     }
@@ -623,13 +865,13 @@ mod tests {
     #[test]
     fn impossible_combinations_are_refused() {
         let md = ForkGanConfig::md4all();
-        let e = ForkGanConfig { upsample: Upsample::Transposed, ..md.clone() }.validate().unwrap_err();
+        let e = md.clone().with(|c| c.net.upsample = Upsample::Transposed).validate().unwrap_err();
         assert!(e.contains("transposed"), "{e}");
-        let e = ForkGanConfig { disc_norm: Norm::Instance, ..md.clone() }.validate().unwrap_err();
+        let e = md.clone().with(|c| c.net.disc_norm = Norm::Instance).validate().unwrap_err();
         assert!(e.contains("crossing"), "{e}");
-        let e = ForkGanConfig { n_d: 3, ..ForkGanConfig::official() }.validate().unwrap_err();
+        let e = ForkGanConfig::official().with(|c| c.net.n_d = 3).validate().unwrap_err();
         assert!(e.contains("divide ndf"), "{e}");
         // The other axes combine freely, e.g. the md4all generator with TF discriminators.
-        ForkGanConfig { disc_arch: DiscArch::Crossing, n_d: 2, ..md }.validate().unwrap();
+        md.with(|c| (c.net.disc_arch, c.net.n_d) = (DiscArch::Crossing, 2)).validate().unwrap();
     }
 }

@@ -223,13 +223,17 @@ pub enum Discriminator {
 impl Discriminator {
     /// One copy, ndf/n_d wide (`disc_arch`, `disc_scales`, `disc_norm`, `init`).
     pub fn new(p: &nn::Path, cfg: &ForkGanConfig) -> Self {
-        match cfg.disc_arch {
+        match cfg.net.disc_arch {
             DiscArch::PatchGan => {
-                Self::PatchGan(MultiScale::new(p, cfg.disc_width(), cfg.disc_scales, cfg.init))
+                Self::PatchGan(MultiScale::new(p, cfg.net.disc_width(), cfg.net.disc_scales, cfg.net.init))
             }
-            DiscArch::Crossing => {
-                Self::Crossing(Crossing::new(p, cfg.disc_width(), cfg.disc_scales, cfg.disc_norm, cfg.init))
-            }
+            DiscArch::Crossing => Self::Crossing(Crossing::new(
+                p,
+                cfg.net.disc_width(),
+                cfg.net.disc_scales,
+                cfg.net.disc_norm,
+                cfg.net.init,
+            )),
         }
     }
 
@@ -260,10 +264,10 @@ pub enum DomainClassifier {
 impl DomainClassifier {
     pub fn new(p: &nn::Path, cfg: &ForkGanConfig) -> Self {
         let m = p / "model";
-        let latent = 4 * cfg.ngf;
-        match cfg.classifier {
+        let latent = 4 * cfg.net.ngf;
+        match cfg.net.classifier {
             ClassifierForm::Port => {
-                let (ngf, init) = (cfg.ngf, cfg.init);
+                let (ngf, init) = (cfg.net.ngf, cfg.net.init);
                 Self::Port(vec![
                     conv(&m / 0, latent, 4 * ngf, 3, 2, 0, true, init),
                     conv(&m / 3, 4 * ngf, 2 * ngf, 3, 2, 0, true, init),
@@ -272,7 +276,7 @@ impl DomainClassifier {
                 ])
             }
             ClassifierForm::Tf => {
-                let w = cfg.disc_width();
+                let w = cfg.net.disc_width();
                 let widths = [(latent, 4 * w), (4 * w, 2 * w), (2 * w, 2 * w)];
                 let body = widths
                     .iter()
@@ -280,12 +284,12 @@ impl DomainClassifier {
                     .map(|(i, &(c_in, c_out))| {
                         let i = 3 * i as i64;
                         ConvNormAct {
-                            conv: Conv::new(&(&m / i), c_in, c_out, 4, 2, 1, Padding::Same, cfg.init),
+                            conv: Conv::new(&(&m / i), c_in, c_out, 4, 2, 1, Padding::Same, cfg.net.init),
                             norm: Some(InstanceNorm::new(&(&m / (i + 1)), c_out)),
                         }
                     })
                     .collect();
-                let head = Conv::new(&(&m / 9), 2 * w, 2, 4, 1, 1, Padding::Same, cfg.init);
+                let head = Conv::new(&(&m / 9), 2 * w, 2, 4, 1, 1, Padding::Same, cfg.net.init);
                 Self::Tf { body, head }
             }
         }

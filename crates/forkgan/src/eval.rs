@@ -191,7 +191,7 @@ pub fn evaluate(
             world.display()
         );
     }
-    let residual = tr.cfg.translation_residual;
+    let residual = tr.cfg.net.translation_residual;
     let (mut g, mut u, mut h, mut c) =
         (Scores::default(), Scores::default(), Scores::default(), Scores::default());
     // The 8-bit image `translate` would write, [3, H, W] in [0, 1], from [1, 3, H, W] in [−1, 1].

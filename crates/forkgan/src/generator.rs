@@ -94,10 +94,17 @@ impl Stage {
         dilation: i64,
     ) -> Self {
         let at = p / index;
-        match cfg.norm {
+        match cfg.net.norm {
             Norm::None => Self {
                 conv: StageConv::Demod(DemodConv::new(
-                    &at, c_in, c_out, k, stride, padding, dilation, cfg.init,
+                    &at,
+                    c_in,
+                    c_out,
+                    k,
+                    stride,
+                    padding,
+                    dilation,
+                    cfg.net.init,
                 )),
                 norm: None,
             },
@@ -110,7 +117,7 @@ impl Stage {
                     stride,
                     dilation,
                     Padding::Zeros(padding),
-                    cfg.init,
+                    cfg.net.init,
                 )),
                 norm: Some(InstanceNorm::new(&(p / (index + 1)), c_out)),
             },
@@ -120,11 +127,11 @@ impl Stage {
     /// A decoder's ×2 up-sampling conv at `p / index`: 3×3 after bilinear + reflect-pad 1, or
     /// the transposed conv.
     fn up(p: &nn::Path, index: i64, cfg: &ForkGanConfig, c_in: i64, c_out: i64) -> Self {
-        match cfg.upsample {
+        match cfg.net.upsample {
             Upsample::Bilinear => Self::conv(p, index, cfg, c_in, c_out, 3, 1, 0, 1),
             Upsample::Transposed => Self {
-                conv: StageConv::Transposed(ConvTranspose::new(&(p / index), c_in, c_out, cfg.init)),
-                norm: match cfg.norm {
+                conv: StageConv::Transposed(ConvTranspose::new(&(p / index), c_in, c_out, cfg.net.init)),
+                norm: match cfg.net.norm {
                     Norm::Instance => Some(InstanceNorm::new(&(p / (index + 1)), c_out)),
                     Norm::None => None,
                 },
@@ -135,18 +142,18 @@ impl Stage {
     /// A decoder's final 7×7 conv to RGB (no norm): demodulated, or plain (with the port's bias
     /// when `port_bias` and norm none).
     fn head(p: &nn::Path, index: i64, cfg: &ForkGanConfig, c_in: i64, port_bias: bool) -> Self {
-        let conv = match (cfg.norm, port_bias) {
+        let conv = match (cfg.net.norm, port_bias) {
             (Norm::None, false) => {
-                StageConv::Demod(DemodConv::new(&(p / index), c_in, 3, 7, 1, 0, 1, cfg.init))
+                StageConv::Demod(DemodConv::new(&(p / index), c_in, 3, 7, 1, 0, 1, cfg.net.init))
             }
             (Norm::None, true) => {
                 let conv = nn::ConvConfig { ws_init: INIT, bs_init: Init::Const(0.0), ..Default::default() };
                 let conv = nn::conv2d(p / index, c_in, 3, 7, conv);
-                layers::reinit(&conv.ws, cfg.init);
+                layers::reinit(&conv.ws, cfg.net.init);
                 StageConv::PlainBias(conv)
             }
             (Norm::Instance, _) => {
-                StageConv::Plain(Conv::new(&(p / index), c_in, 3, 7, 1, 1, Padding::Valid, cfg.init))
+                StageConv::Plain(Conv::new(&(p / index), c_in, 3, 7, 1, 1, Padding::Valid, cfg.net.init))
             }
         };
         Self { conv, norm: None }
@@ -156,7 +163,7 @@ impl Stage {
     /// new translator is exactly its skip's tone match and the decoder's change d grows from 0
     /// (a demodulated conv normalizes its weight and cannot start at zero).
     fn zero_head(p: &nn::Path, index: i64, cfg: &ForkGanConfig, c_in: i64) -> Self {
-        let conv = Conv::new(&(p / index), c_in, 3, 7, 1, 1, Padding::Valid, cfg.init).zeroed();
+        let conv = Conv::new(&(p / index), c_in, 3, 7, 1, 1, Padding::Valid, cfg.net.init).zeroed();
         Self { conv: StageConv::Plain(conv), norm: None }
     }
 
@@ -187,8 +194,8 @@ pub struct ResBlock {
 impl ResBlock {
     pub fn new(p: &nn::Path, dim: i64, cfg: &ForkGanConfig) -> Self {
         let b = p / "conv_block";
-        let d = cfg.res_dilation;
-        let (zeros, reflect) = match cfg.res_padding {
+        let d = cfg.net.res_dilation;
+        let (zeros, reflect) = match cfg.net.res_padding {
             ResPadding::Reflect => (0, Some((d + 1, d - 1))),
             ResPadding::Zeros => (d, None),
         };
@@ -229,8 +236,9 @@ pub struct Encoder {
 
 impl Encoder {
     pub fn new(p: &nn::Path, cfg: &ForkGanConfig) -> Self {
-        let g = cfg.ngf;
-        let blocks = (0..cfg.encoder_blocks()).map(|i| ResBlock::new(&(p / (10 + i)), 4 * g, cfg)).collect();
+        let g = cfg.net.ngf;
+        let blocks =
+            (0..cfg.net.encoder_blocks()).map(|i| ResBlock::new(&(p / (10 + i)), 4 * g, cfg)).collect();
         Self {
             stem: Stage::conv(p, 1, cfg, 3, g, 7, 1, 0, 1),
             down1: Stage::conv(p, 4, cfg, g, 2 * g, 3, 2, 1, 1),
@@ -272,8 +280,8 @@ impl Decoder {
     /// 3…, then the up-sampling stages; a final conv without bias. It gets the latent noise with
     /// `noise_branch = "translation"` (the port's).
     pub fn translation(p: &nn::Path, cfg: &ForkGanConfig) -> Self {
-        let k = cfg.decoder_blocks();
-        let g = cfg.ngf;
+        let k = cfg.net.decoder_blocks();
+        let g = cfg.net.ngf;
         let mut blocks = vec![ResBlock::new(&(p / 1), 4 * g, cfg)];
         blocks.extend((1..k).map(|i| ResBlock::new(&(p / (2 + i)), 4 * g, cfg)));
         let base = 2 + k;
@@ -281,14 +289,14 @@ impl Decoder {
             blocks,
             up1: Stage::up(p, base + 2, cfg, 4 * g, 2 * g),
             up2: Stage::up(p, base + 7, cfg, 2 * g, g),
-            head: if cfg.translation_residual {
+            head: if cfg.net.translation_residual {
                 Stage::zero_head(p, base + 11, cfg, g)
             } else {
                 Stage::head(p, base + 11, cfg, g, false)
             },
-            upsample: cfg.upsample,
-            noise_std: if cfg.noise_branch == NoiseBranch::Translation { cfg.noise_std } else { 0.0 },
-            noise_at_inference: cfg.inference_noise,
+            upsample: cfg.net.upsample,
+            noise_std: if cfg.net.noise_branch == NoiseBranch::Translation { cfg.net.noise_std } else { 0.0 },
+            noise_at_inference: cfg.net.inference_noise,
         }
     }
 
@@ -296,16 +304,20 @@ impl Decoder {
     /// stages, a final conv (the port's: plain with bias); the latent noise in training with
     /// `noise_branch = "reconstruction"` (TF's).
     pub fn reconstruction(p: &nn::Path, cfg: &ForkGanConfig) -> Self {
-        let k = cfg.decoder_blocks();
-        let g = cfg.ngf;
+        let k = cfg.net.decoder_blocks();
+        let g = cfg.net.ngf;
         let blocks = (0..k).map(|i| ResBlock::new(&(p / i), 4 * g, cfg)).collect();
         Self {
             blocks,
             up1: Stage::up(p, k + 2, cfg, 4 * g, 2 * g),
             up2: Stage::up(p, k + 7, cfg, 2 * g, g),
             head: Stage::head(p, k + 11, cfg, g, true),
-            upsample: cfg.upsample,
-            noise_std: if cfg.noise_branch == NoiseBranch::Reconstruction { cfg.noise_std } else { 0.0 },
+            upsample: cfg.net.upsample,
+            noise_std: if cfg.net.noise_branch == NoiseBranch::Reconstruction {
+                cfg.net.noise_std
+            } else {
+                0.0
+            },
             noise_at_inference: false,
         }
     }
@@ -376,7 +388,7 @@ impl Generator {
             encoder: Encoder::new(&(p / "model_enc"), cfg),
             translation: Decoder::translation(&(p / "model_rec"), cfg),
             reconstruction: Decoder::reconstruction(&(p / "model_dec"), cfg),
-            skip: cfg.translation_residual.then(|| {
+            skip: cfg.net.translation_residual.then(|| {
                 let q = p / "model_skip";
                 (q.ones("weight", &[1, 3, 1, 1]), q.zeros("bias", &[1, 3, 1, 1]))
             }),

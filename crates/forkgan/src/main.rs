@@ -57,13 +57,13 @@ fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
         let preset = a.preset.as_deref().unwrap_or(default_preset);
         let mut model = resolve_model(preset, a.config.as_deref(), a.size)?;
         if let Some(e) = a.epochs {
-            model.n_epochs = e.div_ceil(2);
-            model.n_epochs_decay = e - model.n_epochs;
+            model.train.n_epochs = e.div_ceil(2);
+            model.train.n_epochs_decay = e - model.train.n_epochs;
         }
         if let Some(s) = a.seed {
             model.seed = s;
         }
-        model.amp |= a.amp;
+        model.train.amp |= a.amp;
         Some(RunConfig { model, data: DataConfig { domain, day, adverse } })
     };
     let report = md4all_forkgan::train::train(config, &opts)?;
@@ -107,7 +107,8 @@ fn translate_cmd(rt: &RuntimeArgs, a: &TranslateArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// A preset with a `--config` file's fields and a `--size` applied (train and config).
+/// A preset with a `--config` file's fields (flat or in their parts, [`ForkGanConfig::with_overrides`])
+/// and a `--size` applied (train and config).
 fn resolve_model(
     preset: &str,
     config: Option<&std::path::Path>,
@@ -116,15 +117,15 @@ fn resolve_model(
     let mut model = preset_config(preset)?;
     if let Some(p) = &config {
         let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-        let mut table: toml::Table = toml::Table::try_from(&model)?;
         let overrides: toml::Table =
             toml::from_str(&text).with_context(|| format!("parsing {}", p.display()))?;
-        table.extend(overrides);
-        model = table.try_into().with_context(|| format!("{}: not a ForkGAN config", p.display()))?;
+        model = model
+            .with_overrides(overrides)
+            .map_err(|e| anyhow::anyhow!("{}: not a ForkGAN config: {e}", p.display()))?;
     }
     if let Some(s) = size {
         let (h, w) = s.hw();
-        (model.height, model.width, model.load_height, model.load_width) = (h, w, h, w);
+        model.image.set_size(h, w, h, w);
     }
     Ok(model)
 }
@@ -156,9 +157,9 @@ fn bench_cmd(rt: &RuntimeArgs, a: &BenchArgs) -> anyhow::Result<()> {
     let mut cfg = preset_config(&a.preset)?;
     if let Some(s) = a.size {
         let (h, w) = s.hw();
-        (cfg.height, cfg.width, cfg.load_height, cfg.load_width) = (h, w, h, w);
+        cfg.image.set_size(h, w, h, w);
     }
-    cfg.amp = a.amp;
+    cfg.train.amp = a.amp;
     let device = rt.device()?;
     md4all_forkgan::train::check_amp(&cfg, device)?;
     let report = md4all_forkgan::bench::bench(&cfg, a.batch, a.steps, device);

@@ -96,7 +96,7 @@ pub struct ForkGan {
     opt_d: Vec<Adam>,
     opt_c: Adam,
     pools: Vec<ImagePool>,
-    /// The loss scaler of fp16 autocast (`cfg.amp`); None = fp32.
+    /// The loss scaler of fp16 autocast (`cfg.train.amp`); None = fp32.
     scaler: Option<GradScaler>,
 }
 
@@ -144,17 +144,17 @@ impl ForkGan {
         let g_yx = Generator::new(&(vs_g.root() / "netG_B"), cfg);
         let d = (0..DISCRIMINATORS.len())
             .map(|i| {
-                (0..cfg.n_d)
-                    .map(|c| Discriminator::new(&(vs_d.root() / discriminator_name(i, c, cfg.n_d)), cfg))
+                (0..cfg.net.n_d)
+                    .map(|c| Discriminator::new(&(vs_d.root() / discriminator_name(i, c, cfg.net.n_d)), cfg))
                     .collect()
             })
             .collect();
         let c = DomainClassifier::new(&(vs_c.root() / "netDC"), cfg);
         let adam = AdamConfig {
-            lr: cfg.lr,
-            beta1: cfg.beta1,
-            beta2: cfg.beta2,
-            eps: cfg.adam_eps,
+            lr: cfg.train.lr,
+            beta1: cfg.train.beta1,
+            beta2: cfg.train.beta2,
+            eps: cfg.train.adam_eps,
             weight_decay: 0.0,
             decoupled: false,
         };
@@ -166,7 +166,7 @@ impl ForkGan {
                 let prefixes: Vec<String> = [2 * k, 2 * k + 1]
                     .iter()
                     .flat_map(|&i| {
-                        (0..cfg.n_d).map(move |c| format!("{}.", discriminator_name(i, c, cfg.n_d)))
+                        (0..cfg.net.n_d).map(move |c| format!("{}.", discriminator_name(i, c, cfg.net.n_d)))
                     })
                     .collect();
                 let group = ParamGroup::from_var_store(D_KINDS[k], &vs_d, 1.0, |n| {
@@ -176,8 +176,8 @@ impl ForkGan {
             })
             .collect();
         let opt_c = Adam::for_var_store(adam, &vs_c);
-        let pools = (0..6).map(|_| ImagePool::new(cfg.pool_size)).collect();
-        let scaler = cfg.amp.then(GradScaler::default);
+        let pools = (0..6).map(|_| ImagePool::new(cfg.train.pool_size)).collect();
+        let scaler = cfg.train.amp.then(GradScaler::default);
         Self {
             cfg: cfg.clone(),
             device,
@@ -253,9 +253,9 @@ impl ForkGan {
             g_total,
         } = pass;
         let fakes = [&fake_y, &fake_x, &rec_y, &rec_x, &refine_y, &refine_x];
-        let scales = cfg.disc_scale_reduction;
+        let scales = cfg.loss.disc_scale_reduction;
         self.opt_g.zero_grad();
-        backward_step(&mut self.scaler, cfg.amp_update, &mut self.opt_g, &g_total);
+        backward_step(&mut self.scaler, cfg.train.amp_update, &mut self.opt_g, &g_total);
         self.vs_d.unfreeze();
         self.vs_c.unfreeze();
 
@@ -274,7 +274,7 @@ impl ForkGan {
                 }
             }
             self.opt_d[k].zero_grad();
-            backward_step(&mut self.scaler, cfg.amp_update, &mut self.opt_d[k], &loss);
+            backward_step(&mut self.scaler, cfg.train.amp_update, &mut self.opt_d[k], &loss);
             *d_loss = loss.double_value(&[]);
         }
 
@@ -282,14 +282,15 @@ impl ForkGan {
         let classifier = tch::autocast(amp, || {
             let logits = [&l_x, &l_y, &lt_x, &lt_y].map(|z| self.c.forward(&z.detach()));
             let logits = [&logits[0], &logits[1], &logits[2], &logits[3]];
-            match cfg.classifier {
+            match cfg.net.classifier {
                 ClassifierForm::Port => losses::domain_loss(logits, CLASSIFIER_LABELS),
                 ClassifierForm::Tf => losses::tf_classifier_loss(logits),
             }
         });
         self.opt_c.zero_grad();
-        backward_step(&mut self.scaler, cfg.amp_update, &mut self.opt_c, &classifier);
-        if let Some(scaler) = self.scaler.as_mut().filter(|_| cfg.amp_update == AmpUpdate::PerIteration) {
+        backward_step(&mut self.scaler, cfg.train.amp_update, &mut self.opt_c, &classifier);
+        if let Some(scaler) = self.scaler.as_mut().filter(|_| cfg.train.amp_update == AmpUpdate::PerIteration)
+        {
             scaler.update();
         }
 
@@ -324,7 +325,7 @@ impl ForkGan {
     }
 
     /// The generator side of a step: both directions' translations, reconstructions, cycles and
-    /// refinements, and the generator losses (weighted). Runs under autocast with `cfg.amp`.
+    /// refinements, and the generator losses (weighted). Runs under autocast with `cfg.train.amp`.
     fn generator_pass(&self, x: &Tensor, y: &Tensor) -> GeneratorPass {
         let cfg = &self.cfg;
         // Forward, both directions. The reconstruction decoders also return their input latent,
@@ -349,12 +350,13 @@ impl ForkGan {
             [&a_rec_x, &a_rec_y, &a_cyc_x, &a_cyc_y, &a_refine_y, &a_refine_x].map(|a| a.tanh());
         // The latents the perceptual loss and the classifier see: clean (port) or z ⊕ ν (TF).
         let [l_x, l_y, lt_x, lt_y] =
-            if cfg.losses_on_noisy_latent { [zn_x, zn_y, ztn_x, ztn_y] } else { [z_x, z_y, zt_x, zt_y] };
+            if cfg.loss.losses_on_noisy_latent { [zn_x, zn_y, ztn_x, ztn_y] } else { [z_x, z_y, zt_x, zt_y] };
 
         // The generator losses (the caller froze the discriminators and the classifier).
         let fakes = [&fake_y, &fake_x, &rec_y, &rec_x, &refine_y, &refine_x];
         // Each kind's two domains summed (port) or averaged (TF), summed over copies and kinds.
-        let (scales, domain_half) = (cfg.disc_scale_reduction, cfg.adv_domain_reduction == Reduction::Mean);
+        let (scales, domain_half) =
+            (cfg.loss.disc_scale_reduction, cfg.loss.adv_domain_reduction == Reduction::Mean);
         let g_adv: Tensor = fakes
             .iter()
             .zip(&self.d)
@@ -369,11 +371,11 @@ impl ForkGan {
                 })
             })
             .sum();
-        let cycle = (losses::l1(&cyc_x, x) + losses::l1(&cyc_y, y)) * cfg.lambda_cycle;
-        let reconstruction = (losses::l1(&rec_x, x) + losses::l1(&rec_y, y)) * cfg.lambda_rec;
-        let perceptual =
-            (losses::perceptual_loss(&l_x, &lt_x) + losses::perceptual_loss(&l_y, &lt_y)) * cfg.lambda_perc;
-        let classifier_adv = match cfg.classifier {
+        let cycle = (losses::l1(&cyc_x, x) + losses::l1(&cyc_y, y)) * cfg.loss.lambda_cycle;
+        let reconstruction = (losses::l1(&rec_x, x) + losses::l1(&rec_y, y)) * cfg.loss.lambda_rec;
+        let perceptual = (losses::perceptual_loss(&l_x, &lt_x) + losses::perceptual_loss(&l_y, &lt_y))
+            * cfg.loss.lambda_perc;
+        let classifier_adv = match cfg.net.classifier {
             ClassifierForm::Port => {
                 let logits = [&l_x, &l_y, &lt_x, &lt_y].map(|z| self.c.forward(z));
                 losses::domain_loss([&logits[0], &logits[1], &logits[2], &logits[3]], GENERATOR_LABELS)
@@ -381,22 +383,22 @@ impl ForkGan {
             ClassifierForm::Tf => {
                 losses::tf_generator_classifier_loss(&self.c.forward(&lt_x), &self.c.forward(&lt_y))
             }
-        } * cfg.lambda_cls;
-        let identity = if cfg.lambda_identity > 0.0 {
+        } * cfg.loss.lambda_cls;
+        let identity = if cfg.loss.lambda_identity > 0.0 {
             (losses::l1(&self.g_xy.translation_of(y, &self.g_xy.encoder.forward(y), true), y)
                 + losses::l1(&self.g_yx.translation_of(x, &self.g_yx.encoder.forward(x), true), x))
-                * (cfg.lambda_identity * cfg.lambda_cycle)
+                * (cfg.loss.lambda_identity * cfg.loss.lambda_cycle)
         } else {
             Tensor::zeros([], (tch::Kind::Float, self.device))
         };
         let change = match (&tone_y, &tone_x) {
-            (Some(ty), Some(tx)) if cfg.lambda_change > 0.0 => {
-                (losses::l1(&fake_y, ty) + losses::l1(&fake_x, tx)) * cfg.lambda_change
+            (Some(ty), Some(tx)) if cfg.loss.lambda_change > 0.0 => {
+                (losses::l1(&fake_y, ty) + losses::l1(&fake_x, tx)) * cfg.loss.lambda_change
             }
             _ => Tensor::zeros([], (tch::Kind::Float, self.device)),
         };
-        let saturation = if cfg.lambda_saturation > 0.0 {
-            pre.iter().map(|a| losses::saturation(a)).sum::<Tensor>() * cfg.lambda_saturation
+        let saturation = if cfg.loss.lambda_saturation > 0.0 {
+            pre.iter().map(|a| losses::saturation(a)).sum::<Tensor>() * cfg.loss.lambda_saturation
         } else {
             Tensor::zeros([], (tch::Kind::Float, self.device))
         };

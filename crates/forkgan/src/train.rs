@@ -77,23 +77,23 @@ pub fn read_domain(path: &Path, condition: Condition) -> anyhow::Result<Manifest
 
 fn loader_config(cfg: &ForkGanConfig) -> LoaderConfig {
     LoaderConfig {
-        height: cfg.load_height,
-        width: cfg.load_width,
-        batch_size: cfg.batch_size,
+        height: cfg.image.load_height,
+        width: cfg.image.load_width,
+        batch_size: cfg.train.batch_size,
         neighbours: false,
         depth: false,
-        crop: cfg.crop,
+        crop: cfg.image.crop,
         jitter: None,
-        flip_probability: cfg.flip_probability,
+        flip_probability: cfg.image.flip_probability,
         noise: md4all_dataset::augment::NoiseConfig { probability: 0.0, ..Default::default() },
         mix: None,
         normalization: Normalization::None,
         shuffle: true,
         drop_last: true,
-        random_crop: Some([cfg.height, cfg.width]),
+        random_crop: Some([cfg.image.height, cfg.image.width]),
         // A batch of one or two images decodes in the producer thread alone, leaving the cores
         // to libtorch (see `LoaderConfig::workers`).
-        workers: if cfg.batch_size <= 2 { 1 } else { 0 },
+        workers: if cfg.train.batch_size <= 2 { 1 } else { 0 },
         ..LoaderConfig::default()
     }
 }
@@ -111,7 +111,11 @@ impl Stream {
         let loader = Loader::new(manifest, loader_config(cfg), seed);
         let n = loader.batches_per_epoch() as u64;
         if n == 0 {
-            bail!("{} has fewer images than one batch ({})", loader.manifest.root.display(), cfg.batch_size);
+            bail!(
+                "{} has fewer images than one batch ({})",
+                loader.manifest.root.display(),
+                cfg.train.batch_size
+            );
         }
         let (epoch, batch) = (step / n, (step % n) as usize);
         let iter = loader.epoch(epoch, batch);
@@ -138,7 +142,7 @@ const TONE_IMAGES: usize = 1024;
 /// Per-channel mean and std of atanh(0.99·x) (x in [−1, 1]) over up to [`TONE_IMAGES`] of a
 /// domain's training crops, read one at a time: what the residual translation's skip starts from.
 fn tone_stats(m: &Manifest, cfg: &ForkGanConfig) -> anyhow::Result<[[f64; 3]; 2]> {
-    let one = ForkGanConfig { batch_size: 1, flip_probability: 0.0, ..cfg.clone() };
+    let one = cfg.clone().with(|c| (c.train.batch_size, c.image.flip_probability) = (1, 0.0));
     let mut s = Stream::new(m.clone(), &one, cfg.seed ^ 0x70E, 0)?;
     let mut sums = ToneSums::default();
     for _ in 0..m.samples.len().min(TONE_IMAGES) {
@@ -216,18 +220,19 @@ pub struct TrainReport {
 /// The learning rate of the epoch `epoch` (from 0): the configured schedule at `epoch`, or at
 /// `epoch + 1` when it is stepped at each epoch's start (the port).
 pub fn epoch_lr(cfg: &ForkGanConfig, epoch: u64) -> f64 {
-    lr_schedule(cfg).lr(cfg.lr, epoch + cfg.lr_stepped_at_epoch_start as u64)
+    lr_schedule(cfg).lr(cfg.train.lr, epoch + cfg.train.lr_stepped_at_epoch_start as u64)
 }
 
 /// The configured schedule over `n_epochs` + `n_epochs_decay` epochs (TF: epoch_step = n_epochs).
 pub fn lr_schedule(cfg: &ForkGanConfig) -> LrSchedule {
-    match cfg.lr_schedule {
+    match cfg.train.lr_schedule {
         LrScheduleKind::Linear => {
-            LrSchedule::Linear { n_epochs: cfg.n_epochs, n_epochs_decay: cfg.n_epochs_decay }
+            LrSchedule::Linear { n_epochs: cfg.train.n_epochs, n_epochs_decay: cfg.train.n_epochs_decay }
         }
-        LrScheduleKind::TfLinear => {
-            LrSchedule::TfLinear { epoch_step: cfg.n_epochs, epochs: cfg.n_epochs + cfg.n_epochs_decay }
-        }
+        LrScheduleKind::TfLinear => LrSchedule::TfLinear {
+            epoch_step: cfg.train.n_epochs,
+            epochs: cfg.train.n_epochs + cfg.train.n_epochs_decay,
+        },
     }
 }
 
@@ -239,7 +244,7 @@ fn visuals_grid(v: &Visuals) -> image::RgbImage {
 
 /// fp16 autocast (`amp`) needs CUDA: libtorch's CPU autocast is bfloat16, not the port's fp16.
 pub fn check_amp(cfg: &ForkGanConfig, device: tch::Device) -> anyhow::Result<()> {
-    if cfg.amp && !device.is_cuda() {
+    if cfg.train.amp && !device.is_cuda() {
         bail!("--amp (fp16 autocast with loss scaling) needs a CUDA device; this run is on {device:?}");
     }
     Ok(())
@@ -292,18 +297,18 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
     };
     let day = read_domain(&rc.data.day, Condition::DayClear)?;
     let adverse = read_domain(&rc.data.adverse, rc.data.domain)?;
-    let batches = |n: usize| (n / cfg.batch_size.max(1)) as u64;
+    let batches = |n: usize| (n / cfg.train.batch_size.max(1)) as u64;
     let (n_day, n_adverse) = (batches(day.samples.len()), batches(adverse.samples.len()));
-    let steps_per_epoch = match cfg.epoch_length {
+    let steps_per_epoch = match cfg.train.epoch_length {
         EpochLength::Longer => n_day.max(n_adverse),
         EpochLength::Shorter => n_day.min(n_adverse),
     };
     if steps_per_epoch == 0 {
         bail!("the day and adverse sets hold fewer images than one batch");
     }
-    let epoch_total = steps_per_epoch * (cfg.n_epochs + cfg.n_epochs_decay);
+    let epoch_total = steps_per_epoch * (cfg.train.n_epochs + cfg.train.n_epochs_decay);
     let total = opts.max_steps.map_or(epoch_total, |m| m.min(epoch_total));
-    if cfg.translation_residual && start_ck.is_none() && opts.init_from.is_none() {
+    if cfg.net.translation_residual && start_ck.is_none() && opts.init_from.is_none() {
         let (sx, sy) = (tone_stats(&day, &cfg)?, tone_stats(&adverse, &cfg)?);
         model.init_tone_match(sx, sy);
         tracing::info!(
@@ -389,7 +394,7 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
             "G {:.3} cyc {:.3} rec {:.3} D {:.3}",
             losses.g_total, losses.cycle, losses.reconstruction, losses.d_translation
         ));
-        if done % cfg.log_every == 0 || done == total {
+        if done % cfg.log.log_every == 0 || done == total {
             let mut values: Vec<(&str, f64)> = losses.named().to_vec();
             values.push(("lr", lr));
             values.push(("epoch", epoch as f64));
@@ -399,10 +404,10 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
             values.push(("train/reconstruction_std_back", rec_spread[1]));
             run.log(done, &values)?;
         }
-        if done % cfg.sample_every == 0 || done == total {
+        if done % cfg.log.sample_every == 0 || done == total {
             run.log_image(done, "samples/x_translation_reconstruction_cycle", &visuals_grid(&visuals))?;
         }
-        if done % cfg.checkpoint_every == 0 || done == total {
+        if done % cfg.log.checkpoint_every == 0 || done == total {
             let path = run.checkpoint_path(done);
             let meta = BTreeMap::from([("domain".to_string(), rc.data.domain.to_string())]);
             model.save(&path, done, &meta)?;
@@ -441,14 +446,10 @@ mod tests {
     fn training_images_are_cut_before_the_resize() {
         // md4all's RobotCar translators saw the top 1280×768 of 1280×960, resized to 544×320.
         let crop = md4all_dataset::augment::Crop { bottom: 0.2, ..Default::default() };
-        let cfg = ForkGanConfig {
-            crop,
-            load_height: 320,
-            load_width: 544,
-            height: 320,
-            width: 544,
-            ..ForkGanConfig::md4all()
-        };
+        let cfg = ForkGanConfig::md4all().with(|c| {
+            c.image.crop = crop;
+            c.image.set_size(320, 544, 320, 544);
+        });
         let l = loader_config(&cfg);
         assert_eq!((l.crop, l.height, l.width), (crop, 320, 544));
         assert_eq!(l.crop.rect(1280, 960), (0, 0, 1280, 768));

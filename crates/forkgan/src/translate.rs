@@ -153,8 +153,8 @@ pub fn translate(
     let mine = opts.shard.take(&all);
     let mut report = TranslateReport { inputs: mine.len(), ..Default::default() };
     let t0 = std::time::Instant::now();
-    let crop = opts.crop.unwrap_or(tr.cfg.crop);
-    let (tw, th) = (tr.cfg.width, tr.cfg.height);
+    let crop = opts.crop.unwrap_or(tr.cfg.image.crop);
+    let (tw, th) = (tr.cfg.image.width, tr.cfg.image.height);
     let mut pending: Vec<Input> = Vec::new();
     for inp in &mine {
         if opts.out.join(&inp.rel).exists() {
@@ -213,7 +213,7 @@ pub fn translate(
             let batch =
                 Tensor::cat(&ok[i..j].iter().map(|(_, p, _)| planar_to_tensor(p)).collect::<Vec<_>>(), 0)
                     .to_device(tr.device);
-            if tr.cfg.inference_noise {
+            if tr.cfg.net.inference_noise {
                 // The port's noise at inference: a draw fixed by the batch's first input, so a
                 // resumed or sharded run writes what an unbroken one would.
                 tch::manual_seed(md4all_runtime::device::step_seed(tr.cfg.seed, fnv1a(&ok[i].0.rel)) as i64);

@@ -59,7 +59,7 @@ fn translation_works_at_odd_sizes_and_is_deterministic() {
 
 #[test]
 fn a_residual_translation_is_the_tone_matched_input_plus_the_decoders_change() {
-    let cfg = ForkGanConfig { translation_residual: true, ..ForkGanConfig::tiny() };
+    let cfg = ForkGanConfig::tiny().with(|c| c.net.translation_residual = true);
     let _g = rng_lock();
     tch::manual_seed(1);
     let vs = VarStore::new(Device::Cpu);
@@ -117,16 +117,15 @@ fn a_residual_translation_is_the_tone_matched_input_plus_the_decoders_change() {
 #[test]
 fn the_change_loss_is_the_l1_from_each_translation_to_its_inputs_tone_match() {
     use tch::nn::Module;
-    let cfg = ForkGanConfig {
-        translation_residual: true,
-        lambda_change: 2.5,
-        pool_size: 2,
-        ..ForkGanConfig::tiny()
-    };
+    let cfg = ForkGanConfig::tiny().with(|c| {
+        c.net.translation_residual = true;
+        c.loss.lambda_change = 2.5;
+        c.train.pool_size = 2;
+    });
     assert!(cfg.validate().is_ok());
-    let e = ForkGanConfig { lambda_change: 1.0, ..ForkGanConfig::tiny() }.validate().unwrap_err();
+    let e = ForkGanConfig::tiny().with(|c| c.loss.lambda_change = 1.0).validate().unwrap_err();
     assert!(e.contains("lambda_change") && e.contains("translation_residual"), "{e}");
-    let (h, w) = (cfg.height as i64, cfg.width as i64);
+    let (h, w) = (cfg.image.height as i64, cfg.image.width as i64);
     let _g = rng_lock();
     let set = |model: &ForkGan, prefix: &str, value: f64| {
         tch::no_grad(|| {
@@ -191,11 +190,15 @@ fn the_saturation_guard_is_lambda_times_every_outputs_overshoot_beyond_3() {
     use md4all_forkgan::losses::saturation;
     use tch::nn::Module;
     // No latent noise, so that the reconstructions are reproducible outside the step.
-    let cfg = ForkGanConfig { lambda_saturation: 0.5, noise_std: 0.0, pool_size: 2, ..ForkGanConfig::tiny() };
+    let cfg = ForkGanConfig::tiny().with(|c| {
+        c.loss.lambda_saturation = 0.5;
+        c.net.noise_std = 0.0;
+        c.train.pool_size = 2;
+    });
     assert!(cfg.validate().is_ok());
-    let e = ForkGanConfig { lambda_saturation: -1.0, ..ForkGanConfig::tiny() }.validate().unwrap_err();
+    let e = ForkGanConfig::tiny().with(|c| c.loss.lambda_saturation = -1.0).validate().unwrap_err();
     assert!(e.contains("lambda_saturation"), "{e}");
-    let (h, w) = (cfg.height as i64, cfg.width as i64);
+    let (h, w) = (cfg.image.height as i64, cfg.image.width as i64);
     let _g = rng_lock();
     let (x, y) = common::images(7, 1, h, w);
     tch::manual_seed(4);
@@ -238,21 +241,21 @@ fn the_saturation_guard_is_lambda_times_every_outputs_overshoot_beyond_3() {
     // It enters the generator's total; without the option it is 0.
     assert!(losses.g_total > losses.saturation);
     tch::manual_seed(4);
-    let mut plain = ForkGan::new(&ForkGanConfig { lambda_saturation: 0.0, ..cfg }, Device::Cpu);
+    let mut plain = ForkGan::new(&cfg.with(|c| c.loss.lambda_saturation = 0.0), Device::Cpu);
     assert_eq!(plain.train_step(&x, &y, 0, 1e-3).0.saturation, 0.0);
 }
 
 #[test]
 fn stopped_and_resumed_training_is_bit_identical() {
-    let cfg = ForkGanConfig { pool_size: 2, ..ForkGanConfig::tiny() };
+    let cfg = ForkGanConfig::tiny().with(|c| c.train.pool_size = 2);
     let _g = rng_lock();
     let dir = tempfile::tempdir().unwrap();
     let (path, _) = common::assert_stop_and_resume_is_bit_identical(&cfg, dir.path());
     // The translator loads from the same checkpoint; a checkpoint of another width is refused.
     let ck = md4all_runtime::Checkpoint::load(&path, Some("forkgan")).unwrap();
     let tr = Translator::load(&path, Device::Cpu).unwrap();
-    assert_eq!(tr.cfg.ngf, 4);
-    let wide = ForkGanConfig { ngf: 8, ..cfg.clone() };
+    assert_eq!(tr.cfg.net.ngf, 4);
+    let wide = cfg.clone().with(|c| c.net.ngf = 8);
     let mut other = ForkGan::new(&wide, Device::Cpu);
     let e = other.load(&ck).unwrap_err().to_string();
     assert!(e.contains("has shape") && e.contains("another model width or size"), "{e}");
@@ -261,8 +264,8 @@ fn stopped_and_resumed_training_is_bit_identical() {
 #[test]
 fn checkpoints_with_the_old_discriminator_names_still_resume() {
     use md4all_runtime::checkpoint::{named_variables, Checkpoint};
-    let cfg = ForkGanConfig { pool_size: 2, ..ForkGanConfig::tiny() };
-    let (h, w) = (cfg.height as i64, cfg.width as i64);
+    let cfg = ForkGanConfig::tiny().with(|c| c.train.pool_size = 2);
+    let (h, w) = (cfg.image.height as i64, cfg.image.width as i64);
     let _g = rng_lock();
     let dir = tempfile::tempdir().unwrap();
     // A checkpoint after three steps (optimizer moments and pools filled), with today's names.
@@ -288,7 +291,7 @@ fn checkpoints_with_the_old_discriminator_names_still_resume() {
         .iter()
         .map(|(n, t)| {
             let mut name = n.clone();
-            for i in 0..cfg.disc_scales {
+            for i in 0..cfg.net.disc_scales {
                 let (new, old) = (format!(".layer{i}."), format!(".layer{i}.model."));
                 if name.contains("netD_") && name.contains(&new) {
                     name = name.replace(&new, &old);

@@ -98,7 +98,7 @@ fn official_networks_handle_odd_sizes() {
     common::assert_translation_handles_odd_sizes(&g);
     // Training forward at a multiple of 4 keeps the size through the transposed convs.
     let z = g.encoder.forward(&zeros(&[1, 3, 36, 44]));
-    assert_eq!(z.size(), [1, 4 * cfg.ngf, 9, 11]);
+    assert_eq!(z.size(), [1, 4 * cfg.net.ngf, 9, 11]);
     let (noisy, rec) = g.reconstruction.forward_noisy(&z, true);
     assert_eq!(rec.size(), [1, 3, 36, 44]);
     assert!(!noisy.equal(&z), "training draws latent noise");
@@ -119,20 +119,32 @@ fn official_networks_handle_odd_sizes() {
 #[test]
 fn official_preset_values_follow_the_spec_table() {
     let o = ForkGanConfig::official();
-    assert_eq!((o.ngf, o.ndf, o.n_blocks, o.res_dilation, o.n_d, o.disc_scales), (64, 64, 9, 1, 2, 2));
     assert_eq!(
-        (o.upsample, o.norm, o.disc_arch, o.disc_norm),
+        (o.net.ngf, o.net.ndf, o.net.n_blocks, o.net.res_dilation, o.net.n_d, o.net.disc_scales),
+        (64, 64, 9, 1, 2, 2)
+    );
+    assert_eq!(
+        (o.net.upsample, o.net.norm, o.net.disc_arch, o.net.disc_norm),
         (Upsample::Transposed, Norm::Instance, DiscArch::Crossing, Norm::Instance)
     );
-    assert_eq!((o.disc_scale_reduction, o.adv_domain_reduction), (Reduction::Mean, Reduction::Mean));
-    assert_eq!((o.classifier, o.epoch_length), (ClassifierForm::Tf, EpochLength::Shorter));
-    assert_eq!((o.lambda_cycle, o.lambda_rec, o.lambda_perc, o.lambda_cls), (10.0, 10.0, 1.0, 1.0));
-    assert_eq!((o.lr, o.beta1, o.beta2, o.adam_eps), (2e-4, 0.5, 0.999, 1e-8));
-    assert!(o.losses_on_noisy_latent);
-    assert_eq!((o.height, o.width, o.load_height, o.load_width), (256, 512, 286, 572));
+    assert_eq!(
+        (o.loss.disc_scale_reduction, o.loss.adv_domain_reduction),
+        (Reduction::Mean, Reduction::Mean)
+    );
+    assert_eq!((o.net.classifier, o.train.epoch_length), (ClassifierForm::Tf, EpochLength::Shorter));
+    assert_eq!(
+        (o.loss.lambda_cycle, o.loss.lambda_rec, o.loss.lambda_perc, o.loss.lambda_cls),
+        (10.0, 10.0, 1.0, 1.0)
+    );
+    assert_eq!((o.train.lr, o.train.beta1, o.train.beta2, o.train.adam_eps), (2e-4, 0.5, 0.999, 1e-8));
+    assert!(o.loss.losses_on_noisy_latent);
+    assert_eq!(
+        (o.image.height, o.image.width, o.image.load_height, o.image.load_width),
+        (256, 512, 286, 572)
+    );
     // TF's schedule, E = 20, epoch_step = 10: constant, then lr·(20 − e)/10.
     let s = lr_schedule(&o);
-    let lrs: Vec<f64> = [0, 9, 10, 15, 19].iter().map(|&e| s.lr(o.lr, e)).collect();
+    let lrs: Vec<f64> = [0, 9, 10, 15, 19].iter().map(|&e| s.lr(o.train.lr, e)).collect();
     for (got, want) in lrs.iter().zip([2e-4, 2e-4, 2e-4, 1e-4, 2e-5]) {
         assert!((got - want).abs() < 1e-15, "{lrs:?}");
     }
@@ -140,7 +152,7 @@ fn official_preset_values_follow_the_spec_table() {
 
 #[test]
 fn official_training_is_finite_and_resumes_bit_identically() {
-    let cfg = ForkGanConfig { pool_size: 2, ..ForkGanConfig::official_tiny() };
+    let cfg = ForkGanConfig::official_tiny().with(|c| c.train.pool_size = 2);
     let _g = rng_lock();
     let dir = tempfile::tempdir().unwrap();
     let (path, losses) = common::assert_stop_and_resume_is_bit_identical(&cfg, dir.path());
@@ -167,10 +179,8 @@ fn an_official_run_uses_tf_epochs_and_resumes_from_its_folder() {
     let _g = rng_lock();
     let dir = tempfile::tempdir().unwrap();
     common::world(dir.path(), 6, 4);
-    let rc = common::night_run(
-        dir.path(),
-        ForkGanConfig { checkpoint_every: 4, ..ForkGanConfig::official_tiny() },
-    );
+    let rc =
+        common::night_run(dir.path(), ForkGanConfig::official_tiny().with(|c| c.log.checkpoint_every = 4));
     let run = dir.path().join("run");
     let opts = |resume: bool, max: u64| common::train_options(&run, resume, None, max);
     let report = train(Some(rc), &opts(false, 4)).unwrap();
@@ -181,8 +191,7 @@ fn an_official_run_uses_tf_epochs_and_resumes_from_its_folder() {
     assert!(report.last_losses.values().all(|v| v.is_finite()), "{:?}", report.last_losses);
     assert!(run.join("checkpoints/step-00000006.safetensors").exists());
     // An invalid combination is refused before anything is written.
-    let bad =
-        common::night_run(dir.path(), ForkGanConfig { norm: Norm::None, ..ForkGanConfig::official_tiny() });
+    let bad = common::night_run(dir.path(), ForkGanConfig::official_tiny().with(|c| c.net.norm = Norm::None));
     let e = train(Some(bad), &common::train_options(&dir.path().join("bad"), false, None, 1)).unwrap_err();
     assert!(e.to_string().contains("transposed"), "{e}");
 }

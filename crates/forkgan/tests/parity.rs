@@ -19,23 +19,32 @@ use tch::{nn::Module, nn::VarStore, Device, Kind, Tensor};
 #[test]
 fn the_md4all_preset_is_the_ports_and_official_tfs() {
     let m = ForkGanConfig::md4all();
-    assert_eq!((m.noise_branch, m.noise_std, m.inference_noise), (NoiseBranch::Translation, 0.02, false));
-    assert!(m.lr_stepped_at_epoch_start);
-    assert_eq!(m.amp_update, AmpUpdate::PerOptimizer);
-    assert_eq!(m.crop, Crop::default());
+    assert_eq!(
+        (m.net.noise_branch, m.net.noise_std, m.net.inference_noise),
+        (NoiseBranch::Translation, 0.02, false)
+    );
+    assert!(m.train.lr_stepped_at_epoch_start);
+    assert_eq!(m.train.amp_update, AmpUpdate::PerOptimizer);
+    assert_eq!(m.image.crop, Crop::default());
     let o = ForkGanConfig::official();
-    assert_eq!(o.noise_branch, NoiseBranch::Reconstruction);
-    assert!(!o.lr_stepped_at_epoch_start);
+    assert_eq!(o.net.noise_branch, NoiseBranch::Reconstruction);
+    assert!(!o.train.lr_stepped_at_epoch_start);
     // Checkpoints written before these fields keep what they were trained with.
     let mut table = toml::Table::try_from(&m).unwrap();
-    for k in ["noise_branch", "inference_noise", "lr_stepped_at_epoch_start", "crop", "amp_update"] {
-        assert!(table.remove(k).is_some(), "{k}");
+    for (part, k) in [
+        ("net", "noise_branch"),
+        ("net", "inference_noise"),
+        ("train", "lr_stepped_at_epoch_start"),
+        ("image", "crop"),
+        ("train", "amp_update"),
+    ] {
+        assert!(table[part].as_table_mut().unwrap().remove(k).is_some(), "{k}");
     }
     let old: ForkGanConfig = toml::from_str(&toml::to_string(&table).unwrap()).unwrap();
-    assert_eq!((old.noise_branch, old.inference_noise), (NoiseBranch::Reconstruction, false));
-    assert!(!old.lr_stepped_at_epoch_start);
-    assert_eq!(old.amp_update, AmpUpdate::PerIteration);
-    let e = ForkGanConfig { inference_noise: true, ..o }.validate().unwrap_err();
+    assert_eq!((old.net.noise_branch, old.net.inference_noise), (NoiseBranch::Reconstruction, false));
+    assert!(!old.train.lr_stepped_at_epoch_start);
+    assert_eq!(old.train.amp_update, AmpUpdate::PerIteration);
+    let e = o.with(|c| c.net.inference_noise = true).validate().unwrap_err();
     assert!(e.contains("noise_branch"), "{e}");
 }
 
@@ -44,18 +53,26 @@ fn the_md4all_preset_is_the_ports_and_official_tfs() {
 /// last one at 0. With 2 + 2 epochs: 1, 2/3, 1/3, 0.
 #[test]
 fn the_ports_schedule_runs_the_kth_epoch_at_lambda_k() {
-    let cfg = ForkGanConfig { lr: 3e-4, n_epochs: 2, n_epochs_decay: 2, ..ForkGanConfig::md4all() };
+    let cfg = ForkGanConfig::md4all().with(|c| {
+        c.train.lr = 3e-4;
+        c.train.n_epochs = 2;
+        c.train.n_epochs_decay = 2;
+    });
     let got: Vec<f64> = (0..4).map(|e| epoch_lr(&cfg, e)).collect();
     for (g, w) in got.iter().zip([3e-4, 2e-4, 1e-4, 0.0]) {
         assert!((g - w).abs() < 1e-15, "{got:?}");
     }
     // md4all's 10 + 10: nine epochs at the full rate, the tenth already at 10/11, the last at 0.
-    let cfg = ForkGanConfig { lr: 1.0, ..ForkGanConfig::md4all() };
+    let cfg = ForkGanConfig::md4all().with(|c| c.train.lr = 1.0);
     assert_eq!(epoch_lr(&cfg, 8), 1.0);
     assert!((epoch_lr(&cfg, 9) - 10.0 / 11.0).abs() < 1e-15);
     assert_eq!(epoch_lr(&cfg, 19), 0.0);
     // Evaluated at the epoch itself (the earlier behaviour): 1, 1, 2/3, 1/3.
-    let earlier = ForkGanConfig { lr_stepped_at_epoch_start: false, n_epochs: 2, n_epochs_decay: 2, ..cfg };
+    let earlier = cfg.with(|c| {
+        c.train.lr_stepped_at_epoch_start = false;
+        c.train.n_epochs = 2;
+        c.train.n_epochs_decay = 2;
+    });
     let got: Vec<f64> = (0..4).map(|e| epoch_lr(&earlier, e)).collect();
     for (g, w) in got.iter().zip([1.0, 1.0, 2.0 / 3.0, 1.0 / 3.0]) {
         assert!((g - w).abs() < 1e-15, "{got:?}");
@@ -72,7 +89,10 @@ fn the_latent_noise_is_on_the_ports_translation_branch() {
         (NoiseBranch::Translation, true),
         (NoiseBranch::Reconstruction, false),
     ] {
-        let cfg = ForkGanConfig { noise_branch: branch, inference_noise: inference, ..ForkGanConfig::tiny() };
+        let cfg = ForkGanConfig::tiny().with(|c| {
+            c.net.noise_branch = branch;
+            c.net.inference_noise = inference;
+        });
         tch::manual_seed(3);
         let vs = VarStore::new(Device::Cpu);
         let g = Generator::new(&vs.root(), &cfg);
@@ -112,8 +132,7 @@ fn translations_are_written_at_the_network_size_after_the_crop() {
     let dir = tempfile::tempdir().unwrap();
     common::world(dir.path(), 3, 1);
     tch::manual_seed(0);
-    let cfg =
-        ForkGanConfig { height: 32, width: 64, load_height: 32, load_width: 64, ..ForkGanConfig::tiny() };
+    let cfg = ForkGanConfig::tiny().with(|c| c.image.set_size(32, 64, 32, 64));
     let model = ForkGan::new(&cfg, Device::Cpu);
     let ck = dir.path().join("g.safetensors");
     model.save(&ck, 0, &BTreeMap::from([("domain".to_string(), "night".to_string())])).unwrap();
@@ -144,7 +163,7 @@ fn translations_are_written_at_the_network_size_after_the_crop() {
     assert_eq!(size_of(TranslateSize::Native, false, bottom, "native-crop"), (128, 48));
     assert_eq!(size_of(TranslateSize::Train, true, bottom, "back"), (128, 48));
     // A translator trained on cut images cuts its inputs by default.
-    let cut = ForkGanConfig { crop: Crop { bottom: 0.25, ..Crop::default() }, ..cfg };
+    let cut = cfg.with(|c| c.image.crop = Crop { bottom: 0.25, ..Crop::default() });
     let model = ForkGan::new(&cut, Device::Cpu);
     model.save(&ck, 0, &BTreeMap::from([("domain".to_string(), "night".to_string())])).unwrap();
     let tr = Translator::load(&ck, Device::Cpu).unwrap();

@@ -28,14 +28,13 @@ fn a_short_run_learns_and_resumes_from_its_folder() {
     let _g = common::rng_lock();
     let dir = tempfile::tempdir().unwrap();
     world(dir.path());
-    let model = ForkGanConfig {
-        lr: 5e-4,
-        n_epochs: 20,
-        n_epochs_decay: 10,
-        sample_every: 100,
-        checkpoint_every: 150,
-        ..ForkGanConfig::tiny()
-    };
+    let model = ForkGanConfig::tiny().with(|c| {
+        c.train.lr = 5e-4;
+        c.train.n_epochs = 20;
+        c.train.n_epochs_decay = 10;
+        c.log.sample_every = 100;
+        c.log.checkpoint_every = 150;
+    });
     let rc = common::night_run(dir.path(), model);
     let run = dir.path().join("run");
     let opts = |resume: bool, max: u64| common::train_options(&run, resume, None, max);
@@ -162,11 +161,15 @@ fn a_dead_translator_stops_the_run_and_names_the_last_good_checkpoint() {
     world(dir.path());
     // A learning rate too small to move anything, so a constant translator stays constant, as a
     // saturated one does in a real run (its tanh passes no gradient back).
-    let cfg = ForkGanConfig { checkpoint_every: 10, n_epochs: 4, lr: 1e-12, ..ForkGanConfig::tiny() };
+    let cfg = ForkGanConfig::tiny().with(|c| {
+        c.log.checkpoint_every = 10;
+        c.train.n_epochs = 4;
+        c.train.lr = 1e-12;
+    });
     // A dead day→night translator: its final 7×7 conv all zero, so the demodulated weight is zero
     // and the translation is tanh(0) = 0 (grey) at every pixel of every input.
     let ck = dead_checkpoint(dir.path(), &cfg, 1, |n, t| {
-        n.starts_with("netG_A.model_rec.") && t.size() == [1, 3, cfg.ngf, 7, 7]
+        n.starts_with("netG_A.model_rec.") && t.size() == [1, 3, cfg.net.ngf, 7, 7]
     });
 
     let rc = common::night_run(dir.path(), cfg);
@@ -196,11 +199,15 @@ fn a_dead_reconstruction_is_logged_but_does_not_stop_the_run() {
     let dir = tempfile::tempdir().unwrap();
     world(dir.path());
     // As above, a rate too small to move anything: a constant reconstruction stays constant.
-    let cfg = ForkGanConfig { checkpoint_every: 10, n_epochs: 4, lr: 1e-12, ..ForkGanConfig::tiny() };
+    let cfg = ForkGanConfig::tiny().with(|c| {
+        c.log.checkpoint_every = 10;
+        c.train.n_epochs = 4;
+        c.train.lr = 1e-12;
+    });
     // A dead day reconstruction decoder: its final 7×7 conv (plain, with bias) all zero, so the
     // reconstruction is tanh(0) = 0 at every pixel. It can recover in a real run (the encoder
     // still learns from the translations), so the run goes on past the translation watch's 20 steps.
-    let head = format!("netG_A.model_dec.{}.", cfg.decoder_blocks() + 11);
+    let head = format!("netG_A.model_dec.{}.", cfg.net.decoder_blocks() + 11);
     let ck = dead_checkpoint(dir.path(), &cfg, 2, |n, _| n.starts_with(&head));
 
     let rc = common::night_run(dir.path(), cfg);
@@ -218,8 +225,11 @@ fn a_residual_run_starts_at_the_tone_match_of_its_two_sets_and_resumes_without_r
     let dir = tempfile::tempdir().unwrap();
     world(dir.path());
     // A learning rate too small to move the skip, so the checkpoints hold its starting values.
-    let cfg =
-        ForkGanConfig { translation_residual: true, checkpoint_every: 2, lr: 1e-12, ..ForkGanConfig::tiny() };
+    let cfg = ForkGanConfig::tiny().with(|c| {
+        c.net.translation_residual = true;
+        c.log.checkpoint_every = 2;
+        c.train.lr = 1e-12;
+    });
     let rc = common::night_run(dir.path(), cfg);
     let run = dir.path().join("run");
     let opts = |resume: bool, max: u64| common::train_options(&run, resume, None, max);

@@ -88,7 +88,7 @@ pub fn assert_stop_and_resume_is_bit_identical(
     cfg: &ForkGanConfig,
     dir: &Path,
 ) -> (PathBuf, Vec<md4all_forkgan::model::StepLosses>) {
-    let (h, w) = (cfg.height as i64, cfg.width as i64);
+    let (h, w) = (cfg.image.height as i64, cfg.image.width as i64);
     let batches: Vec<(Tensor, Tensor)> = (0..6).map(|i| images(100 + i, 1, h, w)).collect();
 
     tch::manual_seed(7);
