@@ -4,6 +4,7 @@
 //! checkpoint, and `translate` and `--resume` read it back, so a checkpoint never runs with another
 //! architecture. The flat form (every field at the top level, as older run folders and checkpoints
 //! hold it) still reads ([`ForkGanConfig`], docs/design/forkgan.md §5.2).
+use anyhow::bail;
 use md4all_dataset::augment::Crop;
 use serde::{Deserialize, Serialize};
 
@@ -467,7 +468,7 @@ struct Nested {
 /// empty table, so a missing field is named). Refused: a name that is neither a part, nor
 /// `preset`/`seed`, nor a field of a part; a field in the wrong part; a field given twice (flat
 /// and in its part).
-fn nest(table: toml::Table) -> Result<toml::Table, String> {
+fn nest(table: toml::Table) -> anyhow::Result<toml::Table> {
     let mut out = toml::Table::new();
     for (part, _) in PARTS {
         out.insert(part.into(), toml::Value::Table(toml::Table::new()));
@@ -484,21 +485,21 @@ fn nest(table: toml::Table) -> Result<toml::Table, String> {
             };
             let misplaced = given.keys().find_map(|k| part_of(k).filter(|home| home != part).map(|h| (k, h)));
             if let Some((k, home)) = misplaced {
-                return Err(format!("field `{k}` belongs in [{home}], not [{part}]"));
+                bail!("field `{k}` belongs in [{home}], not [{part}]");
             }
             out.insert(key, toml::Value::Table(given));
         } else if let Some(part) = part_of(&key) {
             flat.push((part, key, value));
         } else {
-            return Err(format!("unknown field `{key}`: a ForkGAN config has no such field"));
+            bail!("unknown field `{key}`: a ForkGAN config has no such field");
         }
     }
     for (part, key, value) in flat {
         let Some(toml::Value::Table(t)) = out.get_mut(part) else {
-            return Err(format!("field `{key}` is given flat, but `{part}` is not a table"));
+            bail!("field `{key}` is given flat, but `{part}` is not a table");
         };
         if t.contains_key(&key) {
-            return Err(format!("field `{key}` is given twice: flat and in [{part}]"));
+            bail!("field `{key}` is given twice: flat and in [{part}]");
         }
         t.insert(key, value);
     }
@@ -506,11 +507,12 @@ fn nest(table: toml::Table) -> Result<toml::Table, String> {
 }
 
 impl TryFrom<toml::Table> for ForkGanConfig {
-    type Error = String;
+    type Error = anyhow::Error;
 
     /// Reads the nested form, the flat one, or a mix of both (see [`nest`]).
-    fn try_from(table: toml::Table) -> Result<Self, String> {
-        let n: Nested = nest(table)?.try_into().map_err(|e: toml::de::Error| e.message().to_string())?;
+    fn try_from(table: toml::Table) -> anyhow::Result<Self> {
+        let n: Nested =
+            nest(table)?.try_into().map_err(|e: toml::de::Error| anyhow::anyhow!("{}", e.message()))?;
         Ok(Self {
             preset: n.preset,
             seed: n.seed,
@@ -696,8 +698,8 @@ impl ForkGanConfig {
     /// This config with the fields of `overrides` (a `--config` file) set; the rest kept. The
     /// file may name fields flat (`lr = 2e-4`), in their parts (`[train]` `lr = 2e-4`), or both;
     /// a part's table sets only the fields it names.
-    pub fn with_overrides(&self, overrides: toml::Table) -> Result<Self, String> {
-        let mut table = nest(toml::Table::try_from(self).map_err(|e| e.to_string())?)?;
+    pub fn with_overrides(&self, overrides: toml::Table) -> anyhow::Result<Self> {
+        let mut table = nest(toml::Table::try_from(self)?)?;
         for (key, value) in nest(overrides)? {
             match (table.get_mut(&key), value) {
                 (Some(toml::Value::Table(base)), toml::Value::Table(set)) => base.extend(set),
@@ -710,39 +712,41 @@ impl ForkGanConfig {
     }
 
     /// Refuses combinations no reference defines (and this crate does not build).
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> anyhow::Result<()> {
         let (n, l) = (&self.net, &self.loss);
         if n.norm == Norm::None && n.upsample == Upsample::Transposed {
-            return Err("upsample = \"transposed\" needs norm = \"instance\" (there is no demodulated \
+            bail!(
+                "upsample = \"transposed\" needs norm = \"instance\" (there is no demodulated \
                         transposed conv)"
-                .into());
+            );
         }
         if n.disc_arch == DiscArch::PatchGan && n.disc_norm != Norm::None {
-            return Err("disc_norm = \"instance\" is built for disc_arch = \"crossing\" only".into());
+            bail!("disc_norm = \"instance\" is built for disc_arch = \"crossing\" only");
         }
         if n.res_dilation < 1 {
-            return Err(format!("res_dilation = {}: must be at least 1", n.res_dilation));
+            bail!("res_dilation = {}: must be at least 1", n.res_dilation);
         }
         if n.n_d < 1 || n.ndf % n.n_d != 0 {
-            return Err(format!("n_d = {} must be at least 1 and divide ndf = {}", n.n_d, n.ndf));
+            bail!("n_d = {} must be at least 1 and divide ndf = {}", n.n_d, n.ndf);
         }
         if l.lambda_change < 0.0 || (l.lambda_change > 0.0 && !n.translation_residual) {
-            return Err(format!(
+            bail!(
                 "lambda_change = {} needs translation_residual = true and must not be negative (it \
                  measures a translation against the residual skip's tone match)",
                 l.lambda_change
-            ));
+            );
         }
         if l.lambda_saturation < 0.0 || l.lambda_saturation.is_nan() {
-            return Err(format!("lambda_saturation = {}: must not be negative", l.lambda_saturation));
+            bail!("lambda_saturation = {}: must not be negative", l.lambda_saturation);
         }
         if n.disc_scales < 1 {
-            return Err(format!("disc_scales = {}: must be at least 1", n.disc_scales));
+            bail!("disc_scales = {}: must be at least 1", n.disc_scales);
         }
         if n.inference_noise && n.noise_branch != NoiseBranch::Translation {
-            return Err("inference_noise = true needs noise_branch = \"translation\" (the port's noisy \
+            bail!(
+                "inference_noise = true needs noise_branch = \"translation\" (the port's noisy \
                         translation decoder)"
-                .into());
+            );
         }
         Ok(())
     }
@@ -865,11 +869,12 @@ mod tests {
     #[test]
     fn impossible_combinations_are_refused() {
         let md = ForkGanConfig::md4all();
-        let e = md.clone().with(|c| c.net.upsample = Upsample::Transposed).validate().unwrap_err();
+        let e =
+            md.clone().with(|c| c.net.upsample = Upsample::Transposed).validate().unwrap_err().to_string();
         assert!(e.contains("transposed"), "{e}");
-        let e = md.clone().with(|c| c.net.disc_norm = Norm::Instance).validate().unwrap_err();
+        let e = md.clone().with(|c| c.net.disc_norm = Norm::Instance).validate().unwrap_err().to_string();
         assert!(e.contains("crossing"), "{e}");
-        let e = ForkGanConfig::official().with(|c| c.net.n_d = 3).validate().unwrap_err();
+        let e = ForkGanConfig::official().with(|c| c.net.n_d = 3).validate().unwrap_err().to_string();
         assert!(e.contains("divide ndf"), "{e}");
         // The other axes combine freely, e.g. the md4all generator with TF discriminators.
         md.with(|c| (c.net.disc_arch, c.net.n_d) = (DiscArch::Crossing, 2)).validate().unwrap();

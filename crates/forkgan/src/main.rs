@@ -201,7 +201,7 @@ fn main() {
             Command::Eval(a) => eval_cmd(&args.runtime, a),
             Command::Config(a) => {
                 let cfg = resolve_model(&a.preset, a.config.as_deref(), a.size)?;
-                cfg.validate().map_err(anyhow::Error::msg)?;
+                cfg.validate()?;
                 print!("{}", toml::to_string(&cfg)?);
                 Ok(())
             }

@@ -566,7 +566,7 @@ impl Translator {
         cfg.validate().map_err(|cause| CheckpointError::Metadata {
             path: path.to_path_buf(),
             key: "config".into(),
-            cause,
+            cause: format!("{cause:#}"),
         })?;
         let vs = VarStore::new(device);
         let generator = Generator::new(&(vs.root() / "netG_A"), &cfg);

@@ -436,7 +436,7 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
     }
     let (rc, mut run, start_ck) = open_run(config, opts)?;
     let cfg = rc.model.clone();
-    cfg.validate().map_err(|e| anyhow::anyhow!("{}: {e}", opts.run.join("config.toml").display()))?;
+    cfg.validate().with_context(|| format!("{}", opts.run.join("config.toml").display()))?;
     check_amp(&cfg, opts.device)?;
     md4all_runtime::device::seed_all(cfg.seed);
     let mut model = ForkGan::new(&cfg, opts.device);

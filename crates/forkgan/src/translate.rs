@@ -32,13 +32,13 @@ pub struct Shard {
 }
 
 impl std::str::FromStr for Shard {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        let (i, n) = s.split_once('/').ok_or_else(|| format!("--shard '{s}': expected I/N, e.g. 0/8"))?;
-        let index: usize = i.trim().parse().map_err(|_| format!("--shard '{s}': bad index"))?;
-        let count: usize = n.trim().parse().map_err(|_| format!("--shard '{s}': bad count"))?;
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> anyhow::Result<Self> {
+        let (i, n) = s.split_once('/').with_context(|| format!("--shard '{s}': expected I/N, e.g. 0/8"))?;
+        let index: usize = i.trim().parse().with_context(|| format!("--shard '{s}': bad index"))?;
+        let count: usize = n.trim().parse().with_context(|| format!("--shard '{s}': bad count"))?;
         if count == 0 || index >= count {
-            return Err(format!("--shard '{s}': need 0 ≤ I < N"));
+            bail!("--shard '{s}': need 0 ≤ I < N");
         }
         Ok(Self { index, count })
     }
@@ -79,14 +79,14 @@ pub enum TranslateSize {
 }
 
 impl std::str::FromStr for TranslateSize {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> anyhow::Result<Self> {
         match s {
             "train" => Ok(Self::Train),
             "native" => Ok(Self::Native),
             _ => md4all_runtime::cli::parse_hw(s)
                 .map(|(h, w)| Self::Fixed(h, w))
-                .map_err(|e| format!("--size '{s}': {e} (or `train`, `native`)")),
+                .with_context(|| format!("--size '{s}': HxW, `train` or `native`")),
         }
     }
 }
@@ -165,29 +165,9 @@ pub fn translate(
         }
     }
     for chunk in pending.chunks(opts.batch.max(1)) {
-        // Decode in parallel; one failure either stops the run or is skipped.
-        use rayon::prelude::*;
-        type Decoded = anyhow::Result<(Planar, (u32, u32))>;
-        let decoded: Vec<(Input, Decoded)> = chunk
-            .par_iter()
-            .map(|inp| {
-                let r = image::image_dimensions(&inp.path)
-                    .map_err(|e| anyhow::anyhow!("{}: cannot read image: {e}", inp.path.display()))
-                    .and_then(|(w, h)| {
-                        let (_, _, cw, ch) = crop.rect(w, h);
-                        let (lw, lh) = match opts.size {
-                            TranslateSize::Train => (tw, th),
-                            TranslateSize::Fixed(h, w) => (w, h),
-                            TranslateSize::Native => (cw, ch),
-                        };
-                        let (p, _) = augment::load(&inp.path, &crop, lw, lh)?;
-                        Ok((p, (cw, ch)))
-                    });
-                (inp.clone(), r)
-            })
-            .collect();
-        let mut ok: Vec<(Input, Planar, (u32, u32))> = Vec::new();
-        for (inp, r) in decoded {
+        // One failure either stops the run or is skipped.
+        let mut ok: Vec<Decoded> = Vec::new();
+        for (inp, r) in decode(chunk, &crop, opts.size, (tw, th)) {
             match r {
                 Ok((p, size)) => ok.push((inp, p, size)),
                 Err(e) if opts.skip_bad => {
@@ -202,39 +182,8 @@ pub fn translate(
         let mut i = 0;
         while i < ok.len() {
             let (w, h) = (ok[i].1.width, ok[i].1.height);
-            if (w as i64) < crate::generator::MIN_SIDE || (h as i64) < crate::generator::MIN_SIDE {
-                bail!(
-                    "{}: {w}×{h} is smaller than the {} px the generator needs",
-                    ok[i].0.path.display(),
-                    crate::generator::MIN_SIDE
-                );
-            }
             let j = (i..ok.len()).find(|&k| (ok[k].1.width, ok[k].1.height) != (w, h)).unwrap_or(ok.len());
-            let batch =
-                Tensor::cat(&ok[i..j].iter().map(|(_, p, _)| planar_to_tensor(p)).collect::<Vec<_>>(), 0)
-                    .to_device(tr.device);
-            if tr.cfg.net.inference_noise {
-                // The port's noise at inference: a draw fixed by the batch's first input, so a
-                // resumed or sharded run writes what an unbroken one would.
-                tch::manual_seed(md4all_runtime::device::step_seed(tr.cfg.seed, fnv1a(&ok[i].0.rel)) as i64);
-            }
-            let out =
-                tch::no_grad(|| crate::generator::translate_any_size(&tr.generator, &(batch * 2.0 - 1.0)));
-            let out = ((out + 1.0) / 2.0).clamp(0.0, 1.0).to_device(tch::Device::Cpu).to_kind(Kind::Float);
-            for (k, (inp, _, (sw, sh))) in ok[i..j].iter().enumerate() {
-                let mut rgb = md4all_runtime::images::tensor_to_rgb(&out.get(k as i64));
-                if opts.resize_back && (rgb.width(), rgb.height()) != (*sw, *sh) {
-                    rgb = image::imageops::resize(&rgb, *sw, *sh, image::imageops::FilterType::Lanczos3);
-                }
-                let dst = opts.out.join(&inp.rel);
-                if let Some(d) = dst.parent() {
-                    std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
-                }
-                write_atomic(&dst, &encode(&rgb, &dst)?)
-                    .with_context(|| format!("writing {}", dst.display()))?;
-                report.translated += 1;
-                on_image();
-            }
+            translate_group(tr, opts, &ok[i..j], &mut report, on_image)?;
             i = j;
         }
     }
@@ -250,6 +199,78 @@ pub fn translate(
     report.seconds = t0.elapsed().as_secs_f64();
     report.images_per_second = report.translated as f64 / report.seconds.max(1e-9);
     Ok(report)
+}
+
+/// An input decoded for the network: the planar image and its size after the crop.
+type Decoded = (Input, Planar, (u32, u32));
+
+/// Decodes `chunk` in parallel: each input cropped and resized to the translation size.
+fn decode(
+    chunk: &[Input],
+    crop: &augment::Crop,
+    size: TranslateSize,
+    (tw, th): (u32, u32),
+) -> Vec<(Input, anyhow::Result<(Planar, (u32, u32))>)> {
+    use rayon::prelude::*;
+    chunk
+        .par_iter()
+        .map(|inp| {
+            let r = image::image_dimensions(&inp.path)
+                .map_err(|e| anyhow::anyhow!("{}: cannot read image: {e}", inp.path.display()))
+                .and_then(|(w, h)| {
+                    let (_, _, cw, ch) = crop.rect(w, h);
+                    let (lw, lh) = match size {
+                        TranslateSize::Train => (tw, th),
+                        TranslateSize::Fixed(h, w) => (w, h),
+                        TranslateSize::Native => (cw, ch),
+                    };
+                    let (p, _) = augment::load(&inp.path, crop, lw, lh)?;
+                    Ok((p, (cw, ch)))
+                });
+            (inp.clone(), r)
+        })
+        .collect()
+}
+
+/// Translates a group of same-size inputs in one batch and writes each translation.
+fn translate_group(
+    tr: &Translator,
+    opts: &TranslateOptions,
+    group: &[Decoded],
+    report: &mut TranslateReport,
+    on_image: &dyn Fn(),
+) -> anyhow::Result<()> {
+    let (w, h) = (group[0].1.width, group[0].1.height);
+    if (w as i64) < crate::generator::MIN_SIDE || (h as i64) < crate::generator::MIN_SIDE {
+        bail!(
+            "{}: {w}×{h} is smaller than the {} px the generator needs",
+            group[0].0.path.display(),
+            crate::generator::MIN_SIDE
+        );
+    }
+    let batch = Tensor::cat(&group.iter().map(|(_, p, _)| planar_to_tensor(p)).collect::<Vec<_>>(), 0)
+        .to_device(tr.device);
+    if tr.cfg.net.inference_noise {
+        // The port's noise at inference: a draw fixed by the batch's first input, so a resumed
+        // or sharded run writes what an unbroken one would.
+        tch::manual_seed(md4all_runtime::device::step_seed(tr.cfg.seed, fnv1a(&group[0].0.rel)) as i64);
+    }
+    let out = tch::no_grad(|| crate::generator::translate_any_size(&tr.generator, &(batch * 2.0 - 1.0)));
+    let out = ((out + 1.0) / 2.0).clamp(0.0, 1.0).to_device(tch::Device::Cpu).to_kind(Kind::Float);
+    for (k, (inp, _, (sw, sh))) in group.iter().enumerate() {
+        let mut rgb = md4all_runtime::images::tensor_to_rgb(&out.get(k as i64));
+        if opts.resize_back && (rgb.width(), rgb.height()) != (*sw, *sh) {
+            rgb = image::imageops::resize(&rgb, *sw, *sh, image::imageops::FilterType::Lanczos3);
+        }
+        let dst = opts.out.join(&inp.rel);
+        if let Some(d) = dst.parent() {
+            std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+        }
+        write_atomic(&dst, &encode(&rgb, &dst)?).with_context(|| format!("writing {}", dst.display()))?;
+        report.translated += 1;
+        on_image();
+    }
+    Ok(())
 }
 
 /// FNV-1a of a path: a stable seed per input.

@@ -137,7 +137,7 @@ fn flat_and_nested_override_files_apply() {
         c.image.crop.bottom = 0.2;
     });
     assert_eq!(got, want);
-    let e = ForkGanConfig::md4all().with_overrides(overrides("lamda_cycle = 1.0")).unwrap_err();
+    let e = ForkGanConfig::md4all().with_overrides(overrides("lamda_cycle = 1.0")).unwrap_err().to_string();
     assert!(e.contains("unknown field `lamda_cycle`"), "{e}");
 }
 

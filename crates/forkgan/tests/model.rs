@@ -123,7 +123,7 @@ fn the_change_loss_is_the_l1_from_each_translation_to_its_inputs_tone_match() {
         c.train.pool_size = 2;
     });
     assert!(cfg.validate().is_ok());
-    let e = ForkGanConfig::tiny().with(|c| c.loss.lambda_change = 1.0).validate().unwrap_err();
+    let e = ForkGanConfig::tiny().with(|c| c.loss.lambda_change = 1.0).validate().unwrap_err().to_string();
     assert!(e.contains("lambda_change") && e.contains("translation_residual"), "{e}");
     let (h, w) = (cfg.image.height as i64, cfg.image.width as i64);
     let _g = rng_lock();
@@ -196,7 +196,8 @@ fn the_saturation_guard_is_lambda_times_every_outputs_overshoot_beyond_3() {
         c.train.pool_size = 2;
     });
     assert!(cfg.validate().is_ok());
-    let e = ForkGanConfig::tiny().with(|c| c.loss.lambda_saturation = -1.0).validate().unwrap_err();
+    let e =
+        ForkGanConfig::tiny().with(|c| c.loss.lambda_saturation = -1.0).validate().unwrap_err().to_string();
     assert!(e.contains("lambda_saturation"), "{e}");
     let (h, w) = (cfg.image.height as i64, cfg.image.width as i64);
     let _g = rng_lock();

@@ -44,7 +44,7 @@ fn the_md4all_preset_is_the_ports_and_official_tfs() {
     assert_eq!((old.net.noise_branch, old.net.inference_noise), (NoiseBranch::Reconstruction, false));
     assert!(!old.train.lr_stepped_at_epoch_start);
     assert_eq!(old.train.amp_update, AmpUpdate::PerIteration);
-    let e = o.with(|c| c.net.inference_noise = true).validate().unwrap_err();
+    let e = o.with(|c| c.net.inference_noise = true).validate().unwrap_err().to_string();
     assert!(e.contains("noise_branch"), "{e}");
 }
 
