@@ -404,3 +404,49 @@ fn static_scenes_leave_the_train_split() {
     o.static_filter = false;
     assert_eq!(read(&o).unwrap().0.samples.len(), 4);
 }
+
+/// What the official devkit's `NuScenes()` (nuscenes-devkit 1.2.0, `nuscenes/nuscenes.py` and
+/// `nuscenes/utils/map_mask.py`) needs to load the export beyond the reader's tables: its 13
+/// tables, a map record whose `log_tokens` cover every log, and for each map record an existing
+/// mask PNG, which `MapMask` opens with Pillow and compares against 0 and 255 (8-bit grey).
+/// `scripts/check_nuscenes_devkit.py` loads the export in the devkit itself.
+#[test]
+fn every_map_record_has_a_mask_the_devkit_can_read() {
+    let f = fixture();
+    let tables = f.nuscenes.join("v1.0-trainval");
+    let table = |name: &str| -> Vec<serde_json::Value> {
+        serde_json::from_slice(&std::fs::read(tables.join(format!("{name}.json"))).unwrap()).unwrap()
+    };
+    for name in [
+        "category",
+        "attribute",
+        "visibility",
+        "instance",
+        "sensor",
+        "calibrated_sensor",
+        "ego_pose",
+        "log",
+        "scene",
+        "sample",
+        "sample_data",
+        "sample_annotation",
+        "map",
+    ] {
+        table(name);
+    }
+    let maps = table("map");
+    assert!(!maps.is_empty());
+    let mut covered = std::collections::HashSet::new();
+    for m in &maps {
+        for t in m["log_tokens"].as_array().expect("map records have log_tokens") {
+            assert!(covered.insert(t.as_str().unwrap().to_string()), "log {t} is in two maps");
+        }
+        let path = f.nuscenes.join(m["filename"].as_str().unwrap());
+        let mask = image::open(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        assert_eq!(mask.color(), image::ColorType::L8, "{}", path.display());
+        assert!(mask.width() > 0 && mask.height() > 0);
+    }
+    for log in table("log") {
+        assert!(covered.contains(log["token"].as_str().unwrap()), "log {} has no map", log["token"]);
+    }
+}

@@ -443,7 +443,9 @@ impl Records {
             "category": "semantic_prior",
             "filename": map_file,
         }]);
-        // The devkit's `NuScenes()` asserts that every map's mask file exists: a blank semantic prior.
+        // The devkit's `NuScenes()` asserts that every map's mask file exists, and `MapMask`
+        // (nuscenes/utils/map_mask.py of nuscenes-devkit) reads it with Pillow as an 8-bit grey
+        // image, 255 drivable and 0 not: a blank semantic prior (nothing drivable).
         let mut mask = std::io::Cursor::new(Vec::new());
         image::GrayImage::new(16, 16).write_to(&mut mask, image::ImageFormat::Png)?;
         write_file(&out.join(&map_file), mask.get_ref())?;
