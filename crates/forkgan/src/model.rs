@@ -324,6 +324,43 @@ impl ForkGan {
         self.g_yx.set_tone_match(y, x);
     }
 
+    /// The generators' adversarial loss over the six fakes (translations, reconstructions,
+    /// refinements): each kind's two domains summed (port) or averaged (TF), summed over the
+    /// discriminator copies and kinds (docs/design/forkgan.md §3.2).
+    fn generator_adversarial(&self, fakes: &[&Tensor; 6]) -> Tensor {
+        let (scales, domain_half) =
+            (self.cfg.loss.disc_scale_reduction, self.cfg.loss.adv_domain_reduction == Reduction::Mean);
+        fakes
+            .iter()
+            .zip(&self.d)
+            .flat_map(|(f, copies)| {
+                copies.iter().map(move |d| {
+                    let t = losses::lsgan_real_over(&d.forward(f), scales);
+                    if domain_half {
+                        t * 0.5
+                    } else {
+                        t
+                    }
+                })
+            })
+            .sum()
+    }
+
+    /// The generators' loss against the domain classifier on the latents `[x, y, x̃, ỹ]` (the
+    /// port's four-way labels, or TF's form), before its weight.
+    fn classifier_adversarial(&self, latents: [&Tensor; 4]) -> Tensor {
+        let [l_x, l_y, lt_x, lt_y] = latents;
+        match self.cfg.net.classifier {
+            ClassifierForm::Port => {
+                let logits = [l_x, l_y, lt_x, lt_y].map(|z| self.c.forward(z));
+                losses::domain_loss([&logits[0], &logits[1], &logits[2], &logits[3]], GENERATOR_LABELS)
+            }
+            ClassifierForm::Tf => {
+                losses::tf_generator_classifier_loss(&self.c.forward(lt_x), &self.c.forward(lt_y))
+            }
+        }
+    }
+
     /// The generator side of a step: both directions' translations, reconstructions, cycles and
     /// refinements, and the generator losses (weighted). Runs under autocast with `cfg.train.amp`.
     fn generator_pass(&self, x: &Tensor, y: &Tensor) -> GeneratorPass {
@@ -354,36 +391,12 @@ impl ForkGan {
 
         // The generator losses (the caller froze the discriminators and the classifier).
         let fakes = [&fake_y, &fake_x, &rec_y, &rec_x, &refine_y, &refine_x];
-        // Each kind's two domains summed (port) or averaged (TF), summed over copies and kinds.
-        let (scales, domain_half) =
-            (cfg.loss.disc_scale_reduction, cfg.loss.adv_domain_reduction == Reduction::Mean);
-        let g_adv: Tensor = fakes
-            .iter()
-            .zip(&self.d)
-            .flat_map(|(f, copies)| {
-                copies.iter().map(move |d| {
-                    let t = losses::lsgan_real_over(&d.forward(f), scales);
-                    if domain_half {
-                        t * 0.5
-                    } else {
-                        t
-                    }
-                })
-            })
-            .sum();
+        let g_adv = self.generator_adversarial(&fakes);
         let cycle = (losses::l1(&cyc_x, x) + losses::l1(&cyc_y, y)) * cfg.loss.lambda_cycle;
         let reconstruction = (losses::l1(&rec_x, x) + losses::l1(&rec_y, y)) * cfg.loss.lambda_rec;
         let perceptual = (losses::perceptual_loss(&l_x, &lt_x) + losses::perceptual_loss(&l_y, &lt_y))
             * cfg.loss.lambda_perc;
-        let classifier_adv = match cfg.net.classifier {
-            ClassifierForm::Port => {
-                let logits = [&l_x, &l_y, &lt_x, &lt_y].map(|z| self.c.forward(z));
-                losses::domain_loss([&logits[0], &logits[1], &logits[2], &logits[3]], GENERATOR_LABELS)
-            }
-            ClassifierForm::Tf => {
-                losses::tf_generator_classifier_loss(&self.c.forward(&lt_x), &self.c.forward(&lt_y))
-            }
-        } * cfg.loss.lambda_cls;
+        let classifier_adv = self.classifier_adversarial([&l_x, &l_y, &lt_x, &lt_y]) * cfg.loss.lambda_cls;
         let identity = if cfg.loss.lambda_identity > 0.0 {
             (losses::l1(&self.g_xy.translation_of(y, &self.g_xy.encoder.forward(y), true), y)
                 + losses::l1(&self.g_yx.translation_of(x, &self.g_yx.encoder.forward(x), true), x))
