@@ -204,13 +204,11 @@ pub fn translate(
 /// An input decoded for the network: the planar image and its size after the crop.
 type Decoded = (Input, Planar, (u32, u32));
 
+/// One input's decoding: the planar image and its size after the crop, or why it failed.
+type Decoding = (Input, anyhow::Result<(Planar, (u32, u32))>);
+
 /// Decodes `chunk` in parallel: each input cropped and resized to the translation size.
-fn decode(
-    chunk: &[Input],
-    crop: &augment::Crop,
-    size: TranslateSize,
-    (tw, th): (u32, u32),
-) -> Vec<(Input, anyhow::Result<(Planar, (u32, u32))>)> {
+fn decode(chunk: &[Input], crop: &augment::Crop, size: TranslateSize, (tw, th): (u32, u32)) -> Vec<Decoding> {
     use rayon::prelude::*;
     chunk
         .par_iter()
