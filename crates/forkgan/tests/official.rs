@@ -193,7 +193,7 @@ fn an_official_run_uses_tf_epochs_and_resumes_from_its_folder() {
     // An invalid combination is refused before anything is written.
     let bad = common::night_run(dir.path(), ForkGanConfig::official_tiny().with(|c| c.net.norm = Norm::None));
     let e = train(Some(bad), &common::train_options(&dir.path().join("bad"), false, None, 1)).unwrap_err();
-    assert!(e.to_string().contains("transposed"), "{e}");
+    assert!(format!("{e:#}").contains("transposed"), "{e:#}");
 }
 
 #[test]
