@@ -1,9 +1,6 @@
-//! The md4all toolkit's root package: [`pipeline`] (`md4all pipeline FILE`, the whole md4all
-//! pipeline from one TOML file, driving `md4all-data`, `forkgan` and `md4all-depth`), and the
-//! helpers of the end-to-end tests in `tests/`, which drive the built binaries the way a user
-//! does.
-pub mod pipeline;
-
+//! Helpers for the end-to-end tests in `tests/`, which drive the toolkit's built binaries
+//! (`md4all`, `forkgan`, `md4all-data`, `md4all-depth`) the way a user does. The `md4all`
+//! binary itself (`md4all pipeline FILE`) is `src/main.rs` with `src/pipeline.rs`.
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::SystemTime;

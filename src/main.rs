@@ -1,8 +1,10 @@
 //! `md4all`: the toolkit's front door. `md4all pipeline FILE` runs a whole pipeline file
 //! (`pipelines/demo.toml` is `make demo`); the three tools it drives are `md4all-data`, `forkgan`
 //! and `md4all-depth`.
+mod pipeline;
+
 use clap::{Parser, Subcommand};
-use md4all::pipeline::{self, Pipeline};
+use pipeline::Pipeline;
 use std::path::PathBuf;
 
 /// md4all: robust monocular depth at night and in rain, fog and snow.

@@ -516,8 +516,18 @@ impl Stage {
             current_if: None,
             then: Then::Nothing,
         };
-        tool.parse(&stage.argv).with_context(|| format!("`{}`", stage.command_line()))?;
+        stage.round_trip().with_context(|| format!("`{}`", stage.command_line()))?;
         Ok(stage)
+    }
+
+    /// Reads the stage's line back through its tool's parser: it must parse, and without extra
+    /// `args` from the file it must give back exactly the arguments the planner meant.
+    pub fn round_trip(&self) -> anyhow::Result<()> {
+        let parsed = self.tool.parse(&self.argv)?;
+        if self.extra == 0 && parsed != self.planned {
+            bail!("the line reads back as {parsed}, not as the planned {}", self.planned);
+        }
+        Ok(())
     }
 
     fn current_if(mut self, report: PathBuf, run: PathBuf) -> Self {
@@ -826,14 +836,10 @@ mod tests {
     }
 
     /// Every stage's line, read back through its tool's parser, means what the planner meant:
-    /// the same values in every field it set (a stage with the file's extra `args` must at least
-    /// parse, which `plan` checks).
+    /// the same values in every field (a stage with the file's extra `args` must at least parse).
     fn assert_round_trip(stages: &[Stage]) {
         for s in stages {
-            let parsed = s.tool.parse(&s.argv).unwrap_or_else(|e| panic!("{}: {e}", s.command_line()));
-            if s.extra == 0 {
-                assert_eq!(parsed, s.planned, "{}", s.command_line());
-            }
+            s.round_trip().unwrap_or_else(|e| panic!("{}: {e}", s.command_line()));
         }
     }
 
