@@ -219,13 +219,6 @@ impl Default for Report {
     }
 }
 
-fn gt_name(g: GroundTruth) -> &'static str {
-    match g {
-        GroundTruth::Lidar => "lidar",
-        GroundTruth::Dense => "dense",
-    }
-}
-
 /// Expands `${NAME}` and `${NAME:-default}` in `s` with `lookup(NAME)`; an unset name without a
 /// default is an error naming it.
 fn expand(s: &str, lookup: &dyn Fn(&str) -> Option<String>) -> anyhow::Result<String> {
@@ -385,7 +378,7 @@ impl Pipeline {
         self.out.join("runs").join(format!("depth-{}", slug(name)))
     }
     fn eval_stem(&self, name: &str, ground_truth: GroundTruth) -> PathBuf {
-        self.out.join("eval").join(format!("{}-{}", slug(name), gt_name(ground_truth)))
+        self.out.join("eval").join(format!("{}-{}", slug(name), ground_truth.name()))
     }
     fn picture_runs(&self) -> Vec<&DepthRun> {
         if self.report.picture.is_empty() {
@@ -685,7 +678,7 @@ fn plan_depth_run(p: &Pipeline, r: &DepthRun) -> anyhow::Result<Vec<Stage>> {
         let mut e: EvalArgs = argv::parse(&[])?;
         (e.run, e.manifest, e.ground_truth) = (Some(run_dir.clone()), Some(p.test()), gt);
         (e.cap, e.out) = (p.report.cap, Some(stem.clone()));
-        let log = logs.join(format!("eval-{}-{}.md", slug(&r.name), gt_name(gt)));
+        let log = logs.join(format!("eval-{}-{}.md", slug(&r.name), gt.name()));
         stages.push(
             Stage::new(Tool::Depth, "eval", &e, &[], log)?
                 .current_if(stem.with_extension("json"), run_dir.clone()),
@@ -704,7 +697,7 @@ fn plan_report(p: &Pipeline) -> anyhow::Result<Vec<Stage>> {
     let mut stages = Vec::new();
     for &gt in &p.report.ground_truth {
         for &mode in &p.report.modes {
-            let g = gt_name(gt);
+            let g = gt.name();
             let out = p.out.join(format!("results-{g}-{}.md", mode.as_str()));
             let reports = p
                 .depth

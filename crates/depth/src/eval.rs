@@ -108,6 +108,14 @@ pub enum GroundTruth {
 }
 
 impl GroundTruth {
+    /// The name on the command line and in pipeline files (`lidar`, `dense`).
+    pub fn name(self) -> &'static str {
+        match self {
+            GroundTruth::Lidar => "lidar",
+            GroundTruth::Dense => "dense",
+        }
+    }
+
     /// Reads this ground truth of `s` (metres, 0 = invalid; paths relative to `root`) as
     /// (width, height, depth); None when the sample has none.
     pub fn read(&self, root: &Path, s: &Sample) -> anyhow::Result<Option<(u32, u32, Vec<f32>)>> {
