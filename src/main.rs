@@ -22,9 +22,14 @@ enum Command {
     Pipeline {
         /// The pipeline file (pipelines/demo.toml is `make demo`; the format: pipelines/README.md).
         file: PathBuf,
-        /// Print every stage's command line without running any.
+        /// Print every stage's command line without running any (after checking that the
+        /// file's inputs exist).
         #[arg(long)]
         dry_run: bool,
+        /// Files laid over FILE in order (tables merged key by key, `[[depth]]` and
+        /// `[[manifest]]` entries by name): e.g. a recipe's tiny settings for a fixture run.
+        #[arg(long = "with", value_name = "OVERRIDES")]
+        overrides: Vec<PathBuf>,
     },
 }
 
@@ -33,8 +38,8 @@ fn main() {
     md4all_runtime::cli::exit_on_error(|| {
         md4all_runtime::logging::init(false);
         match &args.command {
-            Command::Pipeline { file, dry_run } => {
-                let p = Pipeline::read(file)?;
+            Command::Pipeline { file, dry_run, overrides } => {
+                let p = Pipeline::read_with(file, overrides)?;
                 if *dry_run {
                     print!("{}", pipeline::dry_run(&p)?);
                 } else {

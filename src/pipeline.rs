@@ -35,9 +35,14 @@ pub struct Pipeline {
     /// The synthetic world, rendered into `<out>/world` (the default data).
     #[serde(default)]
     pub world: Option<World>,
-    /// Real manifests instead of the world (`md4all-data manifest …` writes them).
+    /// Real manifests instead of the world (`md4all-data manifest …` writes them, by hand or in
+    /// the file's `[[manifest]]` stages).
     #[serde(default)]
     pub data: Option<Data>,
+    /// `md4all-data manifest` runs, first of all (each skipped once it has written its manifests
+    /// with the same command line).
+    #[serde(default)]
+    pub manifest: Vec<ManifestStage>,
     #[serde(default)]
     pub forkgan: Option<Forkgan>,
     /// The depth runs, in order (a DD run's teacher must come before it).
@@ -65,6 +70,41 @@ pub struct World {
 
 fn tiny() -> String {
     "tiny".into()
+}
+
+/// One `md4all-data manifest KIND` run: its flags by their long names, as TOML values
+/// (`root = "/data/nuscenes"`, `keep_static = true`, `conditions = ["night"]`).
+#[derive(Debug, Clone, Deserialize)]
+pub struct ManifestStage {
+    /// The stage's name (its log is `logs/manifest-<name>.json`).
+    pub name: String,
+    /// nuscenes, robotcar, bdd100k, folder or merge.
+    pub kind: ManifestKind,
+    /// Every other key: a flag of `md4all-data manifest KIND`.
+    #[serde(flatten)]
+    pub flags: toml::Table,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ManifestKind {
+    Nuscenes,
+    Robotcar,
+    Bdd100k,
+    Folder,
+    Merge,
+}
+
+impl ManifestKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Nuscenes => "nuscenes",
+            Self::Robotcar => "robotcar",
+            Self::Bdd100k => "bdd100k",
+            Self::Folder => "folder",
+            Self::Merge => "merge",
+        }
+    }
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -97,6 +137,25 @@ pub struct Forkgan {
     #[serde(default)]
     pub size: Option<Size>,
     /// Extra arguments of `forkgan train`.
+    #[serde(default)]
+    pub args: Vec<String>,
+    /// Per domain, a first run on other images that the domain's translator is then fine-tuned
+    /// from (`--init-from`); md4all's nuScenes day→night was pre-trained on BDD100K.
+    #[serde(default)]
+    pub pretrain: BTreeMap<Condition, Pretrain>,
+}
+
+/// A translator's pre-training run (`<out>/runs/forkgan-<domain>-pretrain`).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Pretrain {
+    /// Its day images and its target-domain images (manifests or folders).
+    pub day: PathBuf,
+    pub target: PathBuf,
+    /// Default: `[forkgan]`'s `steps`.
+    #[serde(default)]
+    pub steps: Option<u64>,
+    /// Extra arguments of its `forkgan train`, after `[forkgan]`'s.
     #[serde(default)]
     pub args: Vec<String>,
 }
@@ -182,6 +241,9 @@ pub struct Report {
     pub modes: Vec<EvalMode>,
     #[serde(default)]
     pub cap: Cap,
+    /// The tables' columns (default: every condition): nuScenes' day-clear, night, day-rain, …
+    #[serde(default)]
+    pub conditions: Vec<Condition>,
     /// Ground truths to evaluate against, each with its own tables: lidar (the samples' sparse
     /// depth, as a real dataset gives it) and/or dense (the synthetic world's exact depth).
     #[serde(default = "lidar")]
@@ -212,6 +274,7 @@ impl Default for Report {
         Self {
             modes: modes(),
             cap: Cap::default(),
+            conditions: Vec::new(),
             ground_truth: lidar(),
             picture: Vec::new(),
             picture_median_scaled: true,
@@ -269,44 +332,113 @@ fn substitute(value: &mut toml::Value, paths: &BTreeMap<String, String>, at: &st
     Ok(())
 }
 
+/// Lays `over` onto `base`: tables merge key by key; lists of tables whose entries all have a
+/// `name` (`[[depth]]`, `[[manifest]]`) merge entry by entry, an entry of a new name appended;
+/// every other value is replaced.
+fn overlay(base: &mut toml::Table, over: toml::Table) {
+    fn named(items: &[toml::Value]) -> bool {
+        items.iter().all(|v| v.get("name").and_then(toml::Value::as_str).is_some())
+    }
+    for (key, value) in over {
+        match (base.get_mut(&key), value) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => overlay(b, o),
+            (Some(toml::Value::Array(b)), toml::Value::Array(o)) if named(b) && named(&o) => {
+                for entry in o {
+                    let name = entry.get("name").cloned();
+                    match (b.iter_mut().find(|v| v.get("name") == name.as_ref()), entry) {
+                        (Some(toml::Value::Table(t)), toml::Value::Table(e)) => overlay(t, e),
+                        (_, e) => b.push(e),
+                    }
+                }
+            }
+            (_, value) => {
+                base.insert(key, value);
+            }
+        }
+    }
+}
+
+fn read_table(path: &Path) -> anyhow::Result<toml::Table> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    toml::from_str(&text).with_context(|| format!("{}", path.display()))
+}
+
 impl Pipeline {
-    pub fn read(path: &Path) -> anyhow::Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let p =
-            Self::parse(&text, &|n| std::env::var(n).ok()).with_context(|| format!("{}", path.display()))?;
-        p.validate().with_context(|| format!("{}", path.display()))?;
+    /// Reads a pipeline file with override files laid onto it in order ([`overlay`]): e.g. a
+    /// recipe run on small fixtures with tiny presets, without a copy of the recipe.
+    pub fn read_with(path: &Path, overrides: &[PathBuf]) -> anyhow::Result<Self> {
+        let mut doc = read_table(path)?;
+        for o in overrides {
+            overlay(&mut doc, read_table(o)?);
+        }
+        let at = std::iter::once(path)
+            .chain(overrides.iter().map(PathBuf::as_path))
+            .map(|p| p.display().to_string())
+            .collect::<Vec<_>>()
+            .join(" + ");
+        let p = Self::from_table(doc, &|n| std::env::var(n).ok()).context(at.clone())?;
+        p.validate().context(at)?;
         Ok(p)
     }
 
     /// Parses a pipeline file: `[paths]` expanded from the environment (`env`), then its names
     /// substituted into every other string.
+    #[cfg(test)]
     pub fn parse(text: &str, env: &dyn Fn(&str) -> Option<String>) -> anyhow::Result<Self> {
-        let mut doc: toml::Table = toml::from_str(text)?;
+        Self::from_table(toml::from_str(text)?, env)
+    }
+
+    /// [`Pipeline::parse`] of a parsed file. Besides the `[paths]` names, `${out}` stands for
+    /// the pipeline's output folder.
+    fn from_table(mut doc: toml::Table, env: &dyn Fn(&str) -> Option<String>) -> anyhow::Result<Self> {
         let mut paths = BTreeMap::new();
         if let Some(table) = doc.remove("paths") {
             let toml::Value::Table(table) = table else {
                 bail!("[paths] must be a table of names and paths")
             };
+            let mut unset = Vec::new();
             for (name, v) in table {
                 let toml::Value::String(s) = v else { bail!("[paths] {name}: a path is a string") };
-                let value = expand(&s, env)
-                    .with_context(|| format!("[paths] {name}: set the environment variable"))?;
-                paths.insert(name, value);
+                match expand(&s, env) {
+                    Ok(value) => drop(paths.insert(name, value)),
+                    Err(e) => unset.push(format!("[paths] {name}: {e}")),
+                }
+            }
+            if !unset.is_empty() {
+                bail!("{}; set the environment variables", unset.join("; "));
             }
         }
-        for (k, v) in doc.iter_mut() {
-            substitute(v, &paths, k)?;
+        if paths.contains_key("out") {
+            bail!("[paths] out: `${{out}}` is the pipeline's output folder; give the input another name");
+        }
+        let mut names = paths.clone();
+        if let Some(out) = doc.get_mut("out") {
+            // The output folder may come from the environment too (`${MD4ALL_OUT:-runs/x}`).
+            let lookup = |n: &str| paths.get(n).cloned().or_else(|| env(n));
+            if let toml::Value::String(o) = out {
+                *o = expand(o, &lookup).context("out: set the environment variable")?;
+            }
+            if let toml::Value::String(o) = out {
+                names.insert("out".into(), o.clone());
+            }
+        }
+        for (k, v) in doc.iter_mut().filter(|(k, _)| k.as_str() != "out") {
+            substitute(v, &names, k)?;
         }
         doc.insert("paths".into(), toml::Value::try_from(&paths)?);
         Ok(doc.try_into()?)
     }
 
-    /// Refuses a file whose `[paths]` inputs do not exist, naming the first missing one.
+    /// Refuses a file whose `[paths]` inputs do not exist, naming every missing one.
     pub fn check_inputs(&self) -> anyhow::Result<()> {
-        for (name, p) in &self.paths {
-            if !p.exists() {
-                bail!("[paths] {name}: {} does not exist", p.display());
-            }
+        let missing: Vec<String> = self
+            .paths
+            .iter()
+            .filter(|(_, p)| !p.exists())
+            .map(|(name, p)| format!("[paths] {name}: {} does not exist", p.display()))
+            .collect();
+        if !missing.is_empty() {
+            bail!("{}", missing.join("; "));
         }
         Ok(())
     }
@@ -316,6 +448,18 @@ impl Pipeline {
     pub fn validate(&self) -> anyhow::Result<()> {
         if self.world.is_some() == self.data.is_some() {
             bail!("give exactly one of [world] (the synthetic world) and [data] (real manifests)");
+        }
+        let mut names: Vec<&str> = Vec::new();
+        for m in &self.manifest {
+            if names.iter().any(|n| slug(n) == slug(&m.name)) {
+                bail!("[[manifest]] '{}': another manifest stage has that name", m.name);
+            }
+            names.push(&m.name);
+        }
+        if let Some(f) = &self.forkgan {
+            if let Some(d) = f.pretrain.keys().find(|d| !f.domains.contains(d)) {
+                bail!("[forkgan] pretrain.{d}: '{d}' is not one of the domains");
+            }
         }
         let mut seen = Vec::new();
         for r in &self.depth {
@@ -426,10 +570,15 @@ impl Tool {
         let err = |e: clap::Error| anyhow::anyhow!("{}", e.render().to_string().trim_end());
         let value = match self {
             Tool::Data => {
-                use md4all_dataset::cli::{Cli, Command};
+                use md4all_dataset::cli::{Cli, Command, ManifestCommand as M};
                 match Cli::try_parse_from(line).map_err(err)?.command {
                     Command::Synth(a) => serde_json::to_value(a),
                     Command::Check(a) => serde_json::to_value(a),
+                    Command::Manifest(M::Nuscenes(a)) => serde_json::to_value(a),
+                    Command::Manifest(M::Robotcar(a)) => serde_json::to_value(a),
+                    Command::Manifest(M::Bdd100k(a)) => serde_json::to_value(a),
+                    Command::Manifest(M::Folder(a)) => serde_json::to_value(a),
+                    Command::Manifest(M::Merge(a)) => serde_json::to_value(a),
                     other => bail!("the pipeline runs no `md4all-data {other:?}`"),
                 }
             }
@@ -486,6 +635,8 @@ pub struct Stage {
     pub extra: usize,
     /// Skip the stage when this report is newer than every checkpoint of this run.
     pub current_if: Option<(PathBuf, PathBuf)>,
+    /// Skip the stage once it has finished with the same command line ([`Stage::finished`]).
+    pub once: bool,
     pub then: Then,
 }
 
@@ -497,7 +648,7 @@ impl Stage {
         extra: &[String],
         log: PathBuf,
     ) -> anyhow::Result<Self> {
-        let mut argv = vec![subcommand.to_string()];
+        let mut argv: Vec<String> = subcommand.split(' ').map(String::from).collect();
         argv.extend(argv::to_argv(args)?);
         argv.extend(extra.iter().cloned());
         let stage = Stage {
@@ -507,6 +658,7 @@ impl Stage {
             planned: serde_json::to_value(args)?,
             extra: extra.len(),
             current_if: None,
+            once: false,
             then: Then::Nothing,
         };
         stage.round_trip().with_context(|| format!("`{}`", stage.command_line()))?;
@@ -533,6 +685,30 @@ impl Stage {
         self
     }
 
+    fn once(mut self) -> Self {
+        self.once = true;
+        self
+    }
+
+    /// Where a stage run [`once`](Stage::once) records its command line when it succeeded.
+    fn stamp(&self) -> PathBuf {
+        let mut s = self.log.clone().into_os_string();
+        s.push(".done");
+        PathBuf::from(s)
+    }
+
+    /// Whether the stage has finished with this command line, and every manifest its report
+    /// (the tool's JSON on stdout, kept in the log) names still exists.
+    pub fn finished(&self) -> bool {
+        let same = std::fs::read_to_string(self.stamp()).is_ok_and(|l| l.trim_end() == self.command_line());
+        let report: Option<serde_json::Value> =
+            std::fs::read(&self.log).ok().and_then(|b| serde_json::from_slice(&b).ok());
+        let Some(report) = report.filter(|_| same) else { return false };
+        let single = report.get("manifest").and_then(|v| v.as_str());
+        let listed = report.get("manifests").and_then(|v| v.as_array()).into_iter().flatten();
+        single.into_iter().chain(listed.filter_map(|v| v.as_str())).all(|m| Path::new(m).is_file())
+    }
+
     /// The stage as a shell line.
     pub fn command_line(&self) -> String {
         std::iter::once(self.tool.binary().to_string())
@@ -553,13 +729,40 @@ fn shell_word(a: &str) -> String {
 /// Every stage of `p`, in order, each checked by its tool's parser, after its inputs are found.
 pub fn plan(p: &Pipeline) -> anyhow::Result<Vec<Stage>> {
     p.check_inputs()?;
-    let mut stages = plan_data(p)?;
+    let mut stages = Vec::new();
+    for m in &p.manifest {
+        stages.push(plan_manifest(p, m).with_context(|| format!("[[manifest]] '{}'", m.name))?);
+    }
+    stages.extend(plan_data(p)?);
     stages.extend(plan_forkgan(p)?);
     for r in &p.depth {
         stages.extend(plan_depth_run(p, r).with_context(|| format!("depth run '{}'", r.name))?);
     }
     stages.extend(plan_report(p)?);
     Ok(stages)
+}
+
+/// One `md4all-data manifest` run, its flags read through the tool's own argument struct.
+fn plan_manifest(p: &Pipeline, m: &ManifestStage) -> anyhow::Result<Stage> {
+    use md4all_dataset::cli::{Bdd100kArgs, FolderArgs, MergeArgs, NuscenesArgs, RobotcarArgs};
+    let flags = serde_json::to_value(&m.flags)?;
+    let flags = flags.as_object().context("the flags must be a table")?;
+    let log = p.out.join("logs").join(format!("manifest-{}.json", slug(&m.name)));
+    let sub = format!("manifest {}", m.kind.name());
+    fn args<A: clap::Args + clap::FromArgMatches>(
+        flags: &serde_json::Map<String, serde_json::Value>,
+        sub: &str,
+    ) -> anyhow::Result<A> {
+        argv::parse(&argv::table_argv::<A>(flags)?).with_context(|| format!("md4all-data {sub}"))
+    }
+    let stage = match m.kind {
+        ManifestKind::Nuscenes => Stage::new(Tool::Data, &sub, &args::<NuscenesArgs>(flags, &sub)?, &[], log),
+        ManifestKind::Robotcar => Stage::new(Tool::Data, &sub, &args::<RobotcarArgs>(flags, &sub)?, &[], log),
+        ManifestKind::Bdd100k => Stage::new(Tool::Data, &sub, &args::<Bdd100kArgs>(flags, &sub)?, &[], log),
+        ManifestKind::Folder => Stage::new(Tool::Data, &sub, &args::<FolderArgs>(flags, &sub)?, &[], log),
+        ManifestKind::Merge => Stage::new(Tool::Data, &sub, &args::<MergeArgs>(flags, &sub)?, &[], log),
+    };
+    Ok(stage?.once())
 }
 
 /// The world rendered (when the file has one), then the training and test manifests checked.
@@ -583,36 +786,37 @@ fn plan_data(p: &Pipeline) -> anyhow::Result<Vec<Stage>> {
     Ok(stages)
 }
 
-/// Per domain: the translator trained (or resumed), the training set translated, and on the
-/// synthetic world the translations scored against the oracle.
+/// Per domain: the translator trained (or resumed), after its pre-training run when it has one,
+/// the training set translated, and on the synthetic world the translations scored against the
+/// oracle.
 fn plan_forkgan(p: &Pipeline) -> anyhow::Result<Vec<Stage>> {
-    use md4all_forkgan::cli::{EvalArgs, TrainArgs, TranslateArgs};
+    use md4all_forkgan::cli::{EvalArgs, TranslateArgs};
     let Some(f) = &p.forkgan else { return Ok(Vec::new()) };
     let logs = p.out.join("logs");
     let mut stages = Vec::new();
     for &d in &f.domains {
         let run_dir = p.forkgan_dir(d);
-        let mut a: TrainArgs = argv::parse(&[])?;
-        (a.domain, a.run, a.max_steps) = (d, Some(run_dir.clone()), f.steps);
-        let mut extra: &[String] = &[];
-        if run_dir.join("config.toml").exists() {
-            a.resume = true;
-        } else {
-            let (day, target) = match &p.data {
-                Some(data) => (
-                    data.gan_day.clone().unwrap_or_else(|| data.train.clone()),
-                    data.gan.get(&d).cloned().with_context(|| format!("[data] gan has no '{d}' manifest"))?,
-                ),
-                None => (p.train(), p.world_dir().join(format!("gan-{d}.jsonl"))),
-            };
-            a.preset = Some(f.preset.clone());
-            a.data = Some(format!("day={},{d}={}", day.display(), target.display()));
-            a.size = f.size;
-            extra = &f.args;
+        let mut init_from = None;
+        if let Some(pt) = f.pretrain.get(&d) {
+            let dir = run_dir.with_file_name(format!("forkgan-{d}-pretrain"));
+            let extra: Vec<String> = f.args.iter().chain(&pt.args).cloned().collect();
+            let data = (pt.day.clone(), pt.target.clone());
+            let run =
+                GanRun { domain: d, dir: dir.clone(), data, steps: pt.steps.or(f.steps), init_from: None };
+            let log = logs.join(format!("forkgan-{d}-pretrain.json"));
+            stages.push(forkgan_train(f, &run, &extra, log).context("[forkgan] pretrain")?);
+            init_from = Some(dir);
         }
-        let train = Stage::new(Tool::Forkgan, "train", &a, extra, logs.join(format!("forkgan-{d}.json")))
-            .context("[forkgan]")?;
-        stages.push(train);
+        let data = match &p.data {
+            Some(data) => (
+                data.gan_day.clone().unwrap_or_else(|| data.train.clone()),
+                data.gan.get(&d).cloned().with_context(|| format!("[data] gan has no '{d}' manifest"))?,
+            ),
+            None => (p.train(), p.world_dir().join(format!("gan-{d}.jsonl"))),
+        };
+        let run = GanRun { domain: d, dir: run_dir.clone(), data, steps: f.steps, init_from };
+        let log = logs.join(format!("forkgan-{d}.json"));
+        stages.push(forkgan_train(f, &run, &f.args, log).context("[forkgan]")?);
         let mut t = TranslateArgs::new(p.train(), p.translated_dir(d));
         (t.translator.domain, t.translator.run) = (d, Some(run_dir.clone()));
         stages.push(Stage::new(
@@ -636,6 +840,34 @@ fn plan_forkgan(p: &Pipeline) -> anyhow::Result<Vec<Stage>> {
         }
     }
     Ok(stages)
+}
+
+/// One `forkgan train` run of a pipeline: its domain, folder, (day, target) images, steps and
+/// the run it starts from.
+struct GanRun {
+    domain: Condition,
+    dir: PathBuf,
+    data: (PathBuf, PathBuf),
+    steps: Option<u64>,
+    init_from: Option<PathBuf>,
+}
+
+/// A translator trained, or resumed when its folder holds a run (then the file's settings and
+/// extra `args` are the run's own).
+fn forkgan_train(f: &Forkgan, r: &GanRun, extra: &[String], log: PathBuf) -> anyhow::Result<Stage> {
+    use md4all_forkgan::cli::TrainArgs;
+    let mut a: TrainArgs = argv::parse(&[])?;
+    (a.domain, a.run, a.max_steps) = (r.domain, Some(r.dir.clone()), r.steps);
+    let mut extra = extra;
+    if r.dir.join("config.toml").exists() {
+        a.resume = true;
+        extra = &[];
+    } else {
+        a.preset = Some(f.preset.clone());
+        a.data = Some(format!("day={},{}={}", r.data.0.display(), r.domain, r.data.1.display()));
+        (a.size, a.init_from) = (f.size, r.init_from.clone());
+    }
+    Stage::new(Tool::Forkgan, "train", &a, extra, log)
 }
 
 /// One depth run trained (or resumed), then evaluated against each ground truth.
@@ -706,6 +938,9 @@ fn plan_report(p: &Pipeline) -> anyhow::Result<Vec<Stage>> {
                 .collect();
             let mut a = TableArgs::new(reports);
             (a.mode, a.cap, a.out) = (mode, p.report.cap, Some(out.clone()));
+            if !p.report.conditions.is_empty() {
+                a.conditions = p.report.conditions.clone();
+            }
             let what = match mode {
                 EvalMode::Raw => "metric depth (the velocity supervision's scale)",
                 EvalMode::Gt => "median-scaled per image",
@@ -748,6 +983,10 @@ fn run(stage: &Stage) -> anyhow::Result<()> {
     if let Some(d) = stage.log.parent() {
         std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
     }
+    let stamp = stage.stamp();
+    if stage.once && stamp.exists() {
+        std::fs::remove_file(&stamp).with_context(|| format!("removing {}", stamp.display()))?;
+    }
     let out =
         std::fs::File::create(&stage.log).with_context(|| format!("creating {}", stage.log.display()))?;
     let status = Command::new(&path)
@@ -758,6 +997,11 @@ fn run(stage: &Stage) -> anyhow::Result<()> {
         .with_context(|| format!("starting {}", path.display()))?;
     if !status.success() {
         bail!("{} failed ({status}); its output is in {}", stage.tool.binary(), stage.log.display());
+    }
+    if stage.once {
+        let line = format!("{}\n", stage.command_line());
+        md4all_runtime::fsutil::write_atomic(&stamp, line.as_bytes())
+            .with_context(|| format!("writing {}", stamp.display()))?;
     }
     Ok(())
 }
@@ -779,6 +1023,9 @@ pub fn dry_run(p: &Pipeline) -> anyhow::Result<String> {
         if let Some((report, _)) = &s.current_if {
             out.push_str(&format!("    # skipped while {} is current", report.display()));
         }
+        if s.once {
+            out.push_str("    # once: skipped after it finished with this line");
+        }
         out.push('\n');
     }
     Ok(out)
@@ -794,6 +1041,9 @@ pub fn execute(p: &Pipeline) -> anyhow::Result<String> {
         match &s.current_if {
             Some((report, run_dir)) if up_to_date(report, run_dir) => {
                 eprintln!("== {}: current ({})", s.command_line(), report.display())
+            }
+            _ if s.once && s.finished() => {
+                eprintln!("== {}: done before ({})", s.command_line(), s.log.display())
             }
             _ => run(s)?,
         }
@@ -825,7 +1075,7 @@ mod tests {
     }
 
     fn repository_pipeline(name: &str) -> Pipeline {
-        Pipeline::read(&Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines").join(name)).unwrap()
+        Pipeline::read_with(&Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines").join(name), &[]).unwrap()
     }
 
     /// Every stage's line, read back through its tool's parser, means what the planner meant:
@@ -848,6 +1098,149 @@ mod tests {
                 tools.contains(&(Tool::Forkgan, "translate")) && tools.contains(&(Tool::Depth, "picture"))
             );
         }
+    }
+
+    /// A recipe with every dataset root and the weights pointing at an existing file, and the
+    /// fixture override laid over it when `tiny`.
+    fn recipe(name: &str, tiny: bool) -> Pipeline {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let mut doc = read_table(&root.join("pipelines").join(name)).unwrap();
+        if tiny {
+            overlay(&mut doc, read_table(&root.join("tests/fixtures/recipes/tiny.toml")).unwrap());
+        }
+        let env = |n: &str| match n {
+            "MD4ALL_OUT" => Some("/nonexistent/out".to_string()),
+            n if n.starts_with("MD4ALL_") => Some(env!("CARGO_MANIFEST_DIR").to_string()),
+            _ => None,
+        };
+        let p = Pipeline::from_table(doc, &env).unwrap_or_else(|e| panic!("{name}: {e:#}"));
+        p.validate().unwrap();
+        p
+    }
+
+    #[test]
+    fn the_recipes_plan_and_every_stage_round_trips() {
+        for (name, manifests, translators) in [("nuscenes.toml", 5, 3), ("robotcar.toml", 6, 1)] {
+            for tiny in [false, true] {
+                let p = recipe(name, tiny);
+                assert_eq!(p.out, PathBuf::from("/nonexistent/out"));
+                let stages = plan(&p).unwrap_or_else(|e| panic!("{name}: {e:#}"));
+                assert_round_trip(&stages);
+                let count =
+                    |tool, sub: &str| stages.iter().filter(|s| s.tool == tool && s.argv[0] == sub).count();
+                assert_eq!(count(Tool::Data, "manifest"), manifests, "{name}");
+                assert_eq!(count(Tool::Forkgan, "train"), translators, "{name}");
+                assert_eq!(count(Tool::Depth, "train"), 3, "{name}");
+                assert!(stages.iter().filter(|s| s.argv[0] == "manifest").all(|s| s.once));
+            }
+        }
+        // The override changes presets and steps only.
+        let (full, tiny) = (recipe("nuscenes.toml", false), recipe("nuscenes.toml", true));
+        assert_eq!((full.depth[2].preset.as_str(), tiny.depth[2].preset.as_str()), ("md4all", "tiny"));
+        assert_eq!((full.depth[2].steps, tiny.depth[2].steps), (None, Some(2)));
+        assert_eq!(full.depth[2].args, tiny.depth[2].args);
+        assert_eq!(full.depth[2].teacher, tiny.depth[2].teacher);
+        assert_eq!(full.manifest.len(), tiny.manifest.len());
+        let f = tiny.forkgan.as_ref().unwrap();
+        assert_eq!(
+            (f.preset.as_str(), f.steps, f.pretrain[&Condition::Night].steps),
+            ("tiny", Some(2), None)
+        );
+    }
+
+    #[test]
+    fn the_nuscenes_recipe_fine_tunes_night_from_its_bdd100k_run() {
+        let p = recipe("nuscenes.toml", false);
+        let stages = plan(&p).unwrap();
+        let gan: Vec<String> = stages
+            .iter()
+            .filter(|s| s.tool == Tool::Forkgan && s.argv[0] == "train")
+            .map(Stage::command_line)
+            .collect();
+        assert!(gan[0].contains("--run /nonexistent/out/runs/forkgan-night-pretrain"), "{gan:#?}");
+        assert!(
+            gan[0].contains("--data day=/nonexistent/out/manifests/bdd100k/day.jsonl,night="),
+            "{gan:#?}"
+        );
+        assert!(gan[1].contains("--init-from /nonexistent/out/runs/forkgan-night-pretrain"), "{gan:#?}");
+        assert!(gan[1].contains("night=/nonexistent/out/manifests/nuscenes-night/train.jsonl"), "{gan:#?}");
+        assert!(!gan[2].contains("--init-from") && gan[2].contains("--domain day-rain"), "{gan:#?}");
+        let m = stages.iter().find(|s| s.log.ends_with("manifest-nuscenes-train-night.json")).unwrap();
+        let line = m.command_line();
+        assert!(line.starts_with("md4all-data manifest nuscenes --root "), "{line}");
+        assert!(line.contains("--conditions night") && line.contains("--keep-static"), "{line}");
+        assert!(line.contains("--static-speed ego"), "defaults are spelled out: {line}");
+    }
+
+    #[test]
+    fn overrides_merge_tables_and_named_entries() {
+        let mut base: toml::Table = toml::from_str(
+            "out = \"a\"\n[forkgan]\ndomains = [\"night\"]\nsteps = 5\n\
+             [[depth]]\nname = \"b\"\nmethod = \"baseline\"\nargs = [\"--x\"]\n\
+             [[depth]]\nname = \"c\"\nmethod = \"ad\"\n",
+        )
+        .unwrap();
+        let over: toml::Table = toml::from_str(
+            "out = \"z\"\n[forkgan]\nsteps = 2\n[[depth]]\nname = \"c\"\nsteps = 1\n\
+             [[depth]]\nname = \"d\"\nmethod = \"dd\"\n[[depth]]\nname = \"b\"\nargs = []\n",
+        )
+        .unwrap();
+        overlay(&mut base, over);
+        let want: toml::Table = toml::from_str(
+            "out = \"z\"\n[forkgan]\ndomains = [\"night\"]\nsteps = 2\n\
+             [[depth]]\nname = \"b\"\nmethod = \"baseline\"\nargs = []\n\
+             [[depth]]\nname = \"c\"\nmethod = \"ad\"\nsteps = 1\n[[depth]]\nname = \"d\"\nmethod = \"dd\"\n",
+        )
+        .unwrap();
+        assert_eq!(base, want);
+    }
+
+    #[test]
+    fn a_manifest_stage_s_flags_are_the_tool_s() {
+        let text =
+            "out = \"/nonexistent/m\"\n[[manifest]]\nname = \"v\"\nkind = \"nuscenes\"\nroot = \"/r\"\n\
+                    split = \"val\"\nout = \"${out}/nus\"\n[data]\ntrain = \"${out}/nus/val.jsonl\"\n\
+                    test = \"${out}/nus/val.jsonl\"\n";
+        let p = parse(text).unwrap();
+        let stages = plan(&p).unwrap();
+        assert_eq!(
+            stages[0].argv[..6],
+            ["manifest", "nuscenes", "--root", "/r", "--version", "v1.0-trainval"]
+        );
+        assert!(
+            stages[0].command_line().contains("--out /nonexistent/m/nus"),
+            "{}",
+            stages[0].command_line()
+        );
+        assert_eq!(p.data.as_ref().unwrap().test, PathBuf::from("/nonexistent/m/nus/val.jsonl"));
+        let e = format!("{:#}", plan(&parse(&text.replace("split =", "splitt =")).unwrap()).unwrap_err());
+        assert!(e.contains("[[manifest]] 'v'") && e.contains("'--splitt'"), "{e}");
+        let e = parse(&text.replace("kind = \"nuscenes\"", "kind = \"kitti\"")).unwrap_err().to_string();
+        assert!(e.contains("unknown variant `kitti`"), "{e}");
+        let e = parse(&format!("{text}[paths]\nout = \"/\"\n")).unwrap_err().to_string();
+        assert!(e.contains("[paths] out"), "{e}");
+    }
+
+    #[test]
+    fn a_once_stage_is_finished_only_with_the_same_line_and_its_manifests_there() {
+        let dir = tempfile::tempdir().unwrap();
+        let m = dir.path().join("train.jsonl");
+        let text = format!(
+            "out = \"{}\"\n[[manifest]]\nname = \"f\"\nkind = \"folder\"\nroot = \"/r\"\nout = \"{}\"\n\
+             [data]\ntrain = \"{1}/train.jsonl\"\ntest = \"{1}/train.jsonl\"\n",
+            dir.path().display(),
+            dir.path().display()
+        );
+        let stage = plan(&parse(&text).unwrap()).unwrap().remove(0);
+        assert!(!stage.finished());
+        std::fs::create_dir_all(stage.log.parent().unwrap()).unwrap();
+        std::fs::write(&stage.log, format!("{{\"manifests\": [\"{}\"]}}", m.display())).unwrap();
+        std::fs::write(stage.stamp(), format!("{}\n", stage.command_line())).unwrap();
+        assert!(!stage.finished(), "the manifest it names is missing");
+        std::fs::write(&m, "").unwrap();
+        assert!(stage.finished());
+        std::fs::write(stage.stamp(), "md4all-data manifest folder --root /other\n").unwrap();
+        assert!(!stage.finished(), "another command line");
     }
 
     #[test]
@@ -924,7 +1317,7 @@ mod tests {
         assert!(e.contains("out") && e.contains("`nowhere` is not set"), "{e}");
         // A missing input stops the plan (and a dry run) before any stage, naming it.
         let e = plan(&p).unwrap_err().to_string();
-        assert_eq!(e, "[paths] root: /data/x does not exist");
+        assert_eq!(e, "[paths] root: /data/x does not exist; [paths] weights: w.safetensors does not exist");
     }
 
     #[test]

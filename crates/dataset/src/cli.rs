@@ -47,9 +47,21 @@ pub enum ManifestCommand {
     Folder(FolderArgs),
     /// Oxford RobotCar: one traversal's stereo/left triplets, VO, LMS-front depth GT.
     Robotcar(RobotcarArgs),
+    /// One manifest from several (RobotCar's day and night test traversals), paths rebased.
+    Merge(MergeArgs),
 }
 
-#[derive(Debug, clap::Args)]
+#[derive(Debug, Clone, clap::Args, Serialize)]
+pub struct MergeArgs {
+    /// The manifests, in order; sample ids must be unique across them.
+    #[arg(required = true)]
+    pub manifests: Vec<PathBuf>,
+    /// The merged manifest (its folder need not exist).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+#[derive(Debug, Clone, clap::Args, Serialize)]
 pub struct RobotcarArgs {
     /// The traversal folder (e.g. …/2014-12-09-13-21-02): stereo/left/, stereo.timestamps, vo/, lms_front/.
     #[arg(long)]
@@ -77,10 +89,11 @@ pub struct RobotcarArgs {
     #[arg(long, value_enum, default_value = "sdk")]
     pub scan_poses: crate::real::robotcar::ScanPoses,
     #[command(flatten)]
+    #[serde(flatten)]
     pub gt: GroundTruthArgs,
 }
 
-#[derive(Debug, clap::Args)]
+#[derive(Debug, Clone, clap::Args, Serialize)]
 pub struct Bdd100kArgs {
     /// The bdd100k/ folder: holds images/100k/SPLIT/ and labels/.
     #[arg(long)]
@@ -99,7 +112,7 @@ pub struct Bdd100kArgs {
     pub assume_size: bool,
 }
 
-#[derive(Debug, clap::Args)]
+#[derive(Debug, Clone, clap::Args, Serialize)]
 pub struct FolderArgs {
     /// Holds day/, night/, rain/, … folders of images.
     #[arg(long)]
@@ -119,7 +132,7 @@ pub enum ExportCommand {
     Robotcar(ExportArgs),
 }
 
-#[derive(Debug, clap::Args)]
+#[derive(Debug, Clone, clap::Args, Serialize)]
 pub struct NuscenesArgs {
     /// The dataset root: holds VERSION/ (the JSON tables), samples/ and sweeps/.
     #[arg(long)]
@@ -150,11 +163,12 @@ pub struct NuscenesArgs {
     #[arg(long, value_enum, default_value = "own")]
     pub calibration: crate::real::nuscenes::Calibration,
     #[command(flatten)]
+    #[serde(flatten)]
     pub gt: GroundTruthArgs,
 }
 
 /// How a reader resizes intrinsics and writes ground truth (docs/parity.md).
-#[derive(Debug, clap::Args)]
+#[derive(Debug, Clone, clap::Args, Serialize)]
 pub struct GroundTruthArgs {
     /// How the intrinsics follow the resize: md4all (K·scale) or pixel-centre.
     #[arg(long, value_enum, default_value = "md4all")]

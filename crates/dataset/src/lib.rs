@@ -27,6 +27,7 @@ pub mod export;
 pub mod folder;
 pub mod loader;
 pub mod manifest;
+pub mod merge;
 pub mod mix;
 pub mod normalize;
 pub mod pil;

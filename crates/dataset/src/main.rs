@@ -54,6 +54,9 @@ fn manifest_cmd(c: &ManifestCommand) -> anyhow::Result<()> {
             };
             serde_json::to_value(real::robotcar::read(&opts)?.1)?
         }
+        ManifestCommand::Merge(a) => {
+            serde_json::to_value(md4all_dataset::merge::merge(&a.manifests, &a.out)?.1)?
+        }
     };
     println!("{}", serde_json::to_string_pretty(&report)?);
     Ok(())

@@ -262,15 +262,20 @@ fn split_files_and_filters_choose_the_triplets() {
     std::fs::write(
         &split,
         format!(
-            "{0}/stereo/left/{1}.png\n2014-12-16-18-44-24 1418755488100000\n{0} {2}\n",
-            t.name, t.timestamps[5], t.timestamps[9]
+            "{0}/stereo/left/{1}.png\n2014-12-16-18-44-24 1418755488100000\n{0} {2}\n{3} {4} {5}\n",
+            t.name, t.timestamps[5], t.timestamps[9], t.timestamps[14], t.timestamps[15], t.timestamps[16]
         ),
     )
     .unwrap();
     let mut o = options(&root, &root.join("out-split"), (40, 68));
-    o.split_file = Some(split);
+    o.split_file = Some(split.clone());
     let (m, _) = read(&o).unwrap();
-    assert_eq!(m.samples.iter().map(|s| s.frame).collect::<Vec<_>>(), [5, 9]);
+    assert_eq!(m.samples.iter().map(|s| s.frame).collect::<Vec<_>>(), [5, 9, 15]);
+    // A stride-2 line of md4all's format: its neighbours are not the frames beside the keyframe.
+    std::fs::write(&split, format!("{} {} {}\n", t.timestamps[13], t.timestamps[15], t.timestamps[17]))
+        .unwrap();
+    let e = read(&o).unwrap_err().to_string();
+    assert!(e.contains("split.txt") && e.contains("only stride-1"), "{e}");
 
     // An overexposed frame 12: its triplet (mean ≥ 0.9) and its neighbours' (mean jump) go.
     let white = image::GrayImage::from_pixel(160, 120, image::Luma([255]));
@@ -328,4 +333,27 @@ fn malformed_inputs_name_the_file() {
     assert!(e.contains("LUT") && e.contains("160×120"), "{e}");
     let e = damaged("bayer", &|r| image::RgbImage::new(160, 120).save(r.join(&img)).unwrap());
     assert!(e.contains(&img) && e.contains("Bayer"), "{e}");
+}
+
+#[test]
+fn the_export_s_md4all_split_files_give_disjoint_train_and_test_keyframes() {
+    let f = fixture();
+    let t = &f.export.traversals[0];
+    let splits = f.root.join("splits");
+    let train_file = splits.join(format!("{}_train_stride_1.txt", t.name));
+    let first = std::fs::read_to_string(&train_file).unwrap().lines().next().unwrap().to_string();
+    let ts = &t.timestamps;
+    assert_eq!(first, format!("{} {} {}", ts[0], ts[1], ts[2]), "md4all's `prev keyframe next`");
+    let frames = |file: &str, out: &str| -> Vec<u32> {
+        let mut o = options(&f.root, &tmp(out), (40, 68));
+        o.split_file = Some(splits.join(format!("{}_{file}.txt", t.name)));
+        let (m, r) = read(&o).unwrap();
+        assert_eq!(r.candidates, m.samples.len() + r.dropped_static + r.dropped_illumination, "{r:?}");
+        m.samples.iter().map(|s| s.frame).collect()
+    };
+    let (train, test) = (frames("train_stride_1", "split-train"), frames("test", "split-test"));
+    // 28 inner frames of 30: 21 train (3/4), 7 test; none in both.
+    assert_eq!((train.len(), test.len()), (21, 7), "{train:?} {test:?}");
+    assert!(train.iter().all(|f| !test.contains(f)));
+    assert_eq!((train[0], test[0], *test.last().unwrap()), (1, 22, 28));
 }

@@ -131,8 +131,10 @@ pub struct PictureArgs {
 
 #[derive(Debug, clap::Args)]
 pub struct PipelineArgs {
-    /// The pipeline file (pipelines/demo.toml is `make demo`).
-    pub file: PathBuf,
+    /// `md4all pipeline`'s arguments: the pipeline file (pipelines/demo.toml is `make demo`),
+    /// then its options (`--dry-run`, `--with OVERRIDES.toml`).
+    #[arg(required = true, trailing_var_arg = true, allow_hyphen_values = true)]
+    pub args: Vec<String>,
 }
 
 #[derive(Debug, Clone, clap::Args, Serialize)]

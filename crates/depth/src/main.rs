@@ -357,7 +357,7 @@ fn main() {
                 let md4all = md4all_runtime::argv::find_tool("md4all")?;
                 let status = std::process::Command::new(&md4all)
                     .arg("pipeline")
-                    .arg(&a.file)
+                    .args(&a.args)
                     .status()
                     .with_context(|| format!("starting {}", md4all.display()))?;
                 if !status.success() {

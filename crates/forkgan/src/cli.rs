@@ -164,7 +164,8 @@ pub struct TrainArgs {
     /// Continue the run in --run from its newest checkpoint.
     #[arg(long)]
     pub resume: bool,
-    /// Start from a pre-trained translator's weights (fine-tuning).
+    /// Start from a pre-trained translator's weights (fine-tuning): a checkpoint, or a run
+    /// folder (its newest checkpoint).
     #[arg(long)]
     pub init_from: Option<PathBuf>,
 }

@@ -420,6 +420,13 @@ fn restore(
         }
         None => {
             if let Some(init) = &opts.init_from {
+                // A run folder stands for its newest checkpoint (a pipeline's pre-training run).
+                let init = &match init.is_dir() {
+                    true => md4all_runtime::RunDir::latest_checkpoint(init).with_context(|| {
+                        format!("--init-from {}: a run folder without checkpoints", init.display())
+                    })?,
+                    false => init.clone(),
+                };
                 let ck = Checkpoint::load(init, Some(KIND))?;
                 model.load_weights(&ck).with_context(|| format!("--init-from {}", init.display()))?;
                 tracing::info!("initialised from {}", init.display());

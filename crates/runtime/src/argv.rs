@@ -64,6 +64,42 @@ pub fn to_argv<A: Args + Serialize>(args: &A) -> anyhow::Result<Vec<String>> {
     Ok(flags)
 }
 
+/// The command line of a table of flags (`{"root": "/data", "keep_static": true, "conditions":
+/// ["night"]}`) for the argument struct `A`: each key is a field of `A` (`-` and `_` alike) and
+/// becomes its long flag, or its positional words; `true` is a bare switch and `false` is left
+/// out; a list repeats the flag (or joins by its delimiter). A key that names no field becomes
+/// `--key` all the same, so that `A`'s parser refuses it with its own message and suggestion.
+pub fn table_argv<A: Args>(table: &serde_json::Map<String, Value>) -> anyhow::Result<Vec<String>> {
+    let cmd = A::augment_args(Command::new("args"));
+    let mut flags = Vec::new();
+    let mut positionals = Vec::new();
+    for (key, value) in table {
+        let id = key.replace('-', "_");
+        let arg = cmd.get_arguments().find(|a| a.get_id().as_str() == id);
+        let words = words(value).with_context(|| format!("`{key}`"))?;
+        let flag = match arg.and_then(|a| a.get_long()) {
+            Some(l) => format!("--{l}"),
+            None => format!("--{}", key.replace('_', "-")),
+        };
+        match (arg, value) {
+            (Some(a), _) if a.is_positional() => positionals.extend(words),
+            (_, Value::Bool(true)) => flags.push(flag),
+            (_, Value::Bool(false)) => {}
+            (Some(a), Value::Array(_)) if a.get_value_delimiter().is_some() => {
+                let d = a.get_value_delimiter().expect("checked").to_string();
+                flags.extend([flag, words.join(&d)]);
+            }
+            _ => {
+                for w in words {
+                    flags.extend([flag.clone(), w]);
+                }
+            }
+        }
+    }
+    flags.extend(positionals);
+    Ok(flags)
+}
+
 fn long(arg: &clap::Arg) -> anyhow::Result<String> {
     let l = arg.get_long().with_context(|| format!("argument `{}` has no long flag", arg.get_id()))?;
     Ok(format!("--{l}"))
@@ -180,6 +216,25 @@ mod tests {
 
     fn words(s: &[&str]) -> Vec<String> {
         s.iter().map(|w| w.to_string()).collect()
+    }
+
+    #[test]
+    fn a_table_of_flags_becomes_the_struct_s_command_line() {
+        let table = serde_json::json!({
+            "input": "x", "steps": 3, "resume": true, "translations": ["t1", "t2"],
+            "conditions": ["a", "c"], "mode": "pp-gt", "domain": "fog", "reports": ["r.json"],
+        });
+        let argv = table_argv::<Example>(table.as_object().unwrap()).unwrap();
+        let e = parse::<Example>(&argv).unwrap();
+        assert_eq!((e.input.to_str(), e.steps, e.resume), (Some("x"), Some(3), true));
+        assert_eq!((e.translations, e.conditions), (words(&["t1", "t2"]), words(&["a", "c"])));
+        assert_eq!((e.mode, e.inner.domain, e.reports), (Mode::PpGt, "fog".into(), words(&["r.json"])));
+        // `false` is the switch left out; an unknown key reaches the parser, which names it.
+        let table = serde_json::json!({"input": "x", "resume": false, "stepz": 3});
+        let argv = table_argv::<Example>(table.as_object().unwrap()).unwrap();
+        assert_eq!(argv, words(&["--in", "x", "--stepz", "3"]));
+        let err = parse::<Example>(&argv).unwrap_err().to_string();
+        assert!(err.contains("'--stepz'") && err.contains("'--steps'"), "{err}");
     }
 
     #[test]

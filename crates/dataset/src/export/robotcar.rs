@@ -10,6 +10,9 @@
 //!   undistortion LUT (the world is a pinhole).
 //! - VO: each row the frame's camera pose in the previous frame's, in the VO frame (x forward,
 //!   y right, z down), as x, y, z, roll, pitch, yaw.
+//! - Split files: md4all's `splits/<traversal>_train_stride_1.txt` (`prev keyframe next`
+//!   timestamps a line) and `splits/<traversal>_test.txt` (one keyframe a line): the first 3/4 of
+//!   each traversal's keyframes train, the rest test.
 //! - LMS-front scans: synthesised from the world's dense depth along a scan plane, one scan a
 //!   frame at the frame's timestamp. The laser sits at the camera centre, its plane tilted 8°
 //!   down, so the plane meets the image in one pixel row; each valid pixel of that row in the
@@ -273,11 +276,32 @@ pub fn export(world_dir: &Path, out: &Path) -> anyhow::Result<Export> {
     let row = scan_row(k, h);
     let image_from_laser = write_extrinsics(out, k, row)?;
     let rig = Rig { k, row, image_from_laser };
-    let traversals = plan
+    let traversals: Vec<ExportedTraversal> = plan
         .into_iter()
         .map(|planned| write_traversal(world_dir, out, cfg, &rig, planned))
         .collect::<anyhow::Result<_>>()?;
+    for t in &traversals {
+        write_split_files(out, t)?;
+    }
     Ok(Export { traversals, seconds: start.elapsed().as_secs_f64() })
+}
+
+/// The share of each traversal's keyframes in its train split file; the rest are its test split.
+pub const TRAIN_SHARE: f64 = 0.75;
+
+/// md4all's split files of a traversal (`splits/<traversal>_train_stride_1.txt`: one
+/// `prev keyframe next` line of timestamps per training triplet; `splits/<traversal>_test.txt`:
+/// one keyframe a line). Every frame with a neighbour on both sides is a keyframe; the first
+/// [`TRAIN_SHARE`] of them train, the rest test.
+fn write_split_files(out: &Path, t: &ExportedTraversal) -> anyhow::Result<()> {
+    let ts = &t.timestamps;
+    let inner: Vec<usize> = (1..ts.len().saturating_sub(1)).collect();
+    let n_train = (inner.len() as f64 * TRAIN_SHARE).round() as usize;
+    let (train, test) = inner.split_at(n_train.min(inner.len()));
+    let train: String = train.iter().map(|&i| format!("{} {} {}\n", ts[i - 1], ts[i], ts[i + 1])).collect();
+    let test: String = test.iter().map(|&i| format!("{}\n", ts[i])).collect();
+    write_file(&out.join(format!("splits/{}_train_stride_1.txt", t.name)), train.as_bytes())?;
+    write_file(&out.join(format!("splits/{}_test.txt", t.name)), test.as_bytes())
 }
 
 #[cfg(test)]

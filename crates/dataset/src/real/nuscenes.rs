@@ -268,7 +268,8 @@ impl Options {
 }
 
 /// Whose mean speed to the neighbours the static filter thresholds.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
 pub enum StaticSpeed {
     /// md4all's `is_velocity_above_thresh`: the ego origin (`ego_pose` translations).
     Ego,
@@ -277,7 +278,8 @@ pub enum StaticSpeed {
 }
 
 /// Which CAM_FRONT calibration gives a sample's intrinsics.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
 pub enum Calibration {
     /// The sample's own calibrated_sensor record (the one its image was taken with).
     Own,

@@ -372,10 +372,19 @@ pub fn read_scan(path: &Path) -> anyhow::Result<Vec<[f64; 3]>> {
     Ok(bytes.chunks_exact(24).map(|p| [f(&p[0..8]), f(&p[8..16]), f(&p[16..24])]).collect())
 }
 
-/// Keyframe timestamps named by a WSGD-style split file: one keyframe a line, its 16-digit
-/// timestamp as a field or in a path (`2014-12-09-13-21-02/stereo/left/1418132504537582.png`);
-/// lines naming another traversal are skipped.
-pub fn read_split_file(path: &Path, traversal: &str) -> anyhow::Result<Vec<i64>> {
+/// One keyframe a split file names: its timestamp, and the neighbours' when the line gives them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SplitLine {
+    pub keyframe: i64,
+    pub neighbours: Option<[i64; 2]>,
+}
+
+/// The keyframes of a split file. md4all's `<traversal>_train_stride_1.txt` and `_val_` lines
+/// are `prev keyframe next` (space-separated timestamps), its `_test.txt` lines one keyframe
+/// (`data/robotcar/robotcar_dataset.py`); WSGD-style lines name one 16-digit timestamp as a field
+/// or in a path (`2014-12-09-13-21-02/stereo/left/1418132504537582.png`), and lines naming
+/// another traversal are skipped.
+pub fn read_split_file(path: &Path, traversal: &str) -> anyhow::Result<Vec<SplitLine>> {
     let text = std::fs::read_to_string(path)
         .with_context(|| format!("split file {} is missing or unreadable", path.display()))?;
     let mut out = Vec::new();
@@ -391,11 +400,22 @@ pub fn read_split_file(path: &Path, traversal: &str) -> anyhow::Result<Vec<i64>>
                 continue;
             }
         }
-        let ts = tokens
+        let stamps: Vec<i64> = tokens
             .iter()
-            .find(|t| t.len() == 16 && t.chars().all(|c| c.is_ascii_digit()))
-            .with_context(|| format!("{}:{}: no 16-digit timestamp in '{line}'", path.display(), i + 1))?;
-        out.push(ts.parse().expect("16 digits parse"));
+            .filter(|t| t.len() == 16 && t.chars().all(|c| c.is_ascii_digit()))
+            .map(|t| t.parse().expect("16 digits parse"))
+            .collect();
+        let at = || format!("{}:{}", path.display(), i + 1);
+        out.push(match stamps[..] {
+            [t] => SplitLine { keyframe: t, neighbours: None },
+            [p, t, n] => SplitLine { keyframe: t, neighbours: Some([p, n]) },
+            [] => bail!("{}: no 16-digit timestamp in '{line}'", at()),
+            _ => bail!(
+                "{}: '{line}' names {} timestamps (one keyframe, or prev keyframe next)",
+                at(),
+                stamps.len()
+            ),
+        });
     }
     Ok(out)
 }
@@ -424,7 +444,8 @@ pub struct Options {
 }
 
 /// Which pose moves each LMS scan of the ±4 s window into the keyframe's camera.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
 pub enum ScanPoses {
     /// What md4all's ground truth got from the SDK's `build_pointcloud`: `interpolate_poses`
     /// inserts the keyframe time at the front of the caller's own list of scan times, so the
@@ -541,7 +562,8 @@ impl Traversal {
             None => (1..stamps.len().saturating_sub(1)).collect(),
             Some(f) => read_split_file(f, &self.name)?
                 .into_iter()
-                .map(|t| {
+                .map(|line| {
+                    let t = line.keyframe;
                     let i = stamps.binary_search(&t).map_err(|_| {
                         anyhow::anyhow!(
                             "split file {}: timestamp {t} is not in {}",
@@ -551,6 +573,15 @@ impl Traversal {
                     })?;
                     if i == 0 || i + 1 == stamps.len() {
                         bail!("split file {}: keyframe {t} has no neighbour on both sides", f.display());
+                    }
+                    if let Some([p, n]) = line.neighbours {
+                        if [p, n] != [stamps[i - 1], stamps[i + 1]] {
+                            bail!(
+                                "split file {}: keyframe {t}'s neighbours {p} and {n} are not the frames \
+                                 beside it (only stride-1 split files are read)",
+                                f.display()
+                            );
+                        }
                     }
                     Ok(i)
                 })
@@ -889,9 +920,23 @@ mod tests {
             "2014-12-09-13-21-02/stereo/left/1418132504537582.png\n2014-12-16-18-44-24 1418756721422679\n1418132504600000\n",
         )
         .unwrap();
-        assert_eq!(read_split_file(&p, "2014-12-09-13-21-02").unwrap(), [1418132504537582, 1418132504600000]);
+        let keyframes = |p: &Path, t: &str| -> Vec<i64> {
+            read_split_file(p, t).unwrap().iter().map(|l| l.keyframe).collect()
+        };
+        assert_eq!(keyframes(&p, "2014-12-09-13-21-02"), [1418132504537582, 1418132504600000]);
+        // md4all's train and val lines: prev keyframe next.
+        std::fs::write(&p, "1418132504475101 1418132504537582 1418132504600000\n").unwrap();
+        assert_eq!(
+            read_split_file(&p, "x").unwrap(),
+            [SplitLine {
+                keyframe: 1418132504537582,
+                neighbours: Some([1418132504475101, 1418132504600000])
+            }]
+        );
         std::fs::write(&p, "no timestamp here\n").unwrap();
         assert!(read_split_file(&p, "x").unwrap_err().to_string().contains("split.txt:1"));
+        std::fs::write(&p, "1418132504475101 1418132504537582\n").unwrap();
+        assert!(read_split_file(&p, "x").unwrap_err().to_string().contains("names 2 timestamps"));
     }
 
     #[test]
