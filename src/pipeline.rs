@@ -965,6 +965,9 @@ fn plan_report(p: &Pipeline) -> anyhow::Result<Vec<Stage>> {
     a.manifest = Some(p.test());
     a.ground_truth = p.report.ground_truth.last().copied().unwrap_or_default();
     a.median_scaled = p.report.picture_median_scaled;
+    if !p.report.conditions.is_empty() {
+        a.conditions = p.report.conditions.clone();
+    }
     let note = format!(
         "\nPicture: {} (rows: conditions; columns: input | {} | ground truth{})\n",
         png.display(),

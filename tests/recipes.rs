@@ -21,22 +21,10 @@ fn fixture() -> &'static Fixture {
         let dir = tempfile::tempdir().unwrap();
         let root = dir.path().to_path_buf();
         let p = |s: &str| root.join(s).display().to_string();
-        // The tiny world's sequences at the cameras' aspect ratios: nuScenes' and BDD100K's 16:9,
-        // RobotCar's 4:3.
-        let tiny = std::fs::read_to_string(
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("data_manifests/synth-tiny.toml"),
-        )
-        .unwrap();
-        for (world, (h, w)) in [("world-16x9", (72, 128)), ("world-4x3", (96, 128))] {
-            let cfg = tiny
-                .replace("height = 64", &format!("height = {h}"))
-                .replace("width = 192", &format!("width = {w}"));
-            assert_ne!(cfg, tiny);
-            std::fs::write(root.join(format!("{world}.toml")), cfg).unwrap();
-            md4all::run_ok(
-                "md4all-data",
-                &["synth", "--config", &p(&format!("{world}.toml")), "--out", &p(world)],
-            );
+        let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/recipes");
+        for world in ["world-16x9", "world-4x3"] {
+            let cfg = fixtures.join(format!("{world}.toml")).display().to_string();
+            md4all::run_ok("md4all-data", &["synth", "--config", &cfg, "--out", &p(world)]);
         }
         for (format, world) in
             [("nuscenes", "world-16x9"), ("bdd100k", "world-16x9"), ("robotcar", "world-4x3")]
@@ -110,9 +98,13 @@ fn tiny() -> String {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/recipes/tiny.toml").display().to_string()
 }
 
-/// `md4all pipeline RECIPE --with tiny.toml [extra]` with the fixture's datasets.
+/// `md4all pipeline RECIPE --with tiny.toml [extra]` with the fixture's datasets, one at a time
+/// (two pipelines side by side oversubscribe the cores: each alone takes about 14 s here, two
+/// together 55 s each).
 fn pipeline(recipe_file: &str, out: &Path, extra: &[&str]) -> Output {
+    static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
     let f = fixture();
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     command("md4all")
         .args(["pipeline", &recipe(recipe_file), "--with", &tiny()])
         .args(extra)
@@ -128,6 +120,7 @@ fn pipeline(recipe_file: &str, out: &Path, extra: &[&str]) -> Output {
 fn ok(o: Output) -> (String, String) {
     let err = String::from_utf8_lossy(&o.stderr).into_owned();
     assert!(o.status.success(), "md4all pipeline failed ({}):\n{err}", o.status);
+    eprintln!("{}", err.lines().last().unwrap_or_default());
     (String::from_utf8(o.stdout).unwrap(), err)
 }
 
