@@ -5,10 +5,21 @@
 SHELL := bash
 CARGO ?= cargo
 
+# The libtorch variant (scripts/torch-variant.sh): cu130 on a machine with an NVIDIA driver or
+# with MD4ALL_TORCH=cu130, else cpu. The cu130 build links the CUDA libtorch in the cache and
+# lives in its own target folder, so the two variants never share build outputs.
+TORCH_VARIANT := $(shell scripts/torch-variant.sh)
+ifeq ($(TORCH_VARIANT),cu130)
+  ifndef LIBTORCH
+    export LIBTORCH := $(shell scripts/setup-libtorch.sh --root cu130)
+  endif
+  export CARGO_TARGET_DIR ?= target/cu130
+endif
+
 .PHONY: setup demo test build release lint fmt clean-demo
 
 setup:
-	@scripts/setup-libtorch.sh
+	@scripts/setup-libtorch.sh $(TORCH_VARIANT)
 
 build: setup
 	$(CARGO) build --workspace --bins

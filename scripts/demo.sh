@@ -6,5 +6,6 @@
 # killed run resumes where it stopped.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-target/release/md4all-depth info
-exec target/release/md4all pipeline "${1:-pipelines/demo.toml}"
+bin="${CARGO_TARGET_DIR:-target}/release"  # the Makefile builds the cu130 variant in target/cu130
+"$bin/md4all-depth" info
+exec "$bin/md4all" pipeline "${1:-pipelines/demo.toml}"

@@ -1,15 +1,24 @@
 #!/usr/bin/env bash
-# Provisions libtorch 2.11.0 for this checkout from the package registries only (PyPI):
-# the wheel torch==2.11.0 (no dependencies) plus two small CUDA runtime wheels whose libraries
-# libtorch_cpu.so needs even on CPU. See docs/design/libtorch.md §3.
+# Provisions libtorch 2.11.0 for this checkout from the package registries only (PyPI), in one of
+# two variants (docs/design/libtorch.md §3):
+#   cpu    the wheel torch==2.11.0 (no dependencies) trimmed to its CPU libraries, plus two small
+#          CUDA runtime wheels whose libraries libtorch_cpu.so needs even on CPU (about 530 MB
+#          downloaded, 500 MB on disk);
+#   cu130  the same wheel's libraries, CUDA ones included, and the NVIDIA CUDA 13 wheels at the
+#          versions that wheel pins, in the wheels' own folder layout (torch/lib beside
+#          nvidia/*/lib), which libtorch_cuda.so finds through its own RPATH.
+# `scripts/setup-libtorch.sh [cpu|cu130]`; without an argument the variant is
+# scripts/torch-variant.sh's (MD4ALL_TORCH, else cu130 when an NVIDIA driver is loaded).
+# `scripts/setup-libtorch.sh --root VARIANT` prints the LIBTORCH root of a variant and exits.
 #
-# The trimmed libtorch is cached outside the checkout, versioned, and shared by every clone on
-# the machine: ${MD4ALL_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/md4all}/libtorch-2.11.0-cpu.
+# Each variant is cached outside the checkout, versioned, and shared by every clone on the
+# machine: ${MD4ALL_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/md4all}/libtorch-2.11.0-VARIANT.
 # Concurrent runs are serialised by a lock and the final directory appears by one rename, so a
 # half-extracted libtorch is never visible.
 #
 # A user who already has libtorch 2.11 exports LIBTORCH; then this script only checks it.
-# Afterwards the checkout holds `.libtorch` -> the cache, which .cargo/config.toml points at.
+# Afterwards the checkout holds `.libtorch` -> the variant's root, which .cargo/config.toml points
+# at (the Makefile builds the cu130 variant in target/cu130 with LIBTORCH set to that root).
 set -euo pipefail
 
 TORCH_VERSION=2.11.0
@@ -17,8 +26,25 @@ CUDART_VERSION=13.0.96
 CUPTI_VERSION=13.0.85
 root=$(cd "$(dirname "$0")/.." && pwd)
 link="$root/.libtorch"
+cache_root="${MD4ALL_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/md4all}"
 
 say() { echo "setup-libtorch: $*" >&2; }
+
+# The LIBTORCH root of a variant: the cpu tree itself, or the cu130 tree's torch/.
+variant_root() {
+  case "$1" in
+    cpu) echo "$cache_root/libtorch-$TORCH_VERSION-cpu" ;;
+    cu130) echo "$cache_root/libtorch-$TORCH_VERSION-cu130/torch" ;;
+    *) say "unknown libtorch variant '$1': use cpu or cu130"; return 1 ;;
+  esac
+}
+
+if [ "${1:-}" = "--root" ]; then
+  variant_root "${2:?--root needs a variant}"
+  exit 0
+fi
+variant="${1:-$("$root/scripts/torch-variant.sh")}"
+variant_root "$variant" >/dev/null
 
 if [ -n "${LIBTORCH:-}" ]; then
   if [ ! -f "$LIBTORCH/lib/libtorch_cpu.so" ] || [ ! -d "$LIBTORCH/include" ]; then
@@ -29,9 +55,17 @@ if [ -n "${LIBTORCH:-}" ]; then
   exit 0
 fi
 
-cache_root="${MD4ALL_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/md4all}"
-dest="$cache_root/libtorch-$TORCH_VERSION-cpu"
 mkdir -p "$cache_root"
+if [ "$variant" = cu130 ]; then
+  "$root/scripts/setup-libtorch-cuda.sh" "$cache_root/libtorch-$TORCH_VERSION-cu130" "$TORCH_VERSION"
+  dest=$(variant_root cu130)
+  if [ "$(readlink "$link" 2>/dev/null)" != "$dest" ]; then
+    ln -sfn "$dest" "$link.tmp.$$"
+    mv -T "$link.tmp.$$" "$link"
+  fi
+  exit 0
+fi
+dest=$(variant_root cpu)
 
 valid() {
   [ -f "$1/build-version" ] && [ "$(cat "$1/build-version")" = "$TORCH_VERSION" ] &&

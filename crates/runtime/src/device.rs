@@ -170,10 +170,13 @@ pub enum DeviceError {
     #[error("unknown device '{0}': use auto, cpu, cuda or cuda:N")]
     Parse(String),
     #[error(
-        "--device {asked} needs CUDA, but libtorch_cuda.so did not load ({reason}); run on a \
-         machine with a CUDA build of libtorch 2.11 and set LD_LIBRARY_PATH to its lib folder"
+        "--device {asked} needs CUDA, but libtorch_cuda.so did not load ({reason}); build with the \
+         CUDA libtorch (`MD4ALL_TORCH=cu130 make build`, the README's GPU section) or point \
+         LD_LIBRARY_PATH at a CUDA libtorch 2.11's lib folder"
     )]
     CudaMissing { asked: String, reason: String },
+    #[error("--device {asked}: libtorch's CUDA backend loaded, but {reason}; use --device cpu or auto")]
+    NoGpu { asked: String, reason: String },
     #[error("--device cuda:{index} asked, but only {count} CUDA device(s) are visible")]
     NoSuchGpu { index: usize, count: usize },
 }
@@ -228,11 +231,13 @@ impl DeviceSpec {
             Self::Auto => Ok(tch::Device::Cpu),
             Self::Cuda(index) => {
                 if !available {
-                    let reason = load
-                        .reason
-                        .clone()
-                        .unwrap_or_else(|| "it loaded, but libtorch sees no CUDA device".to_string());
-                    return Err(DeviceError::CudaMissing { asked: self.to_string(), reason });
+                    let asked = self.to_string();
+                    return Err(match (&load.reason, cuda_unavailable(load)) {
+                        (Some(reason), _) => DeviceError::CudaMissing { asked, reason: reason.clone() },
+                        (None, reason) => {
+                            DeviceError::NoGpu { asked, reason: reason.unwrap_or_else(|| "no GPU".into()) }
+                        }
+                    });
                 }
                 let count = tch::Cuda::device_count() as usize;
                 if index >= count {
@@ -244,11 +249,35 @@ impl DeviceSpec {
     }
 }
 
+/// Why CUDA is unavailable although `libtorch_cuda.so` loaded: no NVIDIA driver (its
+/// `libcuda.so.1` does not load), or a driver that shows no GPU. `None` when CUDA works, or when
+/// `libtorch_cuda.so` itself did not load (then `CudaLoad::reason` says why).
+pub fn cuda_unavailable(load: &CudaLoad) -> Option<String> {
+    if !load.loaded || tch::Cuda::is_available() {
+        return None;
+    }
+    Some(match dlopen_global("libcuda.so.1") {
+        Err(e) => format!("there is no NVIDIA driver on this machine ({e})"),
+        Ok(()) => "the NVIDIA driver shows no GPU (check nvidia-smi and CUDA_VISIBLE_DEVICES)".into(),
+    })
+}
+
+/// The variant of the libtorch in `lib_dir`: its `../variant` file (the setup step writes
+/// `cu130`), else `cuda` when `libtorch_cuda.so` lies beside `libtorch_cpu.so`, else `cpu`.
+pub fn libtorch_variant_at(lib_dir: &Path) -> String {
+    if let Some(v) = lib_dir.parent().and_then(|r| std::fs::read_to_string(r.join("variant")).ok()) {
+        return v.trim().to_string();
+    }
+    if lib_dir.join("libtorch_cuda.so").exists() { "cuda" } else { "cpu" }.to_string()
+}
+
 /// What `info` prints.
 #[derive(Debug, Clone, Serialize)]
 pub struct RuntimeInfo {
     pub binary: String,
     pub toolkit_version: String,
+    /// cpu, cu130 (the setup step's variants) or cuda (another CUDA libtorch).
+    pub libtorch_variant: String,
     /// The version of the libtorch loaded at run time (its `build-version` or `version.py`),
     /// else the version this binary was built against.
     pub libtorch: String,
@@ -259,7 +288,10 @@ pub struct RuntimeInfo {
     pub rayon_threads: usize,
     pub cuda: bool,
     pub cuda_library: Option<String>,
+    /// Why `libtorch_cuda.so` did not load.
     pub cuda_reason: Option<String>,
+    /// Why CUDA is unavailable although it loaded (no driver, no GPU).
+    pub cuda_unavailable: Option<String>,
     pub cuda_devices: i64,
     pub cudnn: bool,
     pub mkldnn: bool,
@@ -297,6 +329,7 @@ impl RuntimeInfo {
         Self {
             binary: binary.to_string(),
             toolkit_version: env!("CARGO_PKG_VERSION").to_string(),
+            libtorch_variant: lib_dir.as_deref().map(libtorch_variant_at).unwrap_or_else(|| "?".into()),
             libtorch,
             libtorch_built_against: LIBTORCH_BUILD_VERSION.to_string(),
             libtorch_lib_dir: lib_dir.map(|d| d.display().to_string()),
@@ -306,6 +339,7 @@ impl RuntimeInfo {
             cuda,
             cuda_library: load.library.clone(),
             cuda_reason: load.reason.clone(),
+            cuda_unavailable: cuda_unavailable(load),
             cuda_devices: if cuda { tch::Cuda::device_count() } else { 0 },
             cudnn: cuda && tch::Cuda::cudnn_is_available(),
             mkldnn: tch::utils::has_mkldnn(),
@@ -321,6 +355,7 @@ impl RuntimeInfo {
         line("binary", format!("{} {}", self.binary, self.toolkit_version));
         line("libtorch", format!("{} (built against {})", self.libtorch, self.libtorch_built_against));
         line("libtorch lib", self.libtorch_lib_dir.clone().unwrap_or_else(|| "?".into()));
+        line("libtorch variant", self.libtorch_variant.clone());
         line(
             "threads",
             format!(
@@ -333,6 +368,9 @@ impl RuntimeInfo {
             (Some(lib), _) => line("cuda library", lib.clone()),
             (None, Some(why)) => line("cuda not loaded", why.clone()),
             _ => {}
+        }
+        if let Some(why) = &self.cuda_unavailable {
+            line("cuda unavailable", why.clone());
         }
         line("cuda devices", self.cuda_devices.to_string());
         line("cudnn", self.cudnn.to_string());
@@ -387,5 +425,17 @@ mod tests {
         assert_eq!(libtorch_version_at(&dir.path().join("lib")).as_deref(), Some("2.11.0+cu130"));
         std::fs::write(dir.path().join("build-version"), "2.11.0\n").unwrap();
         assert_eq!(libtorch_version_at(&dir.path().join("lib")).as_deref(), Some("2.11.0"));
+    }
+
+    #[test]
+    fn the_variant_is_the_setup_step_s_file_else_what_the_lib_folder_holds() {
+        let dir = tempfile::tempdir().unwrap();
+        let lib = dir.path().join("lib");
+        std::fs::create_dir(&lib).unwrap();
+        assert_eq!(libtorch_variant_at(&lib), "cpu");
+        std::fs::write(lib.join("libtorch_cuda.so"), "").unwrap();
+        assert_eq!(libtorch_variant_at(&lib), "cuda");
+        std::fs::write(dir.path().join("variant"), "cu130\n").unwrap();
+        assert_eq!(libtorch_variant_at(&lib), "cu130");
     }
 }
