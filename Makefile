@@ -16,7 +16,7 @@ ifeq ($(TORCH_VARIANT),cu130)
   export CARGO_TARGET_DIR ?= target/cu130
 endif
 
-.PHONY: setup demo test build release lint fmt clean-demo
+.PHONY: setup demo test gpu-tests build release lint fmt clean-demo
 
 setup:
 	@scripts/setup-libtorch.sh $(TORCH_VARIANT)
@@ -37,6 +37,11 @@ test: setup
 	$(CARGO) build --workspace --bins
 	$(CARGO) test --workspace
 	$(CARGO) clippy --workspace --all-targets -- -D warnings
+
+# The CUDA end-to-end tests (a machine with a GPU; benches/gpu_check.sh runs them).
+gpu-tests: setup
+	$(CARGO) build --workspace --bins
+	$(CARGO) test -p md4all --features cuda-tests --test amp --test info -- --test-threads 1
 
 lint: setup
 	$(CARGO) fmt --all -- --check

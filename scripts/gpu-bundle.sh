@@ -8,7 +8,8 @@
 #                                                       with `--features cuda-tests`, stripped; their
 #                                                       bin_path finds the binaries one folder up
 # About 30 MB in all. Copy the repository with gpu-bundle/ to the GPU machine and run
-# `bash benches/gpu_check.sh` from its root there. gpu-bundle/ is ignored by git.
+# `TORCH_PYTHON=/path/to/python bash benches/gpu_check.sh` from its root there. gpu-bundle/ is
+# ignored by git.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup-libtorch.sh
