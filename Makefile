@@ -12,6 +12,8 @@ TORCH_VARIANT := $(shell scripts/torch-variant.sh)
 ifeq ($(TORCH_VARIANT),cu130)
   ifndef LIBTORCH
     export LIBTORCH := $(shell scripts/setup-libtorch.sh --root cu130)
+    # The setup step provisions this LIBTORCH rather than taking it as the user's own.
+    SETUP_ENV := env -u LIBTORCH
   endif
   export CARGO_TARGET_DIR ?= target/cu130
 endif
@@ -19,7 +21,7 @@ endif
 .PHONY: setup demo test gpu-tests build release lint fmt clean-demo
 
 setup:
-	@scripts/setup-libtorch.sh $(TORCH_VARIANT)
+	@$(SETUP_ENV) scripts/setup-libtorch.sh $(TORCH_VARIANT)
 
 build: setup
 	$(CARGO) build --workspace --bins

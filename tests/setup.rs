@@ -54,7 +54,8 @@ fn the_makefile_provisions_and_builds_the_chosen_variant() {
     let cpu = make("cpu");
     assert!(cpu.starts_with("scripts/setup-libtorch.sh cpu\n"), "{cpu}");
     let cuda = make("cu130");
-    assert!(cuda.starts_with("scripts/setup-libtorch.sh cu130\n"), "{cuda}");
+    // The Makefile's own LIBTORCH (the cache's cu130 root) is provisioned, not taken as the user's.
+    assert!(cuda.starts_with("env -u LIBTORCH scripts/setup-libtorch.sh cu130\n"), "{cuda}");
     // The roots the two variants build against, side by side in one cache.
     let root_of = |v: &str| {
         let o = Command::new(root().join("scripts/setup-libtorch.sh"))
