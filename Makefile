@@ -33,11 +33,13 @@ demo: release
 	@scripts/demo.sh
 
 # Binaries first: the end-to-end tests in tests/ drive them (cargo builds another package's
-# binaries only for that package's own tests).
+# binaries only for that package's own tests). The tests run side by side on libtorch's OpenMP
+# pools: passive waiting keeps idle OpenMP threads from spinning on the cores others need
+# (src/lib.rs, `command`); it changes no result.
 test: setup
 	$(CARGO) fmt --all -- --check
 	$(CARGO) build --workspace --bins
-	$(CARGO) test --workspace
+	OMP_WAIT_POLICY=PASSIVE $(CARGO) test --workspace
 	$(CARGO) clippy --workspace --all-targets -- -D warnings
 
 # The CUDA end-to-end tests (a machine with a GPU; benches/gpu_check.sh runs them).

@@ -52,8 +52,14 @@ pub fn bin_path(name: &str) -> PathBuf {
 /// (the binaries find libtorch through their rpath). With `cuda-tests` it is kept: on a GPU
 /// machine the binaries find that machine's CUDA libtorch only through `LD_LIBRARY_PATH`
 /// (benches/gpu_check.sh sets it; docs/design/libtorch.md §6).
+///
+/// The tests run side by side, each starting binaries with libtorch's OpenMP pool, so the cores
+/// are oversubscribed; OpenMP threads that spin while they wait then take the cores from the
+/// threads with work (two recipe runs side by side on 2 cores: 26.7 s, with passive waiting
+/// 14.4 s; one alone: 12–13 s either way). Waiting passively changes no result.
 pub fn command(name: &str) -> Command {
     let mut c = Command::new(bin_path(name));
+    c.env("OMP_WAIT_POLICY", "PASSIVE");
     if !cfg!(feature = "cuda-tests") {
         c.env_remove("LD_LIBRARY_PATH");
     }

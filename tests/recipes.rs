@@ -98,13 +98,9 @@ fn tiny() -> String {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/recipes/tiny.toml").display().to_string()
 }
 
-/// `md4all pipeline RECIPE --with tiny.toml [extra]` with the fixture's datasets, one at a time
-/// (two pipelines side by side oversubscribe the cores: each alone takes about 14 s here, two
-/// together 55 s each).
+/// `md4all pipeline RECIPE --with tiny.toml [extra]` with the fixture's datasets.
 fn pipeline(recipe_file: &str, out: &Path, extra: &[&str]) -> Output {
-    static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
     let f = fixture();
-    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     command("md4all")
         .args(["pipeline", &recipe(recipe_file), "--with", &tiny()])
         .args(extra)
