@@ -244,6 +244,9 @@ pub struct Report {
     /// The tables' columns (default: every condition): nuScenes' day-clear, night, day-rain, …
     #[serde(default)]
     pub conditions: Vec<Condition>,
+    /// A first column of all test images (md4all's "all").
+    #[serde(default)]
+    pub all: bool,
     /// Ground truths to evaluate against, each with its own tables: lidar (the samples' sparse
     /// depth, as a real dataset gives it) and/or dense (the synthetic world's exact depth).
     #[serde(default = "lidar")]
@@ -275,6 +278,7 @@ impl Default for Report {
             modes: modes(),
             cap: Cap::default(),
             conditions: Vec::new(),
+            all: false,
             ground_truth: lidar(),
             picture: Vec::new(),
             picture_median_scaled: true,
@@ -937,7 +941,7 @@ fn plan_report(p: &Pipeline) -> anyhow::Result<Vec<Stage>> {
                 .map(|r| format!("{}={}", r.name, p.eval_stem(&r.name, gt).with_extension("json").display()))
                 .collect();
             let mut a = TableArgs::new(reports);
-            (a.mode, a.cap, a.out) = (mode, p.report.cap, Some(out.clone()));
+            (a.mode, a.cap, a.out, a.all) = (mode, p.report.cap, Some(out.clone()), p.report.all);
             if !p.report.conditions.is_empty() {
                 a.conditions = p.report.conditions.clone();
             }

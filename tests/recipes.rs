@@ -147,7 +147,7 @@ fn the_nuscenes_recipe_runs_end_to_end_on_the_format_exports() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("nuscenes-run");
     let (stdout, err) = ok(pipeline("nuscenes.toml", &out, &[]));
-    check_results(&out, &stdout, &["day-clear", "night", "day-rain", "night-rain"], "80", 5);
+    check_results(&out, &stdout, &["all", "day-clear", "night", "day-rain", "night-rain"], "80", 5);
     // Day→night pre-trained on BDD100K's day and night, then fine-tuned from that run.
     let pre = out.join("runs/forkgan-night-pretrain");
     let bdd = out.join("manifests/bdd100k");
@@ -167,7 +167,7 @@ fn the_robotcar_recipe_runs_end_to_end_on_the_format_exports() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("robotcar-run");
     let (stdout, err) = ok(pipeline("robotcar.toml", &out, &[]));
-    check_results(&out, &stdout, &["day-clear", "night"], "50", 6);
+    check_results(&out, &stdout, &["all", "day-clear", "night"], "50", 6);
     assert!(err.contains("--daytime-stats robotcar"), "{err}");
     // The test set: md4all's day and night test splits of the export (1/4 of each traversal's
     // 22 keyframes), merged.

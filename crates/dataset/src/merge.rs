@@ -98,7 +98,7 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("'d1' is in both"), "{e}");
-        let e = merge(&[out.clone()], &out).unwrap_err().to_string();
+        let e = merge(std::slice::from_ref(&out), &out).unwrap_err().to_string();
         assert!(e.contains("the output is one of the inputs"), "{e}");
         let e = format!("{:#}", merge(&[dir.path().join("none.jsonl")], &out).unwrap_err());
         assert!(e.contains("none.jsonl"), "{e}");

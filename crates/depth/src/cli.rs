@@ -150,6 +150,9 @@ pub struct TableArgs {
     /// Conditions, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "day-clear,night,day-rain,night-rain,fog,snow")]
     pub conditions: Vec<Condition>,
+    /// Put the column of all test images first (md4all's "all").
+    #[arg(long)]
+    pub all: bool,
     /// Also write the table to this file.
     #[arg(long)]
     pub out: Option<PathBuf>,

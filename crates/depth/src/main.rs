@@ -326,7 +326,8 @@ fn table_cmd(a: &TableArgs) -> anyhow::Result<()> {
             .with_context(|| format!("{path}: not an `md4all-depth eval` report"))?;
         rows.push((name.to_string(), report));
     }
-    let conditions: Vec<&str> = a.conditions.iter().map(|c| c.name()).collect();
+    let all = a.all.then_some("all");
+    let conditions: Vec<&str> = all.into_iter().chain(a.conditions.iter().map(|c| c.name())).collect();
     let refs: Vec<(&str, &md4all_depth::metrics::EvalReport)> =
         rows.iter().map(|(n, r)| (n.as_str(), r)).collect();
     let table = md4all_depth::metrics::markdown_comparison(&refs, a.mode.as_str(), &a.cap.key(), &conditions);
