@@ -71,21 +71,30 @@ fn rgb_to_hsv(r: u8, g: u8, b: u8) -> [u8; 3] {
     }
     let cr = f32::from(maxc - minc);
     let s = cr / f32::from(maxc);
-    let rc = f32::from(maxc - r) / cr;
-    let gc = f32::from(maxc - g) / cr;
-    let bc = f32::from(maxc - b) / cr;
+    let ratio = |c: u8| f32::from(maxc - c) / cr;
     // Pillow's `2.0` and `4.0` are `double` literals, so those two sums are formed in f64 and rounded
     // to f32 only once, when assigned to the `float` h.
     let h = if r == maxc {
-        bc - gc
+        ratio(b) - ratio(g)
     } else if g == maxc {
-        (2.0 + f64::from(rc) - f64::from(bc)) as f32
+        (2.0 + f64::from(ratio(r)) - f64::from(ratio(b))) as f32
     } else {
-        (4.0 + f64::from(gc) - f64::from(rc)) as f32
+        (4.0 + f64::from(ratio(g)) - f64::from(ratio(r))) as f32
     };
-    // `fmod(h / 6.0 + 1.0, 1.0)`: Rust's `%` on floats is C's `fmod`.
-    let h = ((f64::from(h) / 6.0 + 1.0) % 1.0) as f32;
+    // `fmod(h / 6.0 + 1.0, 1.0)`. h lies in [−1, 5], so the sum lies in [5/6, 11/6]: fmod is the
+    // sum itself below 1 and the sum − 1 from 1 on, which is exact there (Sterbenz), so the
+    // branch gives C's fmod without its libm call.
+    let x = f64::from(h) / 6.0 + 1.0;
+    let h = (if x >= 1.0 { x - 1.0 } else { x }) as f32;
     [clip8((f64::from(h) * 255.0) as i32), clip8((f64::from(s) * 255.0) as i32), maxc]
+}
+
+/// C's `round` (half away from zero) of a value in [0, 2^31), without the libm call that
+/// x86-64's baseline instruction set needs: `x − trunc(x)` is exact there.
+#[inline]
+fn round_nonnegative(x: f64) -> i32 {
+    let t = x as i32;
+    t + (x - f64::from(t) >= 0.5) as i32
 }
 
 /// Pillow's `hsv2rgb` (`Convert.c`), the `"HSV"` → `"RGB"` conversion.
@@ -93,18 +102,24 @@ fn rgb_to_hsv(r: u8, g: u8, b: u8) -> [u8; 3] {
 /// The sector and remainder come from `h * 6.0 / 255.0` in `double`; the remainder `f` and
 /// `fs = s / 255.0` are stored as `float`, and `fs * f` is a `float` product, while the other
 /// products are `double`. `p`, `q` and `t` are rounded half away from zero (C `round`).
+///
+/// [`adjust_hue`] runs on [`HsvTables`], which split this function into its tables; the tests
+/// check those against it on every colour.
+#[cfg(test)]
 fn hsv_to_rgb(h: u8, s: u8, v: u8) -> [u8; 3] {
     if s == 0 {
         return [v, v, v];
     }
     let h6 = f64::from(h) * 6.0 / 255.0;
-    let i = h6.floor() as i32;
+    // h6 ≥ 0, so truncation is C's `floor`.
+    let i = h6 as i32;
     let f = (h6 - f64::from(i)) as f32;
     let fs = (f64::from(s) / 255.0) as f32;
     let vf = f64::from(v);
-    let p = clip8((vf * (1.0 - f64::from(fs))).round() as i32);
-    let q = clip8((vf * (1.0 - f64::from(fs * f))).round() as i32);
-    let t = clip8((vf * (1.0 - f64::from(fs) * (1.0 - f64::from(f)))).round() as i32);
+    // Every product lies in [0, 255].
+    let p = clip8(round_nonnegative(vf * (1.0 - f64::from(fs))));
+    let q = clip8(round_nonnegative(vf * (1.0 - f64::from(fs * f))));
+    let t = clip8(round_nonnegative(vf * (1.0 - f64::from(fs) * (1.0 - f64::from(f)))));
     // h = 255 gives i = 6, which Pillow folds onto sector 0 with `i % 6`.
     match i % 6 {
         0 => [v, t, p],
@@ -123,9 +138,16 @@ fn hsv_to_rgb(h: u8, s: u8, v: u8) -> [u8; 3] {
 /// `factor > 1`), not rounded as torchvision's tensor path would. For example 0.8 · 255 = 204 but
 /// 0.8 · 3 = 2.4 → 2.
 pub fn adjust_brightness(rgb: &mut [u8], factor: f32) {
+    let table = blend_table(0, factor);
     for x in rgb.chunks_exact_mut(3).flatten() {
-        *x = blend(0, *x, factor);
+        *x = table[*x as usize];
     }
+}
+
+/// `blend(from, x, alpha)` for every 8-bit `x`: with `from` and `alpha` fixed, a blend is a map
+/// of 256 values, and looking it up gives the same bytes as computing it.
+fn blend_table(from: u8, alpha: f32) -> [u8; 256] {
+    std::array::from_fn(|x| blend(from, x as u8, alpha))
 }
 
 /// torchvision's `adjust_contrast` on a PIL image: Pillow's
@@ -145,10 +167,9 @@ pub fn adjust_contrast(rgb: &mut [u8], factor: f32) {
     let mean = sum as f64 / pixels as f64;
     // `int(mean + 0.5)` truncates; the mean is never negative, so `as u8` is the same cast.
     let grey = (mean + 0.5) as u8;
-    for p in rgb.chunks_exact_mut(3) {
-        for x in p.iter_mut() {
-            *x = blend(grey, *x, factor);
-        }
+    let table = blend_table(grey, factor);
+    for x in rgb.chunks_exact_mut(3).flatten() {
+        *x = table[*x as usize];
     }
 }
 
@@ -159,10 +180,12 @@ pub fn adjust_contrast(rgb: &mut [u8], factor: f32) {
 /// rounded) copied to all three channels (`l2rgb`). Each channel is then blended from that grey
 /// towards its own value with `Image.blend`'s `float` arithmetic and truncation.
 pub fn adjust_saturation(rgb: &mut [u8], factor: f32) {
+    // blend(grey, x, factor) for every (grey, x): 65 536 blends, a third of one 576×320 image's.
+    let table: Vec<u8> = (0..=255u8).flat_map(|grey| blend_table(grey, factor)).collect();
     for p in rgb.chunks_exact_mut(3) {
-        let grey = luma(p[0], p[1], p[2]);
+        let row = &table[luma(p[0], p[1], p[2]) as usize * 256..][..256];
         for x in p.iter_mut() {
-            *x = blend(grey, *x, factor);
+            *x = row[*x as usize];
         }
     }
 }
@@ -183,10 +206,144 @@ pub fn adjust_saturation(rgb: &mut [u8], factor: f32) {
 pub fn adjust_hue(rgb: &mut [u8], hue_factor: f32) {
     assert!((-0.5..=0.5).contains(&hue_factor), "hue_factor ({hue_factor}) is not in [-0.5, 0.5]");
     let shift = (f64::from(hue_factor) * 255.0) as i32 as u8;
+    let t = HsvTables::get();
     for p in rgb.chunks_exact_mut(3) {
-        let [h, s, v] = rgb_to_hsv(p[0], p[1], p[2]);
-        p.copy_from_slice(&hsv_to_rgb(h.wrapping_add(shift), s, v));
+        p.copy_from_slice(&t.shift_hue([p[0], p[1], p[2]], shift));
     }
+}
+
+/// Pillow's two HSV conversions as tables, made once from [`rgb_to_hsv`] and [`hsv_to_rgb`]
+/// themselves, so they give the same bytes (checked on every colour by the tests) at about a
+/// third of the cost per pixel: no divisions and no data-dependent float chains.
+///
+/// RGB → H depends only on which channel is the largest and which the smallest (6 cases, in
+/// Pillow's order of ties), on `cr` = max − min and on `d` = max − the middle channel: the
+/// smallest channel's ratio `(max − min) / cr` is exactly 1, and the other ratio is `d / cr`.
+/// S depends on `cr` and max, V is max. On the way back the sector and the remainder depend on
+/// H alone, `p` on S and V, and the sector's one other value (`q` in odd sectors, `t` in even
+/// ones) is V times a factor that depends on H and S.
+struct HsvTables {
+    /// H by `(case · 256 + d) · 256 + cr`.
+    hue: Vec<u8>,
+    /// S by `cr · 256 + max`.
+    sat: Vec<u8>,
+    /// hsv → rgb: the sector (`i % 6`) by H.
+    sector: [u8; 256],
+    /// `1 − fs` by S (p = round(V · it)).
+    p: [f64; 256],
+    /// By `H · 256 + S`: `1 − fs · (1 − f)` (t) in even sectors, `1 − fs · f` (q) in odd ones.
+    qt: Vec<f64>,
+}
+
+impl HsvTables {
+    fn get() -> &'static Self {
+        static TABLES: std::sync::OnceLock<HsvTables> = std::sync::OnceLock::new();
+        TABLES.get_or_init(Self::build)
+    }
+
+    /// The colour of `case` with max 255, min `255 − cr` and middle channel `255 − d`; the
+    /// cases follow [`rgb_to_hsv`]'s branches (R is the max, else G, else B) and, within each,
+    /// which of the two others is the min (ties go to the first named).
+    fn colour(case: usize, d: u8, cr: u8) -> [u8; 3] {
+        let (max, min, mid) = (255, 255 - cr, 255 - d);
+        match case {
+            0 => [max, mid, min], // R max, B min
+            1 => [max, min, mid], // R max, G min
+            2 => [min, max, mid], // G max, R min
+            3 => [mid, max, min], // G max, B min
+            4 => [min, mid, max], // B max, R min
+            _ => [mid, min, max], // B max, G min
+        }
+    }
+
+    /// The case and `d` of a colour whose max and min differ.
+    #[inline]
+    fn case_of([r, g, b]: [u8; 3], max: u8) -> (usize, u8) {
+        if r == max {
+            if b <= g {
+                (0, max - g)
+            } else {
+                (1, max - b)
+            }
+        } else if g == max {
+            if r <= b {
+                (2, max - b)
+            } else {
+                (3, max - r)
+            }
+        } else if r <= g {
+            (4, max - g)
+        } else {
+            (5, max - r)
+        }
+    }
+
+    fn build() -> Self {
+        let mut hue = vec![0u8; 6 * 256 * 256];
+        for case in 0..6 {
+            for cr in 1..=255u8 {
+                for d in 0..=cr {
+                    hue[(case * 256 + d as usize) * 256 + cr as usize] =
+                        rgb_to_hsv_exact(Self::colour(case, d, cr))[0];
+                }
+            }
+        }
+        let mut sat = vec![0u8; 256 * 256];
+        for max in 1..=255u8 {
+            for cr in 1..=max {
+                sat[cr as usize * 256 + max as usize] = rgb_to_hsv_exact([max, max - cr, max - cr])[1];
+            }
+        }
+        let mut sector = [0u8; 256];
+        let mut p = [0f64; 256];
+        let mut qt = vec![0f64; 256 * 256];
+        for h in 0..256 {
+            let h6 = h as f64 * 6.0 / 255.0;
+            let i = h6 as i32;
+            let f = (h6 - f64::from(i)) as f32;
+            sector[h] = (i % 6) as u8;
+            for s in 0..256 {
+                let fs = (s as f64 / 255.0) as f32;
+                p[s] = 1.0 - f64::from(fs);
+                qt[h * 256 + s] = if i % 2 == 0 {
+                    1.0 - f64::from(fs) * (1.0 - f64::from(f))
+                } else {
+                    1.0 - f64::from(fs * f)
+                };
+            }
+        }
+        Self { hue, sat, sector, p, qt }
+    }
+
+    /// `hsv_to_rgb(h + shift, s, v)` of `rgb_to_hsv(rgb)`, by table.
+    #[inline]
+    fn shift_hue(&self, rgb: [u8; 3], shift: u8) -> [u8; 3] {
+        let max = rgb[0].max(rgb[1]).max(rgb[2]);
+        let min = rgb[0].min(rgb[1]).min(rgb[2]);
+        if max == min {
+            return rgb; // S = 0: grey comes back as it was
+        }
+        let cr = max - min;
+        let (case, d) = Self::case_of(rgb, max);
+        let h = self.hue[(case * 256 + d as usize) * 256 + cr as usize].wrapping_add(shift) as usize;
+        let s = self.sat[cr as usize * 256 + max as usize] as usize;
+        let v = f64::from(max);
+        let p = clip8(round_nonnegative(v * self.p[s]));
+        let x = clip8(round_nonnegative(v * self.qt[h * 256 + s]));
+        match self.sector[h] {
+            0 => [max, x, p],
+            1 => [x, max, p],
+            2 => [p, max, x],
+            3 => [p, x, max],
+            4 => [x, p, max],
+            _ => [max, p, x],
+        }
+    }
+}
+
+/// [`rgb_to_hsv`] on an array.
+fn rgb_to_hsv_exact([r, g, b]: [u8; 3]) -> [u8; 3] {
+    rgb_to_hsv(r, g, b)
 }
 
 /// md4all's `RandomColorJitter` inner `color_jitter` with all four factors set: brightness,
@@ -250,6 +407,79 @@ mod tests {
         let mut px = [250, 7, 0];
         adjust_brightness(&mut px, 1.2);
         assert_eq!(px, [255, 8, 0]);
+    }
+
+    /// Pillow's HSV conversions written as the C reads, with libm's `fmod`, `floor` and
+    /// `round`: the reference the branch-and-truncate versions above must equal.
+    fn rgb_to_hsv_libm(r: u8, g: u8, b: u8) -> [u8; 3] {
+        let (maxc, minc) = (r.max(g).max(b), r.min(g).min(b));
+        if maxc == minc {
+            return [0, 0, maxc];
+        }
+        let cr = f32::from(maxc - minc);
+        let s = cr / f32::from(maxc);
+        let (rc, gc, bc) = (f32::from(maxc - r) / cr, f32::from(maxc - g) / cr, f32::from(maxc - b) / cr);
+        let h = if r == maxc {
+            bc - gc
+        } else if g == maxc {
+            (2.0 + f64::from(rc) - f64::from(bc)) as f32
+        } else {
+            (4.0 + f64::from(gc) - f64::from(rc)) as f32
+        };
+        let h = ((f64::from(h) / 6.0 + 1.0) % 1.0) as f32;
+        [clip8((f64::from(h) * 255.0) as i32), clip8((f64::from(s) * 255.0) as i32), maxc]
+    }
+
+    fn hsv_to_rgb_libm(h: u8, s: u8, v: u8) -> [u8; 3] {
+        if s == 0 {
+            return [v, v, v];
+        }
+        let h6 = f64::from(h) * 6.0 / 255.0;
+        let i = h6.floor() as i32;
+        let f = (h6 - f64::from(i)) as f32;
+        let fs = (f64::from(s) / 255.0) as f32;
+        let vf = f64::from(v);
+        let p = clip8((vf * (1.0 - f64::from(fs))).round() as i32);
+        let q = clip8((vf * (1.0 - f64::from(fs * f))).round() as i32);
+        let t = clip8((vf * (1.0 - f64::from(fs) * (1.0 - f64::from(f)))).round() as i32);
+        match i % 6 {
+            0 => [v, t, p],
+            1 => [q, v, p],
+            2 => [p, v, t],
+            3 => [p, q, v],
+            4 => [t, p, v],
+            _ => [v, p, q],
+        }
+    }
+
+    #[test]
+    fn hsv_conversions_equal_the_libm_formulas_on_every_colour() {
+        // All 2^24 inputs in release builds; every 7th (a stride coprime to 256) in debug ones.
+        let step = if cfg!(debug_assertions) { 7 } else { 1 };
+        for c in (0u32..1 << 24).step_by(step) {
+            let [a, b, d] = [(c >> 16) as u8, (c >> 8) as u8, c as u8];
+            assert_eq!(rgb_to_hsv(a, b, d), rgb_to_hsv_libm(a, b, d), "rgb {a} {b} {d}");
+            assert_eq!(hsv_to_rgb(a, b, d), hsv_to_rgb_libm(a, b, d), "hsv {a} {b} {d}");
+        }
+    }
+
+    #[test]
+    fn hue_tables_equal_the_two_conversions_on_every_colour() {
+        // All 2^24 colours in release builds, every 5th in debug ones; shifts of 0, ±12 (md4all's
+        // ±0.05 at its ends), 127 and 128 (±0.5), and one that wraps H past 255.
+        let t = HsvTables::get();
+        let step = if cfg!(debug_assertions) { 5 } else { 1 };
+        for shift in [0u8, 12, 244, 127, 128, 200] {
+            for c in (0u32..1 << 24).step_by(step) {
+                let rgb = [(c >> 16) as u8, (c >> 8) as u8, c as u8];
+                let [h, s, v] = rgb_to_hsv_libm(rgb[0], rgb[1], rgb[2]);
+                assert_eq!(
+                    t.shift_hue(rgb, shift),
+                    hsv_to_rgb_libm(h.wrapping_add(shift), s, v),
+                    "{rgb:?} {shift}"
+                );
+            }
+        }
     }
 
     #[test]
