@@ -6,6 +6,7 @@ normalized with md4all's nuScenes day statistics), with the same number of worke
 
     md4all-data bench --workers 2                      # renders data/bench-loader-900x1600 once
     python3 benches/loader_pytorch.py data/bench-loader-900x1600/train.jsonl --workers 2
+    python3 benches/loader_pytorch.py data/bench-loader-900x1600/train.jsonl --workers 2 --draft
 
 Needs torch and torchvision (an oracle for comparison, never a dependency of the toolkit).
 """
@@ -25,12 +26,13 @@ DAY_MEAN, DAY_STD = 0.4130, 0.2093
 
 
 class Triplets(Dataset):
-    def __init__(self, manifest, size, repeat):
+    def __init__(self, manifest, size, repeat, draft):
         self.root = os.path.dirname(manifest)
         with open(manifest) as f:
             self.samples = [json.loads(line) for line in f if line.strip()]
         self.h, self.w = size
         self.repeat = repeat
+        self.draft = draft
         self.jitter = T.ColorJitter(0.2, 0.2, 0.2, 0.05)
 
     def __len__(self):
@@ -40,7 +42,11 @@ class Triplets(Dataset):
         s = self.samples[i % len(self.samples)]
         frames = []
         for rel in (s["image"], s["prev"], s["next"]):
-            img = Image.open(os.path.join(self.root, rel)).convert("RGB")
+            img = Image.open(os.path.join(self.root, rel))
+            if self.draft:
+                # libjpeg's DCT scaling: the smallest of 1/1, 1/2, 1/4, 1/8 still >= the size.
+                img.draft("RGB", (self.w, self.h))
+            img = img.convert("RGB")
             frames.append(F.to_tensor(img.resize((self.w, self.h), Image.LANCZOS)))
         fn_idx, b, c, sat, h = T.ColorJitter.get_params(
             self.jitter.brightness, self.jitter.contrast, self.jitter.saturation, self.jitter.hue)
@@ -83,11 +89,13 @@ def main():
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--batches", type=int, default=12)
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--draft", action="store_true",
+                   help="decode JPEGs at a reduced DCT scale first (PIL's Image.draft)")
     a = p.parse_args()
     h, w = (int(v) for v in a.size.split("x"))
     n = sum(1 for line in open(a.manifest) if line.strip())
     repeat = -(-a.batch * (a.batches + 1) // n)
-    ds = Triplets(a.manifest, (h, w), repeat)
+    ds = Triplets(a.manifest, (h, w), repeat, a.draft)
     dl = DataLoader(ds, batch_size=a.batch, shuffle=True, drop_last=True, num_workers=a.workers,
                     persistent_workers=False)
     it = iter(dl)
@@ -101,7 +109,7 @@ def main():
     rss_self = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     rss_children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     print(json.dumps({
-        "pipeline": "pytorch DataLoader + PIL",
+        "pipeline": "pytorch DataLoader + PIL" + (" with Image.draft" if a.draft else ""),
         "torch": torch.__version__,
         "size": [h, w],
         "batch": a.batch,

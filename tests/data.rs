@@ -134,14 +134,23 @@ fn stats_and_bench_run_and_a_corrupt_image_is_named_or_skipped() {
             "--batches",
             "3",
         ];
-        args.extend_from_slice(extra);
+        args.extend_from_slice(if extra.is_empty() { &["--mode", "raw"] } else { extra });
         run("md4all-data", &args)
     };
-    let ok = bench(&[]);
+    // Every mode: raw, raw with the block mean, and the set prepared once as PNG and as JPEG.
+    let ok =
+        bench(&["--mode", "raw", "--mode", "raw-box", "--mode", "prepared-png", "--mode", "prepared-jpeg"]);
     assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
     let report: serde_json::Value = serde_json::from_slice(&ok.stdout).unwrap();
-    assert!(report["samples_per_second"].as_f64().unwrap() > 0.0);
-    assert_eq!(report["frames_per_sample"], 3);
+    let results = report["results"].as_array().unwrap();
+    let modes: Vec<&str> = results.iter().map(|r| r["mode"].as_str().unwrap()).collect();
+    assert_eq!(modes, ["raw", "raw-box", "prepared-png", "prepared-jpeg"]);
+    for r in results {
+        assert!(r["samples_per_second"].as_f64().unwrap() > 0.0, "{r}");
+        assert_eq!(r["frames_per_sample"], 3);
+    }
+    assert!(results[2]["prepared_files_written"].as_u64().unwrap() > 0, "{}", results[2]);
+    assert!(results[2]["manifest"].as_str().unwrap().contains("world-prepared-16x48-png"), "{}", results[2]);
 
     // A corrupt JPEG as one keyframe.
     let text = std::fs::read_to_string(&train).unwrap();
@@ -154,10 +163,10 @@ fn stats_and_bench_run_and_a_corrupt_image_is_named_or_skipped() {
     assert_eq!(failed.status.code(), Some(1));
     let err = String::from_utf8_lossy(&failed.stderr);
     assert!(err.contains("broken.jpg") && err.contains("cannot read image"), "{err}");
-    let skipped = bench(&["--skip-bad"]);
+    let skipped = bench(&["--skip-bad", "--mode", "raw"]);
     assert!(skipped.status.success(), "{}", String::from_utf8_lossy(&skipped.stderr));
     let report: serde_json::Value = serde_json::from_slice(&skipped.stdout).unwrap();
-    assert!(report["skipped"].as_u64().unwrap() >= 1, "{report}");
+    assert!(report["results"][0]["skipped"].as_u64().unwrap() >= 1, "{report}");
 }
 
 #[test]

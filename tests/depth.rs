@@ -23,6 +23,30 @@ fn train_eval_table_predict_export_from_the_command_line() {
     );
     let v: serde_json::Value = serde_json::from_str(&report).unwrap();
     assert_eq!(v["steps_done"], 2, "{report}");
+    // The bench on the training loader: each timed step's wait for its batch is reported.
+    let bench = run_ok(
+        "md4all-depth",
+        &[
+            "bench",
+            "--preset",
+            "tiny",
+            "--size",
+            "64x96",
+            "--batch",
+            "2",
+            "--steps",
+            "3",
+            "--manifest",
+            &train,
+        ],
+    );
+    let b: serde_json::Value = serde_json::from_str(&bench).unwrap();
+    let waits = b["data_wait_s_all"].as_array().unwrap();
+    assert_eq!(waits.len(), 3, "{bench}");
+    assert!(waits.iter().all(|w| w.as_f64().unwrap() >= 0.0), "{bench}");
+    let share = b["data_wait_share"].as_f64().unwrap();
+    assert!((0.0..1.0).contains(&share) && b["samples_per_s_with_data"].as_f64().unwrap() > 0.0, "{bench}");
+    assert_eq!(b["data"].as_str(), Some(train.as_str()));
     let table = run_ok("md4all-depth", &["eval", "--run", &d("base"), "--manifest", &d("world/test.jsonl")]);
     for c in
         ["| all |", "| day-clear |", "| night |", "| day-rain |", "| night-rain |", "| fog |", "| snow |"]

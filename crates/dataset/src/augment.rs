@@ -3,7 +3,7 @@
 //! Images are planar f32 RGB in [0, 1] (`[3, H, W]`, the layout tensors take). Colour jitter
 //! follows torchvision's tensor definitions (`transforms/_functional_tensor.py`): one parameter
 //! set and one order of the four operations per sample, shared by all its frames.
-use crate::rng::SampleRng;
+use crate::rng::{SampleRng, StreamRng};
 use fast_image_resize as fr;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -24,10 +24,12 @@ impl Planar {
     pub fn from_rgb8(width: u32, height: u32, rgb: &[u8]) -> Self {
         let n = (width * height) as usize;
         let mut data = vec![0.0f32; 3 * n];
-        for (i, px) in rgb.chunks_exact(3).enumerate() {
-            data[i] = px[0] as f32 / 255.0;
-            data[n + i] = px[1] as f32 / 255.0;
-            data[2 * n + i] = px[2] as f32 / 255.0;
+        let (r, rest) = data.split_at_mut(n);
+        let (g, b) = rest.split_at_mut(n);
+        for (((px, r), g), b) in rgb.chunks_exact(3).zip(r).zip(g).zip(b) {
+            *r = px[0] as f32 / 255.0;
+            *g = px[1] as f32 / 255.0;
+            *b = px[2] as f32 / 255.0;
         }
         Self { width, height, data }
     }
@@ -48,9 +50,14 @@ impl Planar {
     /// comes back exactly.
     pub fn to_rgb8(&self) -> Vec<u8> {
         let n = self.plane();
-        (0..n)
-            .flat_map(|i| [0, 1, 2].map(|c| (self.data[c * n + i] * 255.0).round().clamp(0.0, 255.0) as u8))
-            .collect()
+        let (r, g, b) = (&self.data[..n], &self.data[n..2 * n], &self.data[2 * n..3 * n]);
+        let mut out = vec![0u8; 3 * n];
+        for (((px, r), g), b) in out.chunks_exact_mut(3).zip(r).zip(g).zip(b) {
+            px[0] = to_level(*r);
+            px[1] = to_level(*g);
+            px[2] = to_level(*b);
+        }
+        out
     }
 
     /// Replaces the pixels by interleaved 8-bit RGB of the same size (x/255, as `to_tensor`).
@@ -182,6 +189,111 @@ pub enum LoadError {
 /// Decodes an image, crops it and resizes it to `width`×`height` with a Lanczos-3 filter;
 /// returns it with its source size.
 pub fn load(path: &Path, crop: &Crop, width: u32, height: u32) -> Result<(Planar, (u32, u32)), LoadError> {
+    load_with(path, crop, width, height, Reduction::None)
+}
+
+/// [`load`] with a choice of [`Reduction`].
+pub fn load_with(
+    path: &Path,
+    crop: &Crop,
+    width: u32,
+    height: u32,
+    reduction: Reduction,
+) -> Result<(Planar, (u32, u32)), LoadError> {
+    let (img, source) = load_rgb8_with(path, crop, width, height, reduction)?;
+    Ok((Planar::from_rgb8(width, height, img.as_raw()), source))
+}
+
+/// [`load`]'s pixels as 8-bit RGB, before they become floats (what `md4all-data prepare` writes).
+pub fn load_rgb8(
+    path: &Path,
+    crop: &Crop,
+    width: u32,
+    height: u32,
+) -> Result<(image::RgbImage, (u32, u32)), LoadError> {
+    load_rgb8_with(path, crop, width, height, Reduction::None)
+}
+
+/// How a decoded image reaches the network size.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Reduction {
+    /// One Lanczos-3 resize from the decoded size (md4all's one PIL resize).
+    #[default]
+    None,
+    /// First the mean of f×f pixel blocks, with the largest f of 2, 4, 8 that keeps the crop at
+    /// least the network size, then the Lanczos-3 resize: what a JPEG decoder's DCT scaling gives
+    /// (libjpeg's 1/f output is close to the block mean), at a quarter or less of the resize's
+    /// cost. docs/design/data.md §4.8 measures both.
+    Box,
+}
+
+/// The block size of [`Reduction::Box`] for a `rect` (`left, top, width, height`) brought to
+/// `width`×`height`: 8, 4, 2 or 1.
+pub fn box_factor(rect: (u32, u32, u32, u32), width: u32, height: u32) -> u32 {
+    [8, 4, 2].into_iter().find(|f| rect.2 / f >= width && rect.3 / f >= height).unwrap_or(1)
+}
+
+/// The mean of `f`×`f` blocks of `img` (a last partial row or column of blocks is dropped),
+/// rounded half up.
+pub fn box_reduce(img: &image::RgbImage, f: u32) -> image::RgbImage {
+    let (w, h) = img.dimensions();
+    let (ow, oh) = (w / f, h / f);
+    let src = img.as_raw();
+    assert!(f.is_power_of_two(), "box_reduce takes a block size of 1, 2, 4 or 8, not {f}");
+    // n = f² is a power of two: the rounded mean is a shift, not a division per value.
+    let (f, n) = (f as usize, f * f);
+    let shift = n.trailing_zeros();
+    let (stride, used) = (w as usize * 3, ow as usize * f * 3);
+    let mut out = vec![0u8; ow as usize * oh as usize * 3];
+    // Column sums of f rows first (a straight, vectorizable add over the row), then the sums of
+    // f neighbouring columns.
+    if f == 2 {
+        // The common case (nuScenes' 1600×900 to 576×320), written out: four values per output.
+        for (y, row) in out.chunks_exact_mut(ow as usize * 3).enumerate() {
+            let (a, b) = (&src[2 * y * stride..][..used], &src[(2 * y + 1) * stride..][..used]);
+            for ((o, a), b) in row.chunks_exact_mut(3).zip(a.chunks_exact(6)).zip(b.chunks_exact(6)) {
+                for c in 0..3 {
+                    let sum = u16::from(a[c]) + u16::from(a[c + 3]) + u16::from(b[c]) + u16::from(b[c + 3]);
+                    o[c] = ((sum + 2) >> 2) as u8;
+                }
+            }
+        }
+        return image::RgbImage::from_raw(ow, oh, out).expect("the reduced buffer matches its size");
+    }
+    let mut cols = vec![0u16; used];
+    for (y, row) in out.chunks_exact_mut(ow as usize * 3).enumerate() {
+        for (c, &v) in cols.iter_mut().zip(&src[y * f * stride..][..used]) {
+            *c = u16::from(v);
+        }
+        for r in 1..f {
+            for (c, &v) in cols.iter_mut().zip(&src[(y * f + r) * stride..][..used]) {
+                *c += u16::from(v);
+            }
+        }
+        for (o, block) in row.chunks_exact_mut(3).zip(cols.chunks_exact(3 * f)) {
+            let mut sum = [0u32; 3];
+            for px in block.chunks_exact(3) {
+                sum[0] += u32::from(px[0]);
+                sum[1] += u32::from(px[1]);
+                sum[2] += u32::from(px[2]);
+            }
+            for (o, s) in o.iter_mut().zip(sum) {
+                *o = ((s + n / 2) >> shift) as u8;
+            }
+        }
+    }
+    image::RgbImage::from_raw(ow, oh, out).expect("the reduced buffer matches its size")
+}
+
+/// [`load_rgb8`] with a choice of [`Reduction`].
+pub fn load_rgb8_with(
+    path: &Path,
+    crop: &Crop,
+    width: u32,
+    height: u32,
+    reduction: Reduction,
+) -> Result<(image::RgbImage, (u32, u32)), LoadError> {
     let decode = |cause: String| LoadError::Decode { path: path.display().to_string(), cause };
     let img = image::ImageReader::open(path)
         .map_err(|e| decode(e.to_string()))?
@@ -193,11 +305,25 @@ pub fn load(path: &Path, crop: &Crop, width: u32, height: u32) -> Result<(Planar
     let (sw, sh) = img.dimensions();
     let rect = crop.rect(sw, sh);
     if rect == (0, 0, sw, sh) && (sw, sh) == (width, height) {
-        return Ok((Planar::from_rgb8(width, height, img.as_raw()), (sw, sh)));
+        return Ok((img, (sw, sh)));
     }
-    let resized = crop_resize_rgb(img, rect, width, height)
-        .map_err(|cause| LoadError::Resize { path: path.display().to_string(), cause })?;
-    Ok((Planar::from_rgb8(width, height, resized.as_raw()), (sw, sh)))
+    let f = match reduction {
+        Reduction::None => 1,
+        Reduction::Box => box_factor(rect, width, height),
+    };
+    let resize = |img, rect| {
+        crop_resize_rgb_f(img, rect, width, height)
+            .map_err(|cause| LoadError::Resize { path: path.display().to_string(), cause })
+    };
+    let resized = if f == 1 {
+        let (l, t, w, h) = rect;
+        resize(img, (l as f64, t as f64, w as f64, h as f64))?
+    } else {
+        let fl = f as f64;
+        let (l, t, w, h) = rect;
+        resize(box_reduce(&img, f), (l as f64 / fl, t as f64 / fl, w as f64 / fl, h as f64 / fl))?
+    };
+    Ok((resized, (sw, sh)))
 }
 
 /// Cuts `rect` (`left, top, width, height`) out of `img` and resizes it to `width`×`height`
@@ -208,15 +334,79 @@ pub fn crop_resize_rgb(
     width: u32,
     height: u32,
 ) -> Result<image::RgbImage, String> {
+    crop_resize_rgb_f(img, (rect.0 as f64, rect.1 as f64, rect.2 as f64, rect.3 as f64), width, height)
+}
+
+/// [`crop_resize_rgb`] with a rectangle in fractional pixels (a crop of a box-reduced image).
+fn crop_resize_rgb_f(
+    img: image::RgbImage,
+    rect: (f64, f64, f64, f64),
+    width: u32,
+    height: u32,
+) -> Result<image::RgbImage, String> {
     let (sw, sh) = img.dimensions();
     let src = fr::images::Image::from_vec_u8(sw, sh, img.into_raw(), fr::PixelType::U8x3)
         .map_err(|e| e.to_string())?;
     let mut dst = fr::images::Image::new(width, height, fr::PixelType::U8x3);
     let options = fr::ResizeOptions::new()
         .resize_alg(fr::ResizeAlg::Convolution(fr::FilterType::Lanczos3))
-        .crop(rect.0 as f64, rect.1 as f64, rect.2 as f64, rect.3 as f64);
+        .crop(rect.0, rect.1, rect.2.min(sw as f64 - rect.0), rect.3.min(sh as f64 - rect.1));
     fr::Resizer::new().resize(&src, &mut dst, &options).map_err(|e| e.to_string())?;
     Ok(image::RgbImage::from_raw(width, height, dst.into_vec()).expect("the resizer fills its buffer"))
+}
+
+/// `(v · 255).round().clamp(0, 255) as u8` (half away from zero, NaN → 0), without the libm
+/// `roundf` call that x86-64's baseline instruction set needs: the truncation and the exact
+/// difference `x − trunc(x)` (Sterbenz) give the same level for every `f32`.
+#[inline]
+fn to_level(v: f32) -> u8 {
+    let x = v * 255.0;
+    if x.is_nan() || x <= 0.0 {
+        return 0;
+    }
+    let t = x as i32; // truncates; saturates above i32::MAX
+    let up = (x - t as f32 >= 0.5) as i32;
+    t.saturating_add(up).min(255) as u8
+}
+
+/// The colour jitter (if any) and then the noise `field` (if any) on one image, by
+/// `arithmetic`: [`Jitter::apply_with`] followed by [`add_noise_with`], with the 8-bit path
+/// converting the image once instead of twice.
+pub fn jitter_then_noise(
+    img: &mut Planar,
+    jitter: Option<&Jitter>,
+    field: Option<&[f32]>,
+    arithmetic: PixelArithmetic,
+) {
+    match arithmetic {
+        PixelArithmetic::Float => {
+            if let Some(j) = jitter {
+                j.apply(img);
+            }
+            if let Some(f) = field {
+                add_noise(img, f);
+            }
+        }
+        PixelArithmetic::Pil8 => {
+            if jitter.is_none() && field.is_none() {
+                return;
+            }
+            let mut rgb = img.to_rgb8();
+            jitter_then_noise_rgb8(&mut rgb, jitter, field);
+            img.set_rgb8(&rgb);
+        }
+    }
+}
+
+/// [`jitter_then_noise`] with [`PixelArithmetic::Pil8`] on interleaved 8-bit RGB; the noise
+/// `field` is planar, as [`crate::pil::add_noise_truncating`] takes it.
+pub fn jitter_then_noise_rgb8(rgb: &mut [u8], jitter: Option<&Jitter>, field: Option<&[f32]>) {
+    if let Some(j) = jitter {
+        j.apply_rgb8(rgb);
+    }
+    if let Some(f) = field {
+        crate::pil::add_noise_truncating(rgb, f);
+    }
 }
 
 /// The order of the four jitter operations.
@@ -311,15 +501,20 @@ impl Jitter {
             return self.apply(img);
         }
         let mut rgb = img.to_rgb8();
+        self.apply_rgb8(&mut rgb);
+        img.set_rgb8(&rgb);
+    }
+
+    /// The 8-bit (PIL) jitter on interleaved RGB.
+    pub fn apply_rgb8(&self, rgb: &mut [u8]) {
         for op in self.order {
             match op {
-                0 => crate::pil::adjust_brightness(&mut rgb, self.brightness),
-                1 => crate::pil::adjust_contrast(&mut rgb, self.contrast),
-                2 => crate::pil::adjust_saturation(&mut rgb, self.saturation),
-                _ => crate::pil::adjust_hue(&mut rgb, self.hue),
+                0 => crate::pil::adjust_brightness(rgb, self.brightness),
+                1 => crate::pil::adjust_contrast(rgb, self.contrast),
+                2 => crate::pil::adjust_saturation(rgb, self.saturation),
+                _ => crate::pil::adjust_hue(rgb, self.hue),
             }
         }
-        img.set_rgb8(&rgb);
     }
 }
 
@@ -430,13 +625,23 @@ impl Default for NoiseConfig {
 }
 
 /// A noise field for one frame (`len` values), added to every input copy of that frame.
+///
+/// One draw of `rng` seeds a [`StreamRng`] that gives the field's values; normals come from
+/// the ziggurat method (`rand_distr`'s `StandardNormal`), about one 64-bit draw each. md4all's
+/// `torch.randn` values cannot be reproduced by any other generator, so only the distribution
+/// is md4all's (docs/design/data.md §4.3).
 pub fn noise_field(kind: NoiseKind, len: usize, rng: &mut SampleRng) -> Vec<f32> {
-    (0..len)
-        .map(|_| match kind {
-            NoiseKind::Uniform => rng.range(0.005, 0.05) as f32,
-            NoiseKind::Gaussian => (0.005 + 0.045 * rng.normal()) as f32,
-        })
-        .collect()
+    use rand_distr::Distribution;
+    let mut stream = StreamRng::new(rng.next_u64());
+    match kind {
+        NoiseKind::Uniform => (0..len).map(|_| (0.005 + 0.045 * stream.uniform()) as f32).collect(),
+        NoiseKind::Gaussian => (0..len)
+            .map(|_| {
+                let n: f64 = rand_distr::StandardNormal.sample(&mut stream);
+                (0.005 + 0.045 * n) as f32
+            })
+            .collect(),
+    }
 }
 
 /// Adds a noise field and clamps to [0, 1].
@@ -473,6 +678,85 @@ mod tests {
         assert_eq!(flip_intrinsics([2.0, 2.0, 1.0, 0.5], 4), [2.0, 2.0, 2.0, 0.5]);
         // The centre of a symmetric camera, (W − 1)/2, stays put.
         assert_eq!(flip_intrinsics([2.0, 2.0, 1.5, 0.5], 4)[2], 1.5);
+    }
+
+    #[test]
+    fn box_reduction_averages_blocks_and_picks_the_largest_factor_that_fits() {
+        // 5×2 pixels: the 2×2 blocks of columns 0–1 and 2–3; column 4 is dropped.
+        let px: Vec<u8> = [[0, 10, 20], [2, 10, 21], [4, 0, 0], [6, 0, 1], [99, 99, 99]]
+            .iter()
+            .chain(&[[1, 10, 20], [1, 11, 20], [4, 0, 255], [6, 1, 255], [99, 99, 99]])
+            .flatten()
+            .copied()
+            .collect();
+        let img = image::RgbImage::from_raw(5, 2, px).unwrap();
+        let half = box_reduce(&img, 2);
+        assert_eq!(half.dimensions(), (2, 1));
+        // (0+2+1+1)/4 = 1, (10+10+10+11)/4 = 10.25 → 10, (20+21+20+20)/4 = 20.25 → 20;
+        // (4+6+4+6)/4 = 5, (0+0+0+1)/4 → 0, (0+1+255+255)/4 = 127.75 → 128 (half up).
+        assert_eq!(half.as_raw(), &[1, 10, 20, 5, 0, 128]);
+        assert_eq!(box_factor((0, 0, 1600, 900), 576, 320), 2);
+        assert_eq!(box_factor((0, 0, 1280, 768), 544, 320), 2);
+        assert_eq!(box_factor((0, 0, 1600, 900), 192, 108), 8);
+        assert_eq!(box_factor((0, 0, 1600, 900), 201, 112), 4);
+        assert_eq!(box_factor((0, 0, 1000, 600), 576, 320), 1);
+    }
+
+    #[test]
+    fn box_reduction_equals_the_plain_block_mean_for_every_factor() {
+        let mut rng = SampleRng::new(5, 0, 0, Purpose::Noise);
+        let img =
+            image::RgbImage::from_fn(37, 21, |_, _| image::Rgb([0; 3].map(|_: u8| rng.below(256) as u8)));
+        for f in [2u32, 4, 8] {
+            let got = box_reduce(&img, f);
+            assert_eq!(got.dimensions(), (37 / f, 21 / f));
+            for (x, y, px) in got.enumerate_pixels() {
+                for c in 0..3 {
+                    let sum: u32 =
+                        (0..f * f).map(|k| img.get_pixel(x * f + k % f, y * f + k / f)[c] as u32).sum();
+                    assert_eq!(px[c] as u32, (sum + f * f / 2) / (f * f), "f {f} at ({x}, {y}) channel {c}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn box_reduction_stays_within_two_levels_of_one_resize_on_average() {
+        // A smooth picture with edges, 4× the network size: both paths see the same scene.
+        let (w, h) = (384u32, 128u32);
+        let img = image::RgbImage::from_fn(w, h, |x, y| {
+            let edge = if (x / 37 + y / 23) % 2 == 0 { 60 } else { 0 };
+            image::Rgb([(x * 255 / w) as u8, (y * 255 / h) as u8 / 2 + edge, ((x + y) % 256) as u8 / 2])
+        });
+        let dir = std::env::temp_dir().join(format!("md4all-box-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("frame.png");
+        img.save(&path).unwrap();
+        let crop = Crop { bottom: 0.25, ..Crop::default() };
+        let full = load_rgb8_with(&path, &crop, 96, 24, Reduction::None).unwrap().0;
+        let boxed = load_rgb8_with(&path, &crop, 96, 24, Reduction::Box).unwrap().0;
+        std::fs::remove_dir_all(&dir).unwrap();
+        let d: Vec<i32> =
+            full.as_raw().iter().zip(boxed.as_raw()).map(|(a, b)| (*a as i32 - *b as i32).abs()).collect();
+        let mean = d.iter().sum::<i32>() as f64 / d.len() as f64;
+        assert!(mean < 2.0 && mean > 0.0, "mean |d| {mean}");
+        assert!(*d.iter().max().unwrap() <= 64, "max |d| {}", d.iter().max().unwrap());
+    }
+
+    #[test]
+    fn levels_round_as_f32_round_does() {
+        let reference = |v: f32| (v * 255.0).round().clamp(0.0, 255.0) as u8;
+        let mut v = -2.0f32;
+        while v < 2.0 {
+            assert_eq!(to_level(v), reference(v), "{v}");
+            v = f32::from_bits(v.to_bits() + if v < 0.0 { -1i32 as u32 } else { 1 }).max(v + 1e-7);
+        }
+        for v in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 1e30, -1e30, 0.5 / 255.0, 254.5 / 255.0, -0.0] {
+            assert_eq!(to_level(v), reference(v), "{v}");
+        }
+        for level in 0..=255u8 {
+            assert_eq!(to_level(level as f32 / 255.0), level);
+        }
     }
 
     #[test]
@@ -514,6 +798,21 @@ mod tests {
         let gm = g.iter().map(|&x| x as f64).sum::<f64>() / g.len() as f64;
         let gs = (g.iter().map(|&x| (x as f64 - gm).powi(2)).sum::<f64>() / g.len() as f64).sqrt();
         assert!((gm - 0.005).abs() < 1e-3 && (gs - 0.045).abs() < 1e-3, "{gm} {gs}");
+        // The tails of N(0.005, 0.045²): P(|z| > k) for k = 1, 2, 3 is 0.3173, 0.0455, 0.0027
+        // (binomial standard errors at 200 000 draws: 0.0010, 0.0005, 0.0001).
+        let z: Vec<f64> = noise_field(NoiseKind::Gaussian, 200_000, &mut rng)
+            .iter()
+            .map(|&x| (x as f64 - 0.005) / 0.045)
+            .collect();
+        for (k, p) in [(1.0, 0.3173), (2.0, 0.0455), (3.0, 0.0027)] {
+            let share = z.iter().filter(|v| v.abs() > k).count() as f64 / z.len() as f64;
+            assert!(
+                (share - p).abs() < 5.0 * (p * (1.0 - p) / z.len() as f64).sqrt(),
+                "P(|z| > {k}) = {share}"
+            );
+        }
+        let above = z.iter().filter(|&&v| v > 0.0).count() as f64 / z.len() as f64;
+        assert!((above - 0.5).abs() < 0.006, "P(z > 0) = {above}");
         let mut img = Planar { width: 2, height: 1, data: vec![0.99, 0.0, 0.5, 0.5, 0.2, 0.2] };
         add_noise(&mut img, &[0.04, -0.01, 0.01, 0.0, 0.0, 0.0]);
         assert_eq!(img.data[..3], [1.0, 0.0, 0.51]);

@@ -1,6 +1,7 @@
 //! `md4all-data check`: validates a manifest line by line — every file exists and decodes,
 //! sizes match, neighbours resolve, depth maps are 16-bit and hold valid depths, the numbers
-//! are sane — and reports each bad line with its number.
+//! are sane — and reports each bad line with its number. In a prepared set (`prepare.json`
+//! beside the manifest) every translation and depth map must be at the images' size too.
 use crate::manifest::{Manifest, ManifestError, Sample};
 use rayon::prelude::*;
 use serde::Serialize;
@@ -38,7 +39,9 @@ fn image_size(path: &Path) -> Result<(u32, u32), String> {
     Ok((img.width(), img.height()))
 }
 
-fn check_sample(root: &Path, s: &Sample) -> Vec<String> {
+/// `prepared`: the manifest is a prepared set (`md4all-data prepare`), whose translations and
+/// ground truth are all at the images' size.
+fn check_sample(root: &Path, s: &Sample, prepared: bool) -> Vec<String> {
     let mut problems = Vec::new();
     let [fx, fy, cx, cy] = s.intrinsics;
     if !(fx > 0.0 && fy > 0.0 && fx.is_finite() && fy.is_finite()) {
@@ -90,6 +93,14 @@ fn check_sample(root: &Path, s: &Sample) -> Vec<String> {
                 problems.push(format!("translations.{c}: {} does not exist ({e})", path.display()))
             }
             Err(e) => problems.push(format!("translations.{c}: {} {e}", path.display())),
+            Ok(size) if prepared && size != expect => problems.push(format!(
+                "translations.{c}: {} is {}×{}, the prepared set's images are {}×{}",
+                path.display(),
+                size.0,
+                size.1,
+                expect.0,
+                expect.1
+            )),
             Ok(_) => {}
         }
     }
@@ -104,6 +115,12 @@ fn check_sample(root: &Path, s: &Sample) -> Vec<String> {
             Err(e) => problems.push(format!("{field}: {} {e}", path.display())),
             // Ground truth may keep the camera's native size while the image is resized (md4all
             // evaluates nuScenes at 1600×900): it must show the same view, so the same shape.
+            Ok((w, h, _)) if prepared && (w, h) != expect => problems.push(format!(
+                "{field}: {} is {w}×{h}, the prepared set's images are {}×{}",
+                path.display(),
+                expect.0,
+                expect.1
+            )),
             Ok((w, h, _)) if !same_view((w, h), expect) => problems.push(format!(
                 "{field}: {} is {w}×{h}, which is not the view of the {}×{} image (aspect ratios differ by more \
                  than {:.0} %)",
@@ -135,6 +152,10 @@ fn same_view(depth: (u32, u32), image: (u32, u32)) -> bool {
 pub fn check(path: &Path) -> Result<Report, ManifestError> {
     let (samples, bad) = Manifest::read_numbered(path)?;
     let root = path.parent().unwrap_or(Path::new("."));
+    // An unreadable prepare.json is reported as a problem of the set (line 0), which is then
+    // checked as a prepared one.
+    let settings = crate::prepare::Settings::of_manifest(path);
+    let prepared = !matches!(settings, Ok(None));
     let mut problems: Vec<Problem> = bad
         .into_iter()
         .map(|b| Problem { line: b.line, id: None, what: format!("does not parse: {}", b.cause) })
@@ -142,7 +163,7 @@ pub fn check(path: &Path) -> Result<Report, ManifestError> {
     let per_sample: Vec<Vec<Problem>> = samples
         .par_iter()
         .map(|(line, s)| {
-            check_sample(root, s)
+            check_sample(root, s, prepared)
                 .into_iter()
                 .map(|what| Problem { line: *line, id: Some(s.id.clone()), what })
                 .collect()
@@ -152,6 +173,9 @@ pub fn check(path: &Path) -> Result<Report, ManifestError> {
     problems.extend(per_sample.into_iter().flatten());
     problems.sort_by_key(|p| p.line);
     let lines = samples.len() + problems.iter().filter(|p| p.id.is_none()).count();
+    if let Err(e) = settings {
+        problems.insert(0, Problem { line: 0, id: None, what: format!("{e:#}") });
+    }
     Ok(Report {
         manifest: path.display().to_string(),
         lines,

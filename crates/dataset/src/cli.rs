@@ -29,6 +29,9 @@ pub enum Command {
     Stats(StatsArgs),
     /// Loader throughput (samples/s) and peak memory, as JSON.
     Bench(BenchArgs),
+    /// A training set resized once to the network size (frames, translations, ground truth),
+    /// with its manifest: read many times without decoding full-size images.
+    Prepare(PrepareArgs),
     /// Manifests of a real dataset: nuscenes, robotcar, bdd100k or folder.
     #[command(subcommand)]
     Manifest(ManifestCommand),
@@ -228,6 +231,50 @@ pub struct BenchArgs {
     /// Skip samples whose files fail to load, and report how many.
     #[arg(long)]
     pub skip_bad: bool,
+    /// What to time (repeatable; default all): raw (full-size images, one resize), raw-box
+    /// (a block mean before the resize), prepared-png, prepared-jpeg (the set prepared once at
+    /// --size, into a folder beside the manifest's).
+    #[arg(long, value_enum)]
+    pub mode: Vec<BenchMode>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BenchMode {
+    Raw,
+    RawBox,
+    PreparedPng,
+    PreparedJpeg,
+}
+
+#[derive(Debug, Clone, clap::Args, Serialize)]
+pub struct PrepareArgs {
+    /// The training manifest (with its translations attached, as the trainer reads it).
+    pub manifest: PathBuf,
+    /// Network size HxW (md4all nuScenes: 320x576).
+    #[arg(long)]
+    pub size: Size,
+    /// Output folder, outside the manifest's folder; an earlier run with the same settings is
+    /// resumed.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Cut away before resizing, as the trainer would (`none` or e.g. `bottom=0.2`).
+    #[arg(long, default_value = "none", value_parser = crate::augment::Crop::parse)]
+    #[serde(skip)]
+    pub crop: crate::augment::Crop,
+    /// How the intrinsics follow the crop and resize (the trainer's setting).
+    #[arg(long, value_enum, default_value = "md4all")]
+    pub intrinsics_scaling: crate::augment::IntrinsicsScaling,
+    /// png (lossless: the raw set's batches exactly) or jpeg (smaller, faster to decode).
+    #[arg(long, value_enum, default_value = "png")]
+    pub format: crate::prepare::ImageFormat,
+    /// JPEG quality.
+    #[arg(long, default_value_t = 95)]
+    pub quality: u8,
+    /// Prepare every N-th file from the I-th (0-based), e.g. one task of a job array.
+    #[arg(long, default_value = "0/1", value_parser = crate::prepare::parse_shard)]
+    #[serde(skip)]
+    pub shard: (usize, usize),
 }
 
 #[derive(Debug, Clone, clap::Args, Serialize)]

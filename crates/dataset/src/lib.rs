@@ -14,6 +14,7 @@
 //! - [`stats`]: `md4all-data stats`, the daytime normalization statistics;
 //! - [`rng`]: counter-based randomness, fixed by seed, epoch, sample and purpose;
 //! - [`loader`]: parallel loading into `tch` batches;
+//! - [`prepare`]: `md4all-data prepare`, a training set resized once to the network size;
 //! - [`real`]: readers of nuScenes, Oxford RobotCar, BDD100K and plain folders;
 //! - [`folder`]: plain folders of images as manifests of one condition;
 //! - [`export`]: the synthetic world written in real datasets' on-disk formats (the readers'
@@ -31,6 +32,7 @@ pub mod merge;
 pub mod mix;
 pub mod normalize;
 pub mod pil;
+pub mod prepare;
 pub mod real;
 pub mod rng;
 pub mod stats;

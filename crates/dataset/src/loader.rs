@@ -16,6 +16,7 @@
 //!   `depth` `[B, 1, H, W]` (sparse ground truth at the network size, 0 = invalid) when asked.
 use crate::augment::{
     self, Crop, IntrinsicsScaling, Jitter, JitterConfig, LoadError, NoiseConfig, PixelArithmetic, Planar,
+    Reduction,
 };
 use crate::manifest::{Manifest, Sample};
 use crate::mix::Mixer;
@@ -76,6 +77,10 @@ pub struct LoaderConfig {
     /// threads for the cores (idle rayon workers spin, and OpenMP's barriers then wait on them).
     #[serde(default)]
     pub workers: usize,
+    /// How frames and translations reach the network size: one Lanczos-3 resize (md4all), or a
+    /// block mean first (faster; within a level or two of it, docs/design/data.md §4.8).
+    #[serde(default)]
+    pub reduction: Reduction,
 }
 
 impl LoaderConfig {
@@ -111,6 +116,7 @@ impl Default for LoaderConfig {
             skip_bad: false,
             random_crop: None,
             workers: 0,
+            reduction: Reduction::None,
         }
     }
 }
@@ -155,6 +161,41 @@ pub struct Batch {
 }
 
 impl Batch {
+    /// The batch with its tensors on `device`. To a GPU the host tensors are first pinned
+    /// (page-locked) and copied with `non_blocking`, so the call returns before the copy ends and
+    /// the copy runs in the stream's order, ahead of the kernels that use it (a trainer stages
+    /// the next batch this way while it steps on the current one). On the CPU the tensors are the
+    /// same ones (no copy): one code path for both.
+    pub fn to_device(&self, device: tch::Device) -> Batch {
+        let move_ = |t: &Tensor| {
+            if t.device() == device {
+                return t.shallow_clone();
+            }
+            let host = if device.is_cuda() && t.device() == tch::Device::Cpu {
+                t.pin_memory(device)
+            } else {
+                t.shallow_clone()
+            };
+            host.to_device_(device, host.kind(), true, false)
+        };
+        Batch {
+            epoch: self.epoch,
+            batch: self.batch,
+            ids: self.ids.clone(),
+            color: self.color.iter().map(move_).collect(),
+            depth_input: move_(&self.depth_input),
+            pose_inputs: self.pose_inputs.iter().map(move_).collect(),
+            teacher_input: move_(&self.teacher_input),
+            intrinsics: move_(&self.intrinsics),
+            translation: move_(&self.translation),
+            depth: self.depth.as_ref().map(move_),
+            condition: self.condition.clone(),
+            depth_condition: self.depth_condition.clone(),
+            translated: self.translated.clone(),
+            flipped: self.flipped.clone(),
+        }
+    }
+
     pub fn len(&self) -> usize {
         self.ids.len()
     }
@@ -176,7 +217,7 @@ pub enum LoaderError {
 /// `depth_size` and covers the same view as the `image_size` image that `rect` is given in (a
 /// real dataset's ground truth may stay at the camera's native size while its images are resized:
 /// md4all evaluates nuScenes at 1600×900 and RobotCar at 1280×768).
-fn transform_sparse_depth(
+pub(crate) fn transform_sparse_depth(
     depth: &[f32],
     depth_size: (u32, u32),
     image_size: (u32, u32),
@@ -345,7 +386,7 @@ fn load_item(
     let crop_at = crop_offsets(cfg, seed, epoch, entry);
     if let Some((left, top)) = crop_at {
         for f in &mut frames {
-            *f = f.crop(left, top, ow, oh);
+            *f = image::imageops::crop_imm(f, left, top, ow, oh).to_image();
         }
         intrinsics[2] -= left as f64;
         intrinsics[3] -= top as f64;
@@ -353,16 +394,19 @@ fn load_item(
     // The mixer: a translation as the depth input, label = its target condition.
     let available: Vec<Condition> = s.translations.keys().copied().collect();
     let translated = cfg.mix.and_then(|m| m.draw(seed, epoch, entry as u64, &available));
-    let mut depth_input = match translated {
-        Some(c) => load_translation(manifest, cfg, s, c, source)?,
-        None => frames[0].clone(),
+    let translation = match translated {
+        Some(c) => {
+            let t = load_translation(manifest, cfg, s, c, source)?;
+            Some(match crop_at {
+                Some((left, top)) => image::imageops::crop_imm(&t, left, top, ow, oh).to_image(),
+                None => t,
+            })
+        }
+        None => None,
     };
-    if let (Some((left, top)), Some(_)) = (crop_at, translated) {
-        depth_input = depth_input.crop(left, top, ow, oh);
-    }
+    let (depth_input, pose_inputs, noised) = jitter_and_noise(cfg, seed, epoch, entry, &frames, translation);
+    let frames: Vec<Planar> = frames.iter().map(|f| Planar::from_rgb8(ow, oh, f.as_raw())).collect();
     let teacher_input = frames[0].clone();
-    let mut pose_inputs = frames.clone();
-    let noised = jitter_and_noise(cfg, seed, epoch, entry, &mut depth_input, &mut pose_inputs);
     let flipped = cfg.flip_probability > 0.0
         && SampleRng::new(seed, epoch, entry as u64, Purpose::Flip).uniform() < cfg.flip_probability;
     let depth = if cfg.depth { Some(load_depth(manifest, cfg, s, source, rect, crop_at)?) } else { None };
@@ -395,10 +439,10 @@ fn load_frames(
     manifest: &Manifest,
     cfg: &LoaderConfig,
     s: &Sample,
-) -> Result<(Vec<Planar>, (u32, u32)), LoaderError> {
+) -> Result<(Vec<image::RgbImage>, (u32, u32)), LoaderError> {
     let (w, h) = (cfg.width, cfg.height);
     let load = |rel: &str| {
-        augment::load(&manifest.resolve(rel), &cfg.crop, w, h)
+        augment::load_rgb8_with(&manifest.resolve(rel), &cfg.crop, w, h, cfg.reduction)
             .map_err(|source| LoaderError::Load { id: s.id.clone(), source })
     };
     let (key, (sw, sh)) = load(&s.image)?;
@@ -440,7 +484,7 @@ fn load_translation(
     s: &Sample,
     c: Condition,
     source: (u32, u32),
-) -> Result<Planar, LoaderError> {
+) -> Result<image::RgbImage, LoaderError> {
     let rel = &s.translations[&c];
     let path = manifest.resolve(rel);
     let (tw, th) = image::image_dimensions(&path).map_err(|e| LoaderError::Load {
@@ -450,41 +494,72 @@ fn load_translation(
     // A translation at the source size gets the same crop; one at another size (e.g. the
     // network size) is taken whole.
     let crop = if (tw, th) == source { cfg.crop } else { Crop::default() };
-    Ok(augment::load(&path, &crop, cfg.width, cfg.height)
+    Ok(augment::load_rgb8_with(&path, &crop, cfg.width, cfg.height, cfg.reduction)
         .map_err(|source| LoaderError::Load { id: s.id.clone(), source })?
         .0)
 }
 
-/// Applies the sample's colour jitter to the depth input and the pose inputs, and (with the
-/// noise's probability) one noise field per frame, the keyframe's to the depth input too;
-/// returns whether the inputs were noised.
+/// The depth input and the pose inputs of a sample, from its (cropped) `frames` and, when the
+/// mixer chose one, its `translation`: the sample's colour jitter on every one of them, and
+/// (with the noise's probability) one noise field per frame, the keyframe's on the depth input
+/// too. Returns them as planar floats with whether they were noised. An untranslated depth
+/// input is the keyframe, so it is the keyframe's pose input, which got the same jitter and
+/// noise. With [`PixelArithmetic::Pil8`] the images stay 8-bit until the end, as md4all's PIL
+/// images do, and become floats once.
 fn jitter_and_noise(
     cfg: &LoaderConfig,
     seed: u64,
     epoch: u64,
     entry: usize,
-    depth_input: &mut Planar,
-    pose_inputs: &mut [Planar],
-) -> bool {
-    if let Some(jc) = &cfg.jitter {
-        let jitter = Jitter::draw(jc, &mut SampleRng::new(seed, epoch, entry as u64, Purpose::Jitter));
-        jitter.apply_with(depth_input, cfg.arithmetic);
-        for p in pose_inputs.iter_mut() {
-            jitter.apply_with(p, cfg.arithmetic);
-        }
-    }
+    frames: &[image::RgbImage],
+    translation: Option<image::RgbImage>,
+) -> (Planar, Vec<Planar>, bool) {
+    let jitter = cfg
+        .jitter
+        .as_ref()
+        .map(|jc| Jitter::draw(jc, &mut SampleRng::new(seed, epoch, entry as u64, Purpose::Jitter)));
     let mut noise_rng = SampleRng::new(seed, epoch, entry as u64, Purpose::Noise);
     let noised = cfg.noise.probability > 0.0 && noise_rng.uniform() < cfg.noise.probability;
-    if noised {
-        for (f, p) in pose_inputs.iter_mut().enumerate() {
-            let field = augment::noise_field(cfg.noise.kind, p.data.len(), &mut noise_rng);
-            if f == 0 {
-                augment::add_noise_with(depth_input, &field, cfg.arithmetic);
-            }
-            augment::add_noise_with(p, &field, cfg.arithmetic);
+    let fields: Vec<Vec<f32>> = if noised {
+        frames
+            .iter()
+            .map(|f| augment::noise_field(cfg.noise.kind, f.as_raw().len(), &mut noise_rng))
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let (jitter, key_field) = (jitter.as_ref(), fields.first().map(Vec::as_slice));
+    let planar = |img: &image::RgbImage| Planar::from_rgb8(img.width(), img.height(), img.as_raw());
+    let (pose, depth) = match cfg.arithmetic {
+        PixelArithmetic::Pil8 => {
+            let eight = |img: &image::RgbImage, field: Option<&[f32]>| {
+                let mut rgb = img.as_raw().clone();
+                augment::jitter_then_noise_rgb8(&mut rgb, jitter, field);
+                Planar::from_rgb8(img.width(), img.height(), &rgb)
+            };
+            let pose: Vec<Planar> = frames
+                .iter()
+                .enumerate()
+                .map(|(f, img)| eight(img, fields.get(f).map(Vec::as_slice)))
+                .collect();
+            (pose, translation.map(|t| eight(&t, key_field)))
         }
-    }
-    noised
+        PixelArithmetic::Float => {
+            let float = |img: &image::RgbImage, field: Option<&[f32]>| {
+                let mut p = planar(img);
+                augment::jitter_then_noise(&mut p, jitter, field, PixelArithmetic::Float);
+                p
+            };
+            let pose: Vec<Planar> = frames
+                .iter()
+                .enumerate()
+                .map(|(f, img)| float(img, fields.get(f).map(Vec::as_slice)))
+                .collect();
+            (pose, translation.map(|t| float(&t, key_field)))
+        }
+    };
+    let depth = depth.unwrap_or_else(|| pose[0].clone());
+    (depth, pose, noised)
 }
 
 /// The sparse ground truth of sample `s` at the network size: mapped through the crop `rect` of
@@ -546,12 +621,18 @@ fn normalize_item(item: &mut Item, normalization: &Normalization) {
     }
 }
 
+/// `images` (each `channels`×`h`×`w`) as one `[N, channels, h, w]` tensor, copied once: straight
+/// into the tensor's own memory, without a staging buffer.
 fn stack(images: &[&Planar], channels: i64, h: i64, w: i64) -> Tensor {
-    let mut buf = Vec::with_capacity(images.len() * images[0].data.len());
-    for i in images {
-        buf.extend_from_slice(&i.data);
+    let each = (channels * h * w) as usize;
+    let t = Tensor::empty([images.len() as i64, channels, h, w], (tch::Kind::Float, tch::Device::Cpu));
+    // SAFETY: `t` is a new, contiguous f32 tensor of exactly `images.len() · each` elements on
+    // the CPU, owned here and not shared until it is returned, so its memory is ours to write.
+    let dst = unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut f32, images.len() * each) };
+    for (d, i) in dst.chunks_exact_mut(each).zip(images) {
+        d.copy_from_slice(&i.data[..each]);
     }
-    Tensor::from_slice(&buf).view([images.len() as i64, channels, h, w])
+    t
 }
 
 /// Collates items into tensors.
@@ -589,5 +670,72 @@ pub fn collate(epoch: u64, batch: usize, items: Vec<Item>, cfg: &LoaderConfig) -
         depth_condition: items.iter().map(|i| i.depth_condition).collect(),
         translated: items.iter().map(|i| i.translated).collect(),
         flipped: items.iter().map(|i| i.flipped).collect(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::augment::NoiseKind;
+
+    /// Jitter and noise applied one image and one operation at a time, each converting to 8 bits
+    /// and back: the plain reading of md4all's transforms that `jitter_and_noise` must equal.
+    fn one_at_a_time(cfg: &LoaderConfig, entry: usize, depth: &mut Planar, pose: &mut [Planar]) -> bool {
+        if let Some(jc) = &cfg.jitter {
+            let jitter = Jitter::draw(jc, &mut SampleRng::new(3, 1, entry as u64, Purpose::Jitter));
+            jitter.apply_with(depth, cfg.arithmetic);
+            for p in pose.iter_mut() {
+                jitter.apply_with(p, cfg.arithmetic);
+            }
+        }
+        let mut noise_rng = SampleRng::new(3, 1, entry as u64, Purpose::Noise);
+        let noised = cfg.noise.probability > 0.0 && noise_rng.uniform() < cfg.noise.probability;
+        if noised {
+            for (f, p) in pose.iter_mut().enumerate() {
+                let field = augment::noise_field(cfg.noise.kind, p.data.len(), &mut noise_rng);
+                if f == 0 {
+                    augment::add_noise_with(depth, &field, cfg.arithmetic);
+                }
+                augment::add_noise_with(p, &field, cfg.arithmetic);
+            }
+        }
+        noised
+    }
+
+    #[test]
+    fn jitter_and_noise_equal_one_operation_at_a_time() {
+        let img = |seed: u64| {
+            let mut rng = SampleRng::new(seed, 0, 0, Purpose::Noise);
+            let rgb: Vec<u8> = (0..3 * 24 * 8).map(|_| rng.below(256) as u8).collect();
+            image::RgbImage::from_raw(24, 8, rgb).expect("24×8 RGB")
+        };
+        let mut checked = 0;
+        for arithmetic in [PixelArithmetic::Pil8, PixelArithmetic::Float] {
+            for kind in [NoiseKind::Gaussian, NoiseKind::Uniform] {
+                let cfg = LoaderConfig {
+                    arithmetic,
+                    noise: NoiseConfig { probability: 0.5, kind },
+                    jitter: Some(JitterConfig::default()),
+                    ..LoaderConfig::default()
+                };
+                for entry in 0..12 {
+                    let translated = entry % 3 == 0;
+                    let frames: Vec<image::RgbImage> = (0..3).map(|f| img(entry as u64 * 3 + f)).collect();
+                    let translation = translated.then(|| img(100 + entry as u64));
+                    let planar = |i: &image::RgbImage| Planar::from_rgb8(i.width(), i.height(), i.as_raw());
+                    let mut d1 = planar(translation.as_ref().unwrap_or(&frames[0]));
+                    let mut p1: Vec<Planar> = frames.iter().map(planar).collect();
+                    let n1 = one_at_a_time(&cfg, entry, &mut d1, &mut p1);
+                    let (d2, p2, n2) = jitter_and_noise(&cfg, 3, 1, entry, &frames, translation);
+                    assert_eq!(n1, n2);
+                    assert_eq!(d1.data, d2.data, "{arithmetic:?} {kind:?} entry {entry}: depth input");
+                    for (a, b) in p1.iter().zip(&p2) {
+                        assert_eq!(a.data, b.data, "{arithmetic:?} {kind:?} entry {entry}: pose input");
+                    }
+                    checked += n1 as usize;
+                }
+            }
+        }
+        assert!(checked > 8, "noise was drawn for {checked} of 48 cases");
     }
 }

@@ -177,40 +177,144 @@ fn stats_cmd(a: &StatsArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn prepare_cmd(a: &PrepareArgs) -> anyhow::Result<()> {
+    use md4all_dataset::prepare;
+    let opts = prepare::Options {
+        manifest: a.manifest.clone(),
+        out: a.out.clone(),
+        size: a.size.hw(),
+        crop: a.crop,
+        intrinsics_scaling: a.intrinsics_scaling,
+        format: a.format,
+        quality: a.quality,
+        shard: a.shard,
+    };
+    let report = prepare::prepare(&opts)?;
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}
+
 fn bench_cmd(a: &BenchArgs) -> anyhow::Result<()> {
-    use md4all_dataset::loader::{Loader, LoaderConfig};
-    use md4all_dataset::normalize::{DaytimeStats, Normalization};
+    use md4all_dataset::augment::Reduction;
+    use md4all_dataset::prepare::{self, ImageFormat};
     if let Some(n) = a.workers {
         rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("setting the worker count")?;
     }
     let (h, w) = a.size.hw();
     let manifest = match &a.manifest {
         Some(m) => m.clone(),
-        None => {
-            let (sh, sw) = a.source_size.hw();
-            let dir = PathBuf::from(format!("data/bench-loader-{sh}x{sw}"));
-            let cfg = SynthConfig {
-                height: sh,
-                width: sw,
-                train_sequences: 1,
-                train_frames: 50,
-                gan_sequences: 0,
-                gan_frames: 0,
-                val_sequences: 0,
-                val_frames: 0,
-                test_sequences: 0,
-                test_frames: 0,
-                oracle: false,
-                jpeg: true,
-                ..SynthConfig::preset("tiny")?
-            };
-            let bar = md4all_runtime::logging::progress(synth::frame_count(&cfg), "bench set");
-            synth::generate(&dir, &cfg, 0, &|| bar.inc(1))?;
-            bar.finish_and_clear();
-            dir.join("train.jsonl")
-        }
+        None => bench_world(a)?,
     };
-    let m = md4all_dataset::Manifest::read(&manifest)?;
+    let modes = if a.mode.is_empty() {
+        vec![BenchMode::Raw, BenchMode::RawBox, BenchMode::PreparedPng, BenchMode::PreparedJpeg]
+    } else {
+        a.mode.clone()
+    };
+    let workers = rayon::current_num_threads();
+    let mut results = Vec::new();
+    for mode in modes {
+        let (path, reduction, prepared) = match mode {
+            BenchMode::Raw => (manifest.clone(), Reduction::None, None),
+            BenchMode::RawBox => (manifest.clone(), Reduction::Box, None),
+            BenchMode::PreparedPng | BenchMode::PreparedJpeg => {
+                let format =
+                    if mode == BenchMode::PreparedPng { ImageFormat::Png } else { ImageFormat::Jpeg };
+                let root = manifest.parent().unwrap_or(std::path::Path::new("."));
+                let name = root.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+                let out = root.with_file_name(format!(
+                    "{name}-prepared-{h}x{w}-{}",
+                    serde_json::to_value(format)?.as_str().unwrap_or("")
+                ));
+                let opts = prepare::Options {
+                    manifest: manifest.clone(),
+                    out: out.clone(),
+                    size: (h, w),
+                    crop: Default::default(),
+                    intrinsics_scaling: Default::default(),
+                    format,
+                    quality: 95,
+                    shard: (0, 1),
+                };
+                let report = prepare::prepare(&opts)?;
+                let bytes: u64 = walkdir::WalkDir::new(&out)
+                    .into_iter()
+                    .filter_map(Result::ok)
+                    .filter_map(|e| e.metadata().ok())
+                    .filter(|m| m.is_file())
+                    .map(|m| m.len())
+                    .sum();
+                let m = report.manifest.context("the bench set was not prepared completely")?;
+                (m, Reduction::None, Some((report.seconds, report.written, bytes)))
+            }
+        };
+        let (samples_per_second, frames, skipped, n) = time_loader(a, &path, reduction)?;
+        let mut r = serde_json::json!({
+            "mode": mode,
+            "manifest": path.display().to_string(),
+            "samples_in_manifest": n,
+            "frames_per_sample": frames,
+            "samples_per_second": samples_per_second,
+            "samples_per_second_per_worker": samples_per_second / workers as f64,
+            "projected_16_workers": samples_per_second / workers as f64 * 16.0,
+            "skipped": skipped,
+        });
+        if let Some((secs, written, bytes)) = prepared {
+            r["prepare_seconds"] = serde_json::json!(secs);
+            r["prepared_files_written"] = serde_json::json!(written);
+            r["prepared_bytes"] = serde_json::json!(bytes);
+        }
+        results.push(r);
+    }
+    let report = serde_json::json!({
+        "size": [h, w],
+        "batch": a.batch,
+        "batches_timed": a.batches,
+        "workers": workers,
+        "projection": "per-worker rate × 16: assumes the loader scales linearly with cores, as it does \
+                       while workers decode independent samples",
+        "results": results,
+        "peak_rss_mb": md4all_runtime::fsutil::peak_rss_bytes().map(|b| b as f64 / 1048576.0),
+    });
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}
+
+/// The bench's synthetic set of --source-size JPEG triplets, rendered once.
+fn bench_world(a: &BenchArgs) -> anyhow::Result<PathBuf> {
+    let (sh, sw) = a.source_size.hw();
+    let dir = PathBuf::from(format!("data/bench-loader-{sh}x{sw}"));
+    let cfg = SynthConfig {
+        height: sh,
+        width: sw,
+        train_sequences: 1,
+        train_frames: 50,
+        gan_sequences: 0,
+        gan_frames: 0,
+        val_sequences: 0,
+        val_frames: 0,
+        test_sequences: 0,
+        test_frames: 0,
+        oracle: false,
+        jpeg: true,
+        ..SynthConfig::preset("tiny")?
+    };
+    let bar = md4all_runtime::logging::progress(synth::frame_count(&cfg), "bench set");
+    synth::generate(&dir, &cfg, 0, &|| bar.inc(1))?;
+    bar.finish_and_clear();
+    Ok(dir.join("train.jsonl"))
+}
+
+/// Samples per second of md4all's training loader on `manifest` (after one warm-up batch),
+/// frames per sample, samples skipped, samples in the manifest.
+fn time_loader(
+    a: &BenchArgs,
+    manifest: &std::path::Path,
+    reduction: md4all_dataset::augment::Reduction,
+) -> anyhow::Result<(f64, usize, usize, usize)> {
+    use md4all_dataset::loader::{Loader, LoaderConfig};
+    use md4all_dataset::normalize::{DaytimeStats, Normalization};
+    let (h, w) = a.size.hw();
+    let m = md4all_dataset::Manifest::read(manifest)?;
     let cfg = LoaderConfig {
         height: h,
         width: w,
@@ -218,6 +322,7 @@ fn bench_cmd(a: &BenchArgs) -> anyhow::Result<()> {
         normalization: Normalization::Daytime { stats: DaytimeStats::nuscenes() },
         repeat: (a.batch * (a.batches + 1)).div_ceil(m.samples.len().max(1)),
         skip_bad: a.skip_bad,
+        reduction,
         ..LoaderConfig::default()
     };
     let n_samples = m.samples.len();
@@ -230,21 +335,7 @@ fn bench_cmd(a: &BenchArgs) -> anyhow::Result<()> {
         timed += b?.len();
     }
     let secs = start.elapsed().as_secs_f64();
-    let report = serde_json::json!({
-        "manifest": manifest.display().to_string(),
-        "samples_in_manifest": n_samples,
-        "frames_per_sample": first.color.len(),
-        "size": [h, w],
-        "batch": a.batch,
-        "batches_timed": a.batches,
-        "workers": rayon::current_num_threads(),
-        "samples_per_second": timed as f64 / secs.max(1e-9),
-        "seconds": secs,
-        "skipped": loader.skipped(),
-        "peak_rss_mb": md4all_runtime::fsutil::peak_rss_bytes().map(|b| b as f64 / 1048576.0),
-    });
-    println!("{}", serde_json::to_string_pretty(&report)?);
-    Ok(())
+    Ok((timed as f64 / secs.max(1e-9), first.color.len(), loader.skipped(), n_samples))
 }
 
 fn main() {
@@ -257,6 +348,7 @@ fn main() {
             Command::Check(a) => check_cmd(a),
             Command::Stats(a) => stats_cmd(a),
             Command::Bench(a) => bench_cmd(a),
+            Command::Prepare(a) => prepare_cmd(a),
             Command::Manifest(c) => manifest_cmd(c),
             Command::Export(c) => export_cmd(c),
         }

@@ -227,6 +227,14 @@ pub struct BenchArgs {
     pub steps: usize,
     #[arg(long, default_value_t = 1)]
     pub warmup: usize,
+    /// Take the batches from this manifest through the training loader (staged a step ahead,
+    /// as in training) and report how long each step waited for its batch; without it, one
+    /// random batch times the step alone.
+    #[arg(long)]
+    pub manifest: Option<PathBuf>,
+    /// Loader threads with --manifest (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    pub workers: usize,
 }
 
 #[derive(Debug, Clone, clap::Args, Serialize)]
@@ -289,6 +297,10 @@ pub struct TrainArgs {
     /// nuScenes, 0 for its baselines and on RobotCar).
     #[arg(long)]
     pub noise: Option<f64>,
+    /// How frames reach the network size: none (one Lanczos-3 resize, md4all) or box (a block
+    /// mean first; faster on full-size images, docs/design/data.md §4.8).
+    #[arg(long, value_enum)]
+    pub reduction: Option<md4all_dataset::augment::Reduction>,
     /// The day/night statistics of daytime normalization: md4all's nuScenes or RobotCar values,
     /// or computed from the training set when the run starts (default: the preset's; md4all:
     /// nuscenes; the CPU presets: computed).

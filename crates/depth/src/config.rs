@@ -339,6 +339,10 @@ pub struct TrainConfig {
     pub checkpoint_every: u64,
     /// Loader threads (see `LoaderConfig::workers`); 0 = the global pool.
     pub workers: usize,
+    /// How the loader brings frames to the network size (`LoaderConfig::reduction`). md4all:
+    /// none.
+    #[serde(default)]
+    pub reduction: md4all_dataset::augment::Reduction,
     /// The day and night statistics of `daytime` normalization. md4all: its fixed nuScenes
     /// values (day 0.4130/0.2093, night 0.1652/0.1728; RobotCar's are `DaytimeStats::robotcar`);
     /// none = computed from the training set (with its translations) when the run is created
@@ -384,6 +388,7 @@ impl Default for TrainConfig {
             sample_every: 500,
             checkpoint_every: 2000,
             workers: 0,
+            reduction: md4all_dataset::augment::Reduction::None,
             daytime_stats: Some(DaytimeStats::nuscenes()),
             supervised: SupervisedTraining::default(),
         }

@@ -161,6 +161,9 @@ fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
         if let Some(p) = a.noise {
             cfg.train.noise.probability = p;
         }
+        if let Some(r) = a.reduction {
+            cfg.train.reduction = r;
+        }
         match a.daytime_stats {
             Some(DaytimeStatsChoice::Nuscenes) => {
                 cfg.train.daytime_stats = Some(md4all_dataset::normalize::DaytimeStats::nuscenes())
@@ -282,7 +285,8 @@ fn bench_cmd(rt: &RuntimeArgs, a: &BenchArgs) -> anyhow::Result<()> {
         cfg.model.adabins.encoder.width = w;
     }
     cfg.validate()?;
-    let report = md4all_depth::bench::bench(&cfg, a.steps, a.warmup, device)?;
+    let data = md4all_depth::bench::BenchData { manifest: a.manifest.clone(), workers: a.workers };
+    let report = md4all_depth::bench::bench(&cfg, a.steps, a.warmup, device, &data)?;
     println!("{}", serde_json::to_string(&report)?);
     Ok(())
 }

@@ -107,6 +107,7 @@ pub fn loader_config(cfg: &DepthConfig) -> LoaderConfig {
         drop_last: t.drop_last,
         repeat: t.epoch_repeat.max(1),
         workers: t.workers,
+        reduction: t.reduction,
         ..LoaderConfig::default()
     }
 }
@@ -511,9 +512,7 @@ fn depth_grid(batch: &Batch, out: &StepOutput) -> image::RgbImage {
 /// the loader epoch after epoch, the learning rate of each step, and what the report counts.
 struct DepthSteps<'a> {
     trainer: DepthTrainer,
-    loader: &'a Loader,
-    iter: md4all_dataset::loader::BatchIter,
-    epoch: u64,
+    feed: Feed<'a>,
     per_epoch: u64,
     schedule: LrSchedule,
     lr: f64,
@@ -523,11 +522,25 @@ struct DepthSteps<'a> {
     seen: usize,
 }
 
-impl Steps for DepthSteps<'_> {
-    type Batch = Batch;
-    type Output = StepOutput;
+/// A loader's batches, epoch after epoch, each one staged on `device` a step ahead: while a
+/// step runs on the current batch, the next one is already on its way (`Batch::to_device`:
+/// pinned memory and a non-blocking copy to a GPU; on the CPU nothing moves).
+pub struct Feed<'a> {
+    loader: &'a Loader,
+    iter: md4all_dataset::loader::BatchIter,
+    epoch: u64,
+    device: Device,
+    staged: Option<Batch>,
+}
 
-    fn batch(&mut self) -> anyhow::Result<Batch> {
+impl<'a> Feed<'a> {
+    /// The batches of `loader` from batch `start` of `epoch` on.
+    pub fn new(loader: &'a Loader, epoch: u64, start: usize, device: Device) -> Self {
+        Self { loader, iter: loader.epoch(epoch, start), epoch, device, staged: None }
+    }
+
+    /// The loader's next batch on the host, moving to the next epoch when one runs out.
+    fn next_host(&mut self) -> anyhow::Result<Batch> {
         loop {
             match self.iter.next() {
                 Some(b) => return Ok(b?),
@@ -537,6 +550,26 @@ impl Steps for DepthSteps<'_> {
                 }
             }
         }
+    }
+
+    /// The staged batch, and the one after it staged: its copy to the GPU is queued now and
+    /// needs no wait by the host.
+    pub fn next_batch(&mut self) -> anyhow::Result<Batch> {
+        let current = match self.staged.take() {
+            Some(b) => b,
+            None => self.next_host()?.to_device(self.device),
+        };
+        self.staged = Some(self.next_host()?.to_device(self.device));
+        Ok(current)
+    }
+}
+
+impl Steps for DepthSteps<'_> {
+    type Batch = Batch;
+    type Output = StepOutput;
+
+    fn batch(&mut self) -> anyhow::Result<Batch> {
+        self.feed.next_batch()
     }
 
     fn step(&mut self, batch: &Batch, step: u64) -> anyhow::Result<StepOutput> {
@@ -659,10 +692,8 @@ pub fn train(config: Option<DepthConfig>, opts: &TrainOptions) -> anyhow::Result
     let total = opts.max_steps.map_or(epoch_total, |m| m.min(epoch_total));
     let epoch = start / per_epoch;
     let mut steps = DepthSteps {
+        feed: Feed::new(&loader, epoch, (start % per_epoch) as usize, trainer.device),
         trainer,
-        loader: &loader,
-        iter: loader.epoch(epoch, (start % per_epoch) as usize),
-        epoch,
         per_epoch,
         schedule: lr_schedule(&cfg, epoch_total),
         lr: 0.0,
