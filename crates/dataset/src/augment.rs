@@ -631,17 +631,21 @@ impl Default for NoiseConfig {
 /// `torch.randn` values cannot be reproduced by any other generator, so only the distribution
 /// is md4all's (docs/design/data.md §4.3).
 pub fn noise_field(kind: NoiseKind, len: usize, rng: &mut SampleRng) -> Vec<f32> {
+    noise_values(kind, rng.next_u64()).take(len).collect()
+}
+
+/// The values of the noise field whose stream `seed` is (the `rng` draw of [`noise_field`]),
+/// one at a time.
+pub fn noise_values(kind: NoiseKind, seed: u64) -> impl Iterator<Item = f32> {
     use rand_distr::Distribution;
-    let mut stream = StreamRng::new(rng.next_u64());
-    match kind {
-        NoiseKind::Uniform => (0..len).map(|_| (0.005 + 0.045 * stream.uniform()) as f32).collect(),
-        NoiseKind::Gaussian => (0..len)
-            .map(|_| {
-                let n: f64 = rand_distr::StandardNormal.sample(&mut stream);
-                (0.005 + 0.045 * n) as f32
-            })
-            .collect(),
-    }
+    let mut stream = StreamRng::new(seed);
+    std::iter::repeat_with(move || match kind {
+        NoiseKind::Uniform => (0.005 + 0.045 * stream.uniform()) as f32,
+        NoiseKind::Gaussian => {
+            let n: f64 = rand_distr::StandardNormal.sample(&mut stream);
+            (0.005 + 0.045 * n) as f32
+        }
+    })
 }
 
 /// Adds a noise field and clamps to [0, 1].

@@ -236,6 +236,10 @@ pub struct BenchArgs {
     /// --size, into a folder beside the manifest's).
     #[arg(long, value_enum)]
     pub mode: Vec<BenchMode>,
+    /// Time decoding, resizing, normalizing and collating alone: no colour jitter and no noise
+    /// (by default md4all's: 8-bit jitter on every sample, Gaussian noise on half).
+    #[arg(long)]
+    pub no_augmentation: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]

@@ -520,31 +520,39 @@ fn jitter_and_noise(
         .map(|jc| Jitter::draw(jc, &mut SampleRng::new(seed, epoch, entry as u64, Purpose::Jitter)));
     let mut noise_rng = SampleRng::new(seed, epoch, entry as u64, Purpose::Noise);
     let noised = cfg.noise.probability > 0.0 && noise_rng.uniform() < cfg.noise.probability;
-    let fields: Vec<Vec<f32>> = if noised {
-        frames
-            .iter()
-            .map(|f| augment::noise_field(cfg.noise.kind, f.as_raw().len(), &mut noise_rng))
-            .collect()
-    } else {
-        Vec::new()
-    };
-    let (jitter, key_field) = (jitter.as_ref(), fields.first().map(Vec::as_slice));
+    // One stream per frame's field, drawn in frame order as `augment::noise_field` draws them.
+    let seeds: Vec<u64> =
+        if noised { frames.iter().map(|_| noise_rng.next_u64()).collect() } else { Vec::new() };
+    let jitter = jitter.as_ref();
     let planar = |img: &image::RgbImage| Planar::from_rgb8(img.width(), img.height(), img.as_raw());
     let (pose, depth) = match cfg.arithmetic {
         PixelArithmetic::Pil8 => {
-            let eight = |img: &image::RgbImage, field: Option<&[f32]>| {
+            let jittered = |img: &image::RgbImage| {
                 let mut rgb = img.as_raw().clone();
-                augment::jitter_then_noise_rgb8(&mut rgb, jitter, field);
-                Planar::from_rgb8(img.width(), img.height(), &rgb)
+                augment::jitter_then_noise_rgb8(&mut rgb, jitter, None);
+                rgb
             };
-            let pose: Vec<Planar> = frames
-                .iter()
-                .enumerate()
-                .map(|(f, img)| eight(img, fields.get(f).map(Vec::as_slice)))
-                .collect();
-            (pose, translation.map(|t| eight(&t, key_field)))
+            let mut pose: Vec<Vec<u8>> = frames.iter().map(jittered).collect();
+            let mut depth = translation.as_ref().map(jittered);
+            // Each field is added as it is drawn; the keyframe's goes to the translation too.
+            for (f, (&s, p)) in seeds.iter().zip(&mut pose).enumerate() {
+                let mut images: Vec<&mut [u8]> = vec![p];
+                if let (0, Some(d)) = (f, depth.as_mut()) {
+                    images.push(d);
+                }
+                crate::pil::add_noise_truncating_to(&mut images, augment::noise_values(cfg.noise.kind, s));
+            }
+            let (w, h) = (frames[0].width(), frames[0].height());
+            let pose: Vec<Planar> = pose.iter().map(|rgb| Planar::from_rgb8(w, h, rgb)).collect();
+            (pose, depth.map(|d| Planar::from_rgb8(w, h, &d)))
         }
         PixelArithmetic::Float => {
+            let fields: Vec<Vec<f32>> = seeds
+                .iter()
+                .zip(frames)
+                .map(|(&s, f)| augment::noise_values(cfg.noise.kind, s).take(f.as_raw().len()).collect())
+                .collect();
+            let key_field = fields.first().map(Vec::as_slice);
             let float = |img: &image::RgbImage, field: Option<&[f32]>| {
                 let mut p = planar(img);
                 augment::jitter_then_noise(&mut p, jitter, field, PixelArithmetic::Float);

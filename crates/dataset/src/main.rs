@@ -248,6 +248,11 @@ fn bench_cmd(a: &BenchArgs) -> anyhow::Result<()> {
             }
         };
         let (samples_per_second, frames, skipped, n) = time_loader(a, &path, reduction)?;
+        // What the faster modes change in the pixels: their keyframes against the raw mode's.
+        let difference = match mode {
+            BenchMode::Raw => None,
+            _ => Some(keyframe_difference(&manifest, &path, reduction, (h, w))?),
+        };
         let mut r = serde_json::json!({
             "mode": mode,
             "manifest": path.display().to_string(),
@@ -258,6 +263,9 @@ fn bench_cmd(a: &BenchArgs) -> anyhow::Result<()> {
             "projected_16_workers": samples_per_second / workers as f64 * 16.0,
             "skipped": skipped,
         });
+        if let Some((mean, max, frames)) = difference {
+            r["levels_from_raw"] = serde_json::json!({"mean_abs": mean, "max_abs": max, "keyframes": frames});
+        }
         if let Some((secs, written, bytes)) = prepared {
             r["prepare_seconds"] = serde_json::json!(secs);
             r["prepared_files_written"] = serde_json::json!(written);
@@ -270,6 +278,7 @@ fn bench_cmd(a: &BenchArgs) -> anyhow::Result<()> {
         "batch": a.batch,
         "batches_timed": a.batches,
         "workers": workers,
+        "augmentation": if a.no_augmentation { "none" } else { "md4all (8-bit jitter on every sample, Gaussian noise on half)" },
         "projection": "per-worker rate × 16: assumes the loader scales linearly with cores, as it does \
                        while workers decode independent samples",
         "results": results,
@@ -304,6 +313,33 @@ fn bench_world(a: &BenchArgs) -> anyhow::Result<PathBuf> {
     Ok(dir.join("train.jsonl"))
 }
 
+/// The mean and largest absolute difference, in 8-bit levels, between the keyframes of up to 8
+/// samples of `other` (loaded with `reduction`) and the same samples of `raw` (one resize), and
+/// how many keyframes were compared.
+fn keyframe_difference(
+    raw: &std::path::Path,
+    other: &std::path::Path,
+    reduction: md4all_dataset::augment::Reduction,
+    (h, w): (u32, u32),
+) -> anyhow::Result<(f64, u8, usize)> {
+    use md4all_dataset::augment::{load_rgb8_with, Crop, Reduction};
+    let (raw, other) = (md4all_dataset::Manifest::read(raw)?, md4all_dataset::Manifest::read(other)?);
+    let (mut sum, mut count, mut max, mut frames) = (0u64, 0u64, 0u8, 0);
+    for s in other.samples.iter().take(8) {
+        let Some(r) = raw.samples.iter().find(|r| r.id == s.id) else { continue };
+        let (a, _) = load_rgb8_with(&raw.resolve(&r.image), &Crop::default(), w, h, Reduction::None)?;
+        let (b, _) = load_rgb8_with(&other.resolve(&s.image), &Crop::default(), w, h, reduction)?;
+        for (x, y) in a.as_raw().iter().zip(b.as_raw()) {
+            let d = x.abs_diff(*y);
+            sum += u64::from(d);
+            max = max.max(d);
+        }
+        count += a.as_raw().len() as u64;
+        frames += 1;
+    }
+    Ok((sum as f64 / count.max(1) as f64, max, frames))
+}
+
 /// Samples per second of md4all's training loader on `manifest` (after one warm-up batch),
 /// frames per sample, samples skipped, samples in the manifest.
 fn time_loader(
@@ -324,6 +360,15 @@ fn time_loader(
         skip_bad: a.skip_bad,
         reduction,
         ..LoaderConfig::default()
+    };
+    let cfg = if a.no_augmentation {
+        LoaderConfig {
+            jitter: None,
+            noise: md4all_dataset::augment::NoiseConfig { probability: 0.0, ..cfg.noise },
+            ..cfg
+        }
+    } else {
+        cfg
     };
     let n_samples = m.samples.len();
     let loader = Loader::new(m, cfg, 0);

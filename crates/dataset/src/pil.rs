@@ -382,13 +382,28 @@ pub fn jitter(rgb: &mut [u8], brightness: f32, contrast: f32, saturation: f32, h
 ///
 /// If `noise.len() != rgb.len()` or `rgb.len()` is not a multiple of 3.
 pub fn add_noise_truncating(rgb: &mut [u8], noise: &[f32]) {
-    assert!(rgb.len().is_multiple_of(3), "rgb holds {} bytes, not whole RGB pixels", rgb.len());
     assert_eq!(noise.len(), rgb.len(), "noise must hold one value per channel and pixel");
-    let n = rgb.len() / 3;
-    for (i, p) in rgb.chunks_exact_mut(3).enumerate() {
-        for (c, x) in p.iter_mut().enumerate() {
-            let v = (f32::from(*x) / 255.0 + noise[c * n + i]).clamp(0.0, 1.0);
-            *x = (v * 255.0) as u8;
+    add_noise_truncating_to(&mut [rgb], noise.iter().copied());
+}
+
+/// [`add_noise_truncating`] of one noise field, given as its values in planar order (channel
+/// by channel, pixels row-major within each), on every image of `images` (all of one size):
+/// the field is used as it is made, without being stored.
+///
+/// # Panics
+///
+/// If the images differ in size or do not hold whole RGB pixels, or `noise` ends early.
+pub fn add_noise_truncating_to(images: &mut [&mut [u8]], mut noise: impl Iterator<Item = f32>) {
+    let Some(len) = images.first().map(|i| i.len()) else { return };
+    assert!(len.is_multiple_of(3), "rgb holds {len} bytes, not whole RGB pixels");
+    assert!(images.iter().all(|i| i.len() == len), "the images of one noise field differ in size");
+    for c in 0..3 {
+        for i in (c..len).step_by(3) {
+            let n = noise.next().expect("noise must hold one value per channel and pixel");
+            for img in images.iter_mut() {
+                let v = (f32::from(img[i]) / 255.0 + n).clamp(0.0, 1.0);
+                img[i] = (v * 255.0) as u8;
+            }
         }
     }
 }
@@ -454,8 +469,8 @@ mod tests {
 
     #[test]
     fn hsv_conversions_equal_the_libm_formulas_on_every_colour() {
-        // All 2^24 inputs in release builds; every 7th (a stride coprime to 256) in debug ones.
-        let step = if cfg!(debug_assertions) { 7 } else { 1 };
+        // All 2^24 inputs in release builds; every 13th (a stride coprime to 256) in debug ones.
+        let step = if cfg!(debug_assertions) { 13 } else { 1 };
         for c in (0u32..1 << 24).step_by(step) {
             let [a, b, d] = [(c >> 16) as u8, (c >> 8) as u8, c as u8];
             assert_eq!(rgb_to_hsv(a, b, d), rgb_to_hsv_libm(a, b, d), "rgb {a} {b} {d}");
@@ -465,11 +480,13 @@ mod tests {
 
     #[test]
     fn hue_tables_equal_the_two_conversions_on_every_colour() {
-        // All 2^24 colours in release builds, every 5th in debug ones; shifts of 0, ±12 (md4all's
-        // ±0.05 at its ends), 127 and 128 (±0.5), and one that wraps H past 255.
+        // All 2^24 colours in release builds, every 13th (a stride coprime to 256) in debug
+        // ones; shifts of 0, ±12 (md4all's ±0.05 at its ends), 127 and 128 (±0.5), and one that
+        // wraps H past 255 (debug builds: 0, −12 and 128).
         let t = HsvTables::get();
-        let step = if cfg!(debug_assertions) { 5 } else { 1 };
-        for shift in [0u8, 12, 244, 127, 128, 200] {
+        let (step, shifts): (usize, &[u8]) =
+            if cfg!(debug_assertions) { (13, &[0, 244, 128]) } else { (1, &[0, 12, 244, 127, 128, 200]) };
+        for &shift in shifts {
             for c in (0u32..1 << 24).step_by(step) {
                 let rgb = [(c >> 16) as u8, (c >> 8) as u8, c as u8];
                 let [h, s, v] = rgb_to_hsv_libm(rgb[0], rgb[1], rgb[2]);
