@@ -750,10 +750,18 @@ mod tests {
     #[test]
     fn levels_round_as_f32_round_does() {
         let reference = |v: f32| (v * 255.0).round().clamp(0.0, 255.0) as u8;
-        let mut v = -2.0f32;
-        while v < 2.0 {
+        // A dense grid over [−2, 2], and around every half level the value and its 8 nearest
+        // f32 neighbours on each side, where rounding turns.
+        for k in 0..=400_000 {
+            let v = -2.0 + 4.0 * k as f32 / 400_000.0;
             assert_eq!(to_level(v), reference(v), "{v}");
-            v = f32::from_bits(v.to_bits() + if v < 0.0 { -1i32 as u32 } else { 1 }).max(v + 1e-7);
+        }
+        for level in 0..=256 {
+            let half = (level as f32 - 0.5) / 255.0;
+            for d in -8i32..=8 {
+                let v = f32::from_bits(half.abs().to_bits().wrapping_add_signed(d)).copysign(half);
+                assert_eq!(to_level(v), reference(v), "{v}");
+            }
         }
         for v in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 1e30, -1e30, 0.5 / 255.0, 254.5 / 255.0, -0.0] {
             assert_eq!(to_level(v), reference(v), "{v}");
