@@ -97,40 +97,6 @@ fn round_nonnegative(x: f64) -> i32 {
     t + (x - f64::from(t) >= 0.5) as i32
 }
 
-/// Pillow's `hsv2rgb` (`Convert.c`), the `"HSV"` → `"RGB"` conversion.
-///
-/// The sector and remainder come from `h * 6.0 / 255.0` in `double`; the remainder `f` and
-/// `fs = s / 255.0` are stored as `float`, and `fs * f` is a `float` product, while the other
-/// products are `double`. `p`, `q` and `t` are rounded half away from zero (C `round`).
-///
-/// [`adjust_hue`] runs on [`HsvTables`], which split this function into its tables; the tests
-/// check those against it on every colour.
-#[cfg(test)]
-fn hsv_to_rgb(h: u8, s: u8, v: u8) -> [u8; 3] {
-    if s == 0 {
-        return [v, v, v];
-    }
-    let h6 = f64::from(h) * 6.0 / 255.0;
-    // h6 ≥ 0, so truncation is C's `floor`.
-    let i = h6 as i32;
-    let f = (h6 - f64::from(i)) as f32;
-    let fs = (f64::from(s) / 255.0) as f32;
-    let vf = f64::from(v);
-    // Every product lies in [0, 255].
-    let p = clip8(round_nonnegative(vf * (1.0 - f64::from(fs))));
-    let q = clip8(round_nonnegative(vf * (1.0 - f64::from(fs * f))));
-    let t = clip8(round_nonnegative(vf * (1.0 - f64::from(fs) * (1.0 - f64::from(f)))));
-    // h = 255 gives i = 6, which Pillow folds onto sector 0 with `i % 6`.
-    match i % 6 {
-        0 => [v, t, p],
-        1 => [q, v, p],
-        2 => [p, v, t],
-        3 => [p, q, v],
-        4 => [t, p, v],
-        _ => [v, p, q],
-    }
-}
-
 /// torchvision's `adjust_brightness` on a PIL image: Pillow's
 /// `ImageEnhance.Brightness(img).enhance(factor)`, i.e. `Image.blend(black, img, factor)`.
 ///
@@ -212,9 +178,15 @@ pub fn adjust_hue(rgb: &mut [u8], hue_factor: f32) {
     }
 }
 
-/// Pillow's two HSV conversions as tables, made once from [`rgb_to_hsv`] and [`hsv_to_rgb`]
-/// themselves, so they give the same bytes (checked on every colour by the tests) at about a
-/// third of the cost per pixel: no divisions and no data-dependent float chains.
+/// Pillow's two HSV conversions as tables, made once from [`rgb_to_hsv`] and from the
+/// arithmetic of Pillow's `hsv2rgb` (`Convert.c`), so they give the same bytes (checked on every
+/// colour by the tests, against both conversions written as the C reads) at about a third of the
+/// cost per pixel: no divisions and no data-dependent float chains.
+///
+/// In `hsv2rgb` the sector and remainder come from `h * 6.0 / 255.0` in `double`; the remainder
+/// `f` and `fs = s / 255.0` are stored as `float`, and `fs * f` is a `float` product, while the
+/// other products are `double`. `p`, `q` and `t` are rounded half away from zero (C `round`);
+/// `h = 255` gives sector 6, which Pillow folds onto sector 0 with `i % 6`.
 ///
 /// RGB → H depends only on which channel is the largest and which the smallest (6 cases, in
 /// Pillow's order of ties), on `cr` = max − min and on `d` = max − the middle channel: the
@@ -283,15 +255,17 @@ impl HsvTables {
         for case in 0..6 {
             for cr in 1..=255u8 {
                 for d in 0..=cr {
-                    hue[(case * 256 + d as usize) * 256 + cr as usize] =
-                        rgb_to_hsv_exact(Self::colour(case, d, cr))[0];
+                    hue[(case * 256 + d as usize) * 256 + cr as usize] = {
+                        let [r, g, b] = Self::colour(case, d, cr);
+                        rgb_to_hsv(r, g, b)[0]
+                    };
                 }
             }
         }
         let mut sat = vec![0u8; 256 * 256];
         for max in 1..=255u8 {
             for cr in 1..=max {
-                sat[cr as usize * 256 + max as usize] = rgb_to_hsv_exact([max, max - cr, max - cr])[1];
+                sat[cr as usize * 256 + max as usize] = rgb_to_hsv(max, max - cr, max - cr)[1];
             }
         }
         let mut sector = [0u8; 256];
@@ -315,7 +289,7 @@ impl HsvTables {
         Self { hue, sat, sector, p, qt }
     }
 
-    /// `hsv_to_rgb(h + shift, s, v)` of `rgb_to_hsv(rgb)`, by table.
+    /// Pillow's `hsv2rgb(h + shift, s, v)` of `rgb_to_hsv(rgb)`, by table.
     #[inline]
     fn shift_hue(&self, rgb: [u8; 3], shift: u8) -> [u8; 3] {
         let max = rgb[0].max(rgb[1]).max(rgb[2]);
@@ -339,11 +313,6 @@ impl HsvTables {
             _ => [max, p, x],
         }
     }
-}
-
-/// [`rgb_to_hsv`] on an array.
-fn rgb_to_hsv_exact([r, g, b]: [u8; 3]) -> [u8; 3] {
-    rgb_to_hsv(r, g, b)
 }
 
 /// md4all's `RandomColorJitter` inner `color_jitter` with all four factors set: brightness,
@@ -425,7 +394,7 @@ mod tests {
     }
 
     /// Pillow's HSV conversions written as the C reads, with libm's `fmod`, `floor` and
-    /// `round`: the reference the branch-and-truncate versions above must equal.
+    /// `round`: the reference that `rgb_to_hsv` and the tables must equal.
     fn rgb_to_hsv_libm(r: u8, g: u8, b: u8) -> [u8; 3] {
         let (maxc, minc) = (r.max(g).max(b), r.min(g).min(b));
         if maxc == minc {
@@ -468,13 +437,12 @@ mod tests {
     }
 
     #[test]
-    fn hsv_conversions_equal_the_libm_formulas_on_every_colour() {
+    fn rgb_to_hsv_equals_the_libm_formula_on_every_colour() {
         // All 2^24 inputs in release builds; every 13th (a stride coprime to 256) in debug ones.
         let step = if cfg!(debug_assertions) { 13 } else { 1 };
         for c in (0u32..1 << 24).step_by(step) {
             let [a, b, d] = [(c >> 16) as u8, (c >> 8) as u8, c as u8];
             assert_eq!(rgb_to_hsv(a, b, d), rgb_to_hsv_libm(a, b, d), "rgb {a} {b} {d}");
-            assert_eq!(hsv_to_rgb(a, b, d), hsv_to_rgb_libm(a, b, d), "hsv {a} {b} {d}");
         }
     }
 
