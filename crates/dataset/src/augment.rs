@@ -189,18 +189,7 @@ pub enum LoadError {
 /// Decodes an image, crops it and resizes it to `width`×`height` with a Lanczos-3 filter;
 /// returns it with its source size.
 pub fn load(path: &Path, crop: &Crop, width: u32, height: u32) -> Result<(Planar, (u32, u32)), LoadError> {
-    load_with(path, crop, width, height, Reduction::None)
-}
-
-/// [`load`] with a choice of [`Reduction`].
-pub fn load_with(
-    path: &Path,
-    crop: &Crop,
-    width: u32,
-    height: u32,
-    reduction: Reduction,
-) -> Result<(Planar, (u32, u32)), LoadError> {
-    let (img, source) = load_rgb8_with(path, crop, width, height, reduction)?;
+    let (img, source) = load_rgb8(path, crop, width, height)?;
     Ok((Planar::from_rgb8(width, height, img.as_raw()), source))
 }
 
@@ -367,46 +356,6 @@ fn to_level(v: f32) -> u8 {
     let t = x as i32; // truncates; saturates above i32::MAX
     let up = (x - t as f32 >= 0.5) as i32;
     t.saturating_add(up).min(255) as u8
-}
-
-/// The colour jitter (if any) and then the noise `field` (if any) on one image, by
-/// `arithmetic`: [`Jitter::apply_with`] followed by [`add_noise_with`], with the 8-bit path
-/// converting the image once instead of twice.
-pub fn jitter_then_noise(
-    img: &mut Planar,
-    jitter: Option<&Jitter>,
-    field: Option<&[f32]>,
-    arithmetic: PixelArithmetic,
-) {
-    match arithmetic {
-        PixelArithmetic::Float => {
-            if let Some(j) = jitter {
-                j.apply(img);
-            }
-            if let Some(f) = field {
-                add_noise(img, f);
-            }
-        }
-        PixelArithmetic::Pil8 => {
-            if jitter.is_none() && field.is_none() {
-                return;
-            }
-            let mut rgb = img.to_rgb8();
-            jitter_then_noise_rgb8(&mut rgb, jitter, field);
-            img.set_rgb8(&rgb);
-        }
-    }
-}
-
-/// [`jitter_then_noise`] with [`PixelArithmetic::Pil8`] on interleaved 8-bit RGB; the noise
-/// `field` is planar, as [`crate::pil::add_noise_truncating`] takes it.
-pub fn jitter_then_noise_rgb8(rgb: &mut [u8], jitter: Option<&Jitter>, field: Option<&[f32]>) {
-    if let Some(j) = jitter {
-        j.apply_rgb8(rgb);
-    }
-    if let Some(f) = field {
-        crate::pil::add_noise_truncating(rgb, f);
-    }
 }
 
 /// The order of the four jitter operations.

@@ -524,12 +524,13 @@ fn jitter_and_noise(
     let seeds: Vec<u64> =
         if noised { frames.iter().map(|_| noise_rng.next_u64()).collect() } else { Vec::new() };
     let jitter = jitter.as_ref();
-    let planar = |img: &image::RgbImage| Planar::from_rgb8(img.width(), img.height(), img.as_raw());
     let (pose, depth) = match cfg.arithmetic {
         PixelArithmetic::Pil8 => {
             let jittered = |img: &image::RgbImage| {
                 let mut rgb = img.as_raw().clone();
-                augment::jitter_then_noise_rgb8(&mut rgb, jitter, None);
+                if let Some(j) = jitter {
+                    j.apply_rgb8(&mut rgb);
+                }
                 rgb
             };
             let mut pose: Vec<Vec<u8>> = frames.iter().map(jittered).collect();
@@ -554,8 +555,13 @@ fn jitter_and_noise(
                 .collect();
             let key_field = fields.first().map(Vec::as_slice);
             let float = |img: &image::RgbImage, field: Option<&[f32]>| {
-                let mut p = planar(img);
-                augment::jitter_then_noise(&mut p, jitter, field, PixelArithmetic::Float);
+                let mut p = Planar::from_rgb8(img.width(), img.height(), img.as_raw());
+                if let Some(j) = jitter {
+                    j.apply(&mut p);
+                }
+                if let Some(f) = field {
+                    augment::add_noise(&mut p, f);
+                }
                 p
             };
             let pose: Vec<Planar> = frames

@@ -292,20 +292,13 @@ fn bench_cmd(a: &BenchArgs) -> anyhow::Result<()> {
 fn bench_world(a: &BenchArgs) -> anyhow::Result<PathBuf> {
     let (sh, sw) = a.source_size.hw();
     let dir = PathBuf::from(format!("data/bench-loader-{sh}x{sw}"));
+    // One training sequence of JPEGs at the tiny world's frame rate.
     let cfg = SynthConfig {
-        height: sh,
-        width: sw,
         train_sequences: 1,
         train_frames: 50,
-        gan_sequences: 0,
-        gan_frames: 0,
-        val_sequences: 0,
-        val_frames: 0,
-        test_sequences: 0,
-        test_frames: 0,
-        oracle: false,
         jpeg: true,
-        ..SynthConfig::preset("tiny")?
+        frame_rate: SynthConfig::preset("tiny")?.frame_rate,
+        ..SynthConfig::sized(sh, sw)
     };
     let bar = md4all_runtime::logging::progress(synth::frame_count(&cfg), "bench set");
     synth::generate(&dir, &cfg, 0, &|| bar.inc(1))?;
