@@ -1,10 +1,15 @@
-//! The batch loader: decodes, crops, resizes, mixes, jitters, noises, flips and normalizes
-//! samples on the rayon pool, and hands `tch` tensors to the training thread with a bounded
-//! prefetch, so the trainer never waits for the disk while the queue is full.
+//! The batch loader: decodes, crops, resizes, mixes, jitters, noises and flips samples on the
+//! rayon pool, and hands batches to the training thread with a bounded prefetch, so the trainer
+//! never waits for the disk while the queue is full.
 //!
-//! What a batch holds (B samples, `[B, 3, H, W]` f32 unless said):
-//! - `color[f]`: the clean original frames (f = 0 keyframe, 1 previous, 2 next), flipped with the
-//!   sample — the images every loss uses;
+//! The loader's batches are [`HostBatch`]es: images as the augmentation leaves them (8-bit RGB,
+//! `[B, 3, H, W]` u8, with md4all's PIL arithmetic) and the normalization of each image as a
+//! per-sample, per-channel map. [`HostBatch::to_device`] copies them to the training device and
+//! makes the network inputs there, so a GPU receives a quarter of the bytes, and the loader's
+//! workers spend no time on float conversion (docs/design/data.md §4.11). What a [`Batch`] holds
+//! on its device (B samples, `[B, 3, H, W]` f32 unless said):
+//! - `color[f]`: the clean original frames in [0, 1] (f = 0 keyframe, 1 previous, 2 next),
+//!   flipped with the sample — the images every loss uses;
 //! - `depth_input`: the depth net's keyframe input — the original or (with probability x) a
 //!   translation, then jittered, noised, flipped, normalized by its (target) condition;
 //! - `pose_inputs[f]`: the pose net's frames — originals with the same jitter and the same noise
@@ -20,7 +25,7 @@ use crate::augment::{
 };
 use crate::manifest::{Manifest, Sample};
 use crate::mix::Mixer;
-use crate::normalize::Normalization;
+use crate::normalize::{Accumulator, Affine, Normalization};
 use crate::rng::{Purpose, SampleRng};
 use crate::Condition;
 use rayon::prelude::*;
@@ -121,7 +126,8 @@ impl Default for LoaderConfig {
     }
 }
 
-/// One decoded sample, before collation.
+/// One sample as the networks see it (the fields of a [`Batch`] for one sample, on the CPU):
+/// [`Loader::item`], for inspecting what the loader makes.
 #[derive(Debug, Clone)]
 pub struct Item {
     pub index: usize,
@@ -158,26 +164,29 @@ pub struct Batch {
     pub depth_condition: Vec<Condition>,
     pub translated: Vec<Option<Condition>>,
     pub flipped: Vec<bool>,
+    pub noised: Vec<bool>,
+}
+
+/// `t` on `device`: to a GPU from pinned (page-locked) host memory with `non_blocking`, so the
+/// call returns before the copy ends and the copy runs in the stream's order, ahead of the
+/// kernels that use it; on its own device the same tensor (no copy).
+fn stage(t: &Tensor, device: tch::Device) -> Tensor {
+    if t.device() == device {
+        return t.shallow_clone();
+    }
+    let host = if device.is_cuda() && t.device() == tch::Device::Cpu {
+        t.pin_memory(device)
+    } else {
+        t.shallow_clone()
+    };
+    host.to_device_(device, host.kind(), true, false)
 }
 
 impl Batch {
-    /// The batch with its tensors on `device`. To a GPU the host tensors are first pinned
-    /// (page-locked) and copied with `non_blocking`, so the call returns before the copy ends and
-    /// the copy runs in the stream's order, ahead of the kernels that use it (a trainer stages
-    /// the next batch this way while it steps on the current one). On the CPU the tensors are the
-    /// same ones (no copy): one code path for both.
+    /// The batch with its tensors on `device` ([`stage`]: a trainer stages the next batch this
+    /// way while it steps on the current one). On the CPU the tensors are the same ones.
     pub fn to_device(&self, device: tch::Device) -> Batch {
-        let move_ = |t: &Tensor| {
-            if t.device() == device {
-                return t.shallow_clone();
-            }
-            let host = if device.is_cuda() && t.device() == tch::Device::Cpu {
-                t.pin_memory(device)
-            } else {
-                t.shallow_clone()
-            };
-            host.to_device_(device, host.kind(), true, false)
-        };
+        let move_ = |t: &Tensor| stage(t, device);
         Batch {
             epoch: self.epoch,
             batch: self.batch,
@@ -193,7 +202,122 @@ impl Batch {
             depth_condition: self.depth_condition.clone(),
             translated: self.translated.clone(),
             flipped: self.flipped.clone(),
+            noised: self.noised.clone(),
         }
+    }
+
+    pub fn len(&self) -> usize {
+        self.ids.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.ids.is_empty()
+    }
+}
+
+/// Per-sample normalization maps of one input, `[B, 3]` f32 each: the network input is
+/// `(x − mean) · inv` per channel of its [0, 1] image.
+#[derive(Debug)]
+pub struct Affines {
+    pub mean: Tensor,
+    pub inv: Tensor,
+}
+
+impl Affines {
+    fn of(maps: &[Affine]) -> Self {
+        let b = maps.len() as i64;
+        let mean: Vec<f32> = maps.iter().flat_map(|a| a.mean).collect();
+        let inv: Vec<f32> = maps.iter().flat_map(|a| a.inv).collect();
+        Self { mean: Tensor::from_slice(&mean).view([b, 3]), inv: Tensor::from_slice(&inv).view([b, 3]) }
+    }
+
+    /// `(x − mean) · inv` of the [0, 1] batch `x` `[B, 3, H, W]` on `x`'s device, in place:
+    /// elementwise `f32` operations in the order [`Affine::apply`] does them, so the same values
+    /// to the bit.
+    fn apply_(&self, x: &mut Tensor) {
+        let b = x.size()[0];
+        let on = |t: &Tensor| stage(t, x.device()).view([b, 3, 1, 1]);
+        let (mean, inv) = (on(&self.mean), on(&self.inv));
+        let _ = x.g_sub_(&mean).g_mul_(&inv);
+    }
+}
+
+/// A batch as the loader's workers leave it (see the module docs): the clean frames
+/// `[B, 3, H, W]` u8, the augmented inputs `[B, 3, H, W]` u8 (md4all's PIL arithmetic) or f32
+/// in [0, 1] (`PixelArithmetic::Float`), and each input's normalization.
+/// [`HostBatch::to_device`] makes the [`Batch`] the networks take.
+#[derive(Debug)]
+pub struct HostBatch {
+    pub epoch: u64,
+    pub batch: usize,
+    pub ids: Vec<String>,
+    pub color: Vec<Tensor>,
+    pub depth_input: Tensor,
+    pub pose_inputs: Vec<Tensor>,
+    pub depth_input_affine: Affines,
+    pub pose_affines: Vec<Affines>,
+    /// The teacher's input is the clean keyframe `color[0]` under this map.
+    pub teacher_affine: Affines,
+    pub intrinsics: Tensor,
+    pub translation: Tensor,
+    pub depth: Option<Tensor>,
+    pub condition: Vec<Condition>,
+    pub depth_condition: Vec<Condition>,
+    pub translated: Vec<Option<Condition>>,
+    pub flipped: Vec<bool>,
+    pub noised: Vec<bool>,
+}
+
+/// `[B, 3, H, W]` f32 in [0, 1] of a loader image batch already on its device: 8-bit levels
+/// are divided by 255 (by a tensor on the same device: CUDA multiplies by the reciprocal of a
+/// host scalar, which differs from `x / 255` for some levels); a float batch is already that.
+fn unit(x: &Tensor) -> Tensor {
+    if x.kind() != tch::Kind::Uint8 {
+        return x.shallow_clone();
+    }
+    let levels = Tensor::from(255f32).to_device(x.device());
+    let mut f = x.to_kind(tch::Kind::Float);
+    let _ = f.g_div_(&levels);
+    f
+}
+
+impl HostBatch {
+    /// The batch on `device`, as the networks take it: the bytes are staged there ([`stage`];
+    /// a quarter of the floats' size), then converted and normalized there. On the CPU the
+    /// conversion runs on the calling thread.
+    pub fn to_device(&self, device: tch::Device) -> Batch {
+        let color: Vec<Tensor> = self.color.iter().map(|c| unit(&stage(c, device))).collect();
+        let normalized = |x: Tensor, a: &Affines| {
+            let mut x = x;
+            a.apply_(&mut x);
+            x
+        };
+        // A float input is the loader's own tensor: normalize a copy.
+        let input = |x: &Tensor, a: &Affines| {
+            let x = stage(x, device);
+            normalized(if x.kind() == tch::Kind::Uint8 { unit(&x) } else { x.copy() }, a)
+        };
+        Batch {
+            epoch: self.epoch,
+            batch: self.batch,
+            ids: self.ids.clone(),
+            depth_input: input(&self.depth_input, &self.depth_input_affine),
+            pose_inputs: self.pose_inputs.iter().zip(&self.pose_affines).map(|(x, a)| input(x, a)).collect(),
+            teacher_input: normalized(color[0].copy(), &self.teacher_affine),
+            color,
+            intrinsics: stage(&self.intrinsics, device),
+            translation: stage(&self.translation, device),
+            depth: self.depth.as_ref().map(|d| stage(d, device)),
+            condition: self.condition.clone(),
+            depth_condition: self.depth_condition.clone(),
+            translated: self.translated.clone(),
+            flipped: self.flipped.clone(),
+            noised: self.noised.clone(),
+        }
+    }
+
+    /// Clean frame `f` on `device`, `[B, 3, H, W]` in [0, 1] (ForkGAN's input), without the rest.
+    pub fn frame(&self, f: usize, device: tch::Device) -> Tensor {
+        unit(&stage(&self.color[f], device))
     }
 
     pub fn len(&self) -> usize {
@@ -291,9 +415,35 @@ impl Loader {
         }
     }
 
-    /// Loads entry `entry` (an index into the repeated list) of `epoch`.
+    /// Loads entry `entry` (an index into the repeated list) of `epoch`, as the networks see it:
+    /// through a batch of one, so by the same code as every batch.
     pub fn item(&self, epoch: u64, entry: usize) -> Result<Item, LoaderError> {
-        load_item(&self.manifest, &self.config, self.seed, epoch, entry)
+        let raw = load_item(&self.manifest, &self.config, self.seed, epoch, entry)?;
+        let (index, intrinsics, translation, depth) =
+            (raw.index, raw.intrinsics, raw.translation, raw.depth.clone());
+        let b = collate(epoch, 0, vec![raw], &self.config).to_device(tch::Device::Cpu);
+        let (oh, ow) = self.config.output_size();
+        let planar = |t: &Tensor| Planar {
+            width: ow,
+            height: oh,
+            data: Vec::<f32>::try_from(t.get(0).flatten(0, -1)).expect("an f32 image"),
+        };
+        Ok(Item {
+            index,
+            id: b.ids[0].clone(),
+            color: b.color.iter().map(planar).collect(),
+            depth_input: planar(&b.depth_input),
+            pose_inputs: b.pose_inputs.iter().map(planar).collect(),
+            teacher_input: planar(&b.teacher_input),
+            intrinsics,
+            translation,
+            depth,
+            condition: b.condition[0],
+            depth_condition: b.depth_condition[0],
+            translated: b.translated[0],
+            flipped: b.flipped[0],
+            noised: b.noised[0],
+        })
     }
 
     /// The batches of `epoch` from batch `start` on, produced in the background.
@@ -312,7 +462,7 @@ impl Loader {
             for batch in start..n_batches {
                 let entries = &order[batch * b..((batch + 1) * b).min(order.len())];
                 let load = |&e: &usize| load_item(&manifest, &cfg, seed, epoch, e);
-                let items: Vec<Result<Item, LoaderError>> = match (&pool, cfg.workers) {
+                let items: Vec<Result<RawItem, LoaderError>> = match (&pool, cfg.workers) {
                     (_, 1) => entries.iter().map(load).collect(),
                     (Some(Ok(pool)), _) => pool.install(|| entries.par_iter().map(load).collect()),
                     _ => entries.par_iter().map(load).collect(),
@@ -353,29 +503,91 @@ impl Loader {
 /// The batches of one epoch, as the background producer delivers them (collated into tensors
 /// on the calling thread).
 pub struct BatchIter {
-    rx: Receiver<Result<(usize, Vec<Item>), LoaderError>>,
+    rx: Receiver<Result<(usize, Vec<RawItem>), LoaderError>>,
     epoch: u64,
     cfg: LoaderConfig,
     _handle: std::thread::JoinHandle<()>,
 }
 
 impl Iterator for BatchIter {
-    type Item = Result<Batch, LoaderError>;
+    type Item = Result<HostBatch, LoaderError>;
     fn next(&mut self) -> Option<Self::Item> {
         let msg = self.rx.recv().ok()?;
         Some(msg.map(|(batch, items)| collate(self.epoch, batch, items, &self.cfg)))
     }
 }
 
+/// A sample as a worker leaves it: the clean frames as 8-bit RGB, the augmented inputs, and
+/// each input's normalization (see [`HostBatch`]).
+#[derive(Debug)]
+struct RawItem {
+    index: usize,
+    id: String,
+    color: Vec<Vec<u8>>,
+    depth_input: Pixels,
+    pose_inputs: Vec<Pixels>,
+    depth_input_affine: Affine,
+    pose_affines: Vec<Affine>,
+    teacher_affine: Affine,
+    intrinsics: [f64; 4],
+    translation: [f64; 2],
+    depth: Option<Vec<f32>>,
+    condition: Condition,
+    depth_condition: Condition,
+    translated: Option<Condition>,
+    flipped: bool,
+    noised: bool,
+}
+
+/// An augmented input: 8-bit interleaved RGB (md4all's PIL arithmetic) or planar [0, 1] floats
+/// (`PixelArithmetic::Float`).
+#[derive(Debug, Clone)]
+enum Pixels {
+    Rgb8(Vec<u8>),
+    Unit(Planar),
+}
+
+impl Pixels {
+    fn flip(&mut self, width: u32) {
+        match self {
+            Self::Rgb8(rgb) => flip_rgb8(rgb, width),
+            Self::Unit(p) => p.flip_horizontal(),
+        }
+    }
+
+    /// The image's own statistics over its [0, 1] values (`image` normalization).
+    fn stats(&self) -> Accumulator {
+        match self {
+            Self::Rgb8(rgb) => Accumulator::of_rgb8(rgb),
+            Self::Unit(p) => Accumulator::of(&p.data),
+        }
+    }
+}
+
+/// Mirrors interleaved RGB rows of `width` pixels left to right.
+fn flip_rgb8(rgb: &mut [u8], width: u32) {
+    for row in rgb.chunks_exact_mut(3 * width as usize) {
+        let (mut l, mut r) = (0, width as usize - 1);
+        while l < r {
+            for c in 0..3 {
+                row.swap(3 * l + c, 3 * r + c);
+            }
+            l += 1;
+            r -= 1;
+        }
+    }
+}
+
 /// Loads entry `entry` (an index into the repeated list) of `epoch`: decoded, cropped, resized,
-/// mixed, jittered, noised, flipped and normalized (see the module docs).
+/// mixed, jittered, noised and flipped, with the normalization of each input (see the module
+/// docs).
 fn load_item(
     manifest: &Manifest,
     cfg: &LoaderConfig,
     seed: u64,
     epoch: u64,
     entry: usize,
-) -> Result<Item, LoaderError> {
+) -> Result<RawItem, LoaderError> {
     let index = entry % manifest.samples.len();
     let s: &Sample = &manifest.samples[index];
     let (w, h) = (cfg.width, cfg.height);
@@ -405,23 +617,24 @@ fn load_item(
         None => None,
     };
     let (depth_input, pose_inputs, noised) = jitter_and_noise(cfg, seed, epoch, entry, &frames, translation);
-    let frames: Vec<Planar> = frames.iter().map(|f| Planar::from_rgb8(ow, oh, f.as_raw())).collect();
-    let teacher_input = frames[0].clone();
     let flipped = cfg.flip_probability > 0.0
         && SampleRng::new(seed, epoch, entry as u64, Purpose::Flip).uniform() < cfg.flip_probability;
     let depth = if cfg.depth { Some(load_depth(manifest, cfg, s, source, rect, crop_at)?) } else { None };
-    let mut item = Item {
+    let depth_condition = translated.unwrap_or(s.condition);
+    let mut item = RawItem {
         index,
         id: s.id.clone(),
-        color: frames,
+        color: frames.into_iter().map(image::RgbImage::into_raw).collect(),
         depth_input,
         pose_inputs,
-        teacher_input,
+        depth_input_affine: Affine::IDENTITY,
+        pose_affines: Vec::new(),
+        teacher_affine: Affine::IDENTITY,
         intrinsics,
         translation: [s.translation_prev.unwrap_or(f64::NAN), s.translation_next.unwrap_or(f64::NAN)],
         depth,
         condition: s.condition,
-        depth_condition: translated.unwrap_or(s.condition),
+        depth_condition,
         translated,
         flipped,
         noised,
@@ -502,10 +715,9 @@ fn load_translation(
 /// The depth input and the pose inputs of a sample, from its (cropped) `frames` and, when the
 /// mixer chose one, its `translation`: the sample's colour jitter on every one of them, and
 /// (with the noise's probability) one noise field per frame, the keyframe's on the depth input
-/// too. Returns them as planar floats with whether they were noised. An untranslated depth
+/// too. Returns them with whether they were noised. An untranslated depth
 /// input is the keyframe, so it is the keyframe's pose input, which got the same jitter and
-/// noise. With [`PixelArithmetic::Pil8`] the images stay 8-bit until the end, as md4all's PIL
-/// images do, and become floats once.
+/// noise. With [`PixelArithmetic::Pil8`] the images stay 8-bit, as md4all's PIL images do.
 fn jitter_and_noise(
     cfg: &LoaderConfig,
     seed: u64,
@@ -513,7 +725,7 @@ fn jitter_and_noise(
     entry: usize,
     frames: &[image::RgbImage],
     translation: Option<image::RgbImage>,
-) -> (Planar, Vec<Planar>, bool) {
+) -> (Pixels, Vec<Pixels>, bool) {
     let jitter = cfg
         .jitter
         .as_ref()
@@ -543,9 +755,7 @@ fn jitter_and_noise(
                 }
                 crate::pil::add_noise_truncating_to(&mut images, augment::noise_values(cfg.noise.kind, s));
             }
-            let (w, h) = (frames[0].width(), frames[0].height());
-            let pose: Vec<Planar> = pose.iter().map(|rgb| Planar::from_rgb8(w, h, rgb)).collect();
-            (pose, depth.map(|d| Planar::from_rgb8(w, h, &d)))
+            (pose.into_iter().map(Pixels::Rgb8).collect::<Vec<_>>(), depth.map(Pixels::Rgb8))
         }
         PixelArithmetic::Float => {
             let fields: Vec<Vec<f32>> = seeds
@@ -564,12 +774,12 @@ fn jitter_and_noise(
                 }
                 p
             };
-            let pose: Vec<Planar> = frames
+            let pose: Vec<Pixels> = frames
                 .iter()
                 .enumerate()
-                .map(|(f, img)| float(img, fields.get(f).map(Vec::as_slice)))
+                .map(|(f, img)| Pixels::Unit(float(img, fields.get(f).map(Vec::as_slice))))
                 .collect();
-            (pose, translation.map(|t| float(&t, key_field)))
+            (pose, translation.map(|t| Pixels::Unit(float(&t, key_field))))
         }
     };
     let depth = depth.unwrap_or_else(|| pose[0].clone());
@@ -608,14 +818,12 @@ fn load_depth(
 
 /// Flips every image of `item`, its depth map and its intrinsics horizontally (`width`: the
 /// images' width).
-fn flip_item(item: &mut Item, width: u32) {
-    for img in item
-        .color
-        .iter_mut()
-        .chain(item.pose_inputs.iter_mut())
-        .chain([&mut item.depth_input, &mut item.teacher_input])
-    {
-        img.flip_horizontal();
+fn flip_item(item: &mut RawItem, width: u32) {
+    for rgb in &mut item.color {
+        flip_rgb8(rgb, width);
+    }
+    for img in item.pose_inputs.iter_mut().chain([&mut item.depth_input]) {
+        img.flip(width);
     }
     if let Some(d) = &mut item.depth {
         for row in d.chunks_exact_mut(width as usize) {
@@ -625,58 +833,112 @@ fn flip_item(item: &mut Item, width: u32) {
     item.intrinsics = augment::flip_intrinsics(item.intrinsics, width);
 }
 
-/// Normalizes the network inputs of `item`: the depth input by its (target) condition, the
-/// teacher and pose inputs by the sample's own.
-fn normalize_item(item: &mut Item, normalization: &Normalization) {
-    normalization.apply(&mut item.depth_input.data, item.depth_condition);
-    normalization.apply(&mut item.teacher_input.data, item.condition);
-    for p in &mut item.pose_inputs {
-        normalization.apply(&mut p.data, item.condition);
-    }
+/// The normalization of each network input of `item`: the depth input by its (target)
+/// condition, the teacher (the clean keyframe) and pose inputs by the sample's own.
+fn normalize_item(item: &mut RawItem, normalization: &Normalization) {
+    item.depth_input_affine = normalization.affine(item.depth_condition, || item.depth_input.stats());
+    item.teacher_affine = normalization.affine(item.condition, || Accumulator::of_rgb8(&item.color[0]));
+    item.pose_affines =
+        item.pose_inputs.iter().map(|p| normalization.affine(item.condition, || p.stats())).collect();
 }
 
-/// `images` (each `channels`×`h`×`w`) as one `[N, channels, h, w]` tensor, copied once: straight
-/// into the tensor's own memory, without a staging buffer.
-fn stack(images: &[&Planar], channels: i64, h: i64, w: i64) -> Tensor {
-    let each = (channels * h * w) as usize;
-    let t = Tensor::empty([images.len() as i64, channels, h, w], (tch::Kind::Float, tch::Device::Cpu));
-    // SAFETY: `t` is a new, contiguous f32 tensor of exactly `images.len() · each` elements on
-    // the CPU, owned here and not shared until it is returned, so its memory is ours to write.
-    let dst = unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut f32, images.len() * each) };
-    for (d, i) in dst.chunks_exact_mut(each).zip(images) {
-        d.copy_from_slice(&i.data[..each]);
-    }
+/// A new CPU tensor of `shape` whose elements `write` sets, in the tensor's own memory (no
+/// staging buffer).
+fn filled<T: tch::kind::Element>(shape: [i64; 4], write: impl FnOnce(&mut [T])) -> Tensor {
+    let t = Tensor::empty(shape, (T::KIND, tch::Device::Cpu));
+    let n = shape.iter().product::<i64>() as usize;
+    // SAFETY: `t` is a new, contiguous tensor of `T` with exactly `n` elements on the CPU, owned
+    // here and not shared until it is returned, so its memory is ours to write.
+    write(unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut T, n) });
     t
 }
 
-/// Collates items into tensors.
-pub fn collate(epoch: u64, batch: usize, items: Vec<Item>, cfg: &LoaderConfig) -> Batch {
+/// Planar f32 images as one `[N, 3, H, W]` tensor, copied once.
+fn stack(images: &[&[f32]], h: i64, w: i64) -> Tensor {
+    let each = (3 * h * w) as usize;
+    filled([images.len() as i64, 3, h, w], |dst: &mut [f32]| {
+        for (d, i) in dst.chunks_exact_mut(each).zip(images) {
+            d.copy_from_slice(&i[..each]);
+        }
+    })
+}
+
+/// Interleaved 8-bit RGB images (`h`×`w` each) as one planar `[N, 3, H, W]` u8 tensor.
+fn stack_rgb8(images: &[&[u8]], h: i64, w: i64) -> Tensor {
+    let plane = (h * w) as usize;
+    filled([images.len() as i64, 3, h, w], |dst: &mut [u8]| {
+        for (d, rgb) in dst.chunks_exact_mut(3 * plane).zip(images) {
+            let (r, rest) = d.split_at_mut(plane);
+            let (g, b) = rest.split_at_mut(plane);
+            for (((px, r), g), b) in rgb[..3 * plane].chunks_exact(3).zip(r).zip(g).zip(b) {
+                (*r, *g, *b) = (px[0], px[1], px[2]);
+            }
+        }
+    })
+}
+
+/// Augmented inputs as one `[N, 3, H, W]` tensor: u8 or f32.
+fn stack_pixels(images: &[&Pixels], h: i64, w: i64) -> Tensor {
+    match images[0] {
+        Pixels::Rgb8(_) => {
+            let rgb: Vec<&[u8]> = images
+                .iter()
+                .map(|p| {
+                    if let Pixels::Rgb8(x) = p {
+                        x.as_slice()
+                    } else {
+                        unreachable!("one arithmetic per loader")
+                    }
+                })
+                .collect();
+            stack_rgb8(&rgb, h, w)
+        }
+        Pixels::Unit(_) => {
+            let unit: Vec<&[f32]> = images
+                .iter()
+                .map(|p| {
+                    if let Pixels::Unit(x) = p {
+                        x.data.as_slice()
+                    } else {
+                        unreachable!("one arithmetic per loader")
+                    }
+                })
+                .collect();
+            stack(&unit, h, w)
+        }
+    }
+}
+
+/// Collates items into a host batch.
+fn collate(epoch: u64, batch: usize, items: Vec<RawItem>, cfg: &LoaderConfig) -> HostBatch {
     let (h, w) = cfg.output_size();
     let (h, w) = (h as i64, w as i64);
     let n_frames = items[0].color.len();
+    let b = items.len() as i64;
     let color = (0..n_frames)
-        .map(|f| stack(&items.iter().map(|i| &i.color[f]).collect::<Vec<_>>(), 3, h, w))
+        .map(|f| stack_rgb8(&items.iter().map(|i| i.color[f].as_slice()).collect::<Vec<_>>(), h, w))
         .collect();
     let pose_inputs = (0..n_frames)
-        .map(|f| stack(&items.iter().map(|i| &i.pose_inputs[f]).collect::<Vec<_>>(), 3, h, w))
+        .map(|f| stack_pixels(&items.iter().map(|i| &i.pose_inputs[f]).collect::<Vec<_>>(), h, w))
         .collect();
-    let depth_input = stack(&items.iter().map(|i| &i.depth_input).collect::<Vec<_>>(), 3, h, w);
-    let teacher_input = stack(&items.iter().map(|i| &i.teacher_input).collect::<Vec<_>>(), 3, h, w);
+    let depth_input = stack_pixels(&items.iter().map(|i| &i.depth_input).collect::<Vec<_>>(), h, w);
+    let affines = |f: &dyn Fn(&RawItem) -> Affine| Affines::of(&items.iter().map(f).collect::<Vec<_>>());
     let k: Vec<f32> = items.iter().flat_map(|i| i.intrinsics.map(|v| v as f32)).collect();
     let t: Vec<f32> = items.iter().flat_map(|i| i.translation.map(|v| v as f32)).collect();
-    let b = items.len() as i64;
     let depth = cfg.depth.then(|| {
         let d: Vec<f32> = items.iter().flat_map(|i| i.depth.clone().unwrap_or_default()).collect();
         Tensor::from_slice(&d).view([b, 1, h, w])
     });
-    Batch {
+    HostBatch {
         epoch,
         batch,
         ids: items.iter().map(|i| i.id.clone()).collect(),
         color,
         depth_input,
         pose_inputs,
-        teacher_input,
+        depth_input_affine: affines(&|i| i.depth_input_affine),
+        pose_affines: (0..n_frames).map(|f| affines(&|i| i.pose_affines[f])).collect(),
+        teacher_affine: affines(&|i| i.teacher_affine),
         intrinsics: Tensor::from_slice(&k).view([b, 4]),
         translation: Tensor::from_slice(&t).view([b, 2]),
         depth,
@@ -684,6 +946,7 @@ pub fn collate(epoch: u64, batch: usize, items: Vec<Item>, cfg: &LoaderConfig) -
         depth_condition: items.iter().map(|i| i.depth_condition).collect(),
         translated: items.iter().map(|i| i.translated).collect(),
         flipped: items.iter().map(|i| i.flipped).collect(),
+        noised: items.iter().map(|i| i.noised).collect(),
     }
 }
 
@@ -741,10 +1004,14 @@ mod tests {
                     let mut p1: Vec<Planar> = frames.iter().map(planar).collect();
                     let n1 = one_at_a_time(&cfg, entry, &mut d1, &mut p1);
                     let (d2, p2, n2) = jitter_and_noise(&cfg, 3, 1, entry, &frames, translation);
+                    let data = |p: &Pixels| match p {
+                        Pixels::Rgb8(rgb) => Planar::from_rgb8(24, 8, rgb).data,
+                        Pixels::Unit(p) => p.data.clone(),
+                    };
                     assert_eq!(n1, n2);
-                    assert_eq!(d1.data, d2.data, "{arithmetic:?} {kind:?} entry {entry}: depth input");
+                    assert_eq!(d1.data, data(&d2), "{arithmetic:?} {kind:?} entry {entry}: depth input");
                     for (a, b) in p1.iter().zip(&p2) {
-                        assert_eq!(a.data, b.data, "{arithmetic:?} {kind:?} entry {entry}: pose input");
+                        assert_eq!(a.data, data(b), "{arithmetic:?} {kind:?} entry {entry}: pose input");
                     }
                     checked += n1 as usize;
                 }

@@ -194,7 +194,7 @@ fn prepare_cmd(a: &PrepareArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn bench_cmd(a: &BenchArgs) -> anyhow::Result<()> {
+fn bench_cmd(a: &BenchArgs, device: tch::Device) -> anyhow::Result<()> {
     use md4all_dataset::augment::Reduction;
     use md4all_dataset::prepare::{self, ImageFormat};
     if let Some(n) = a.workers {
@@ -247,7 +247,7 @@ fn bench_cmd(a: &BenchArgs) -> anyhow::Result<()> {
                 (m, Reduction::None, Some((report.seconds, report.written, bytes)))
             }
         };
-        let (samples_per_second, frames, skipped, n) = time_loader(a, &path, reduction)?;
+        let t = time_loader(a, &path, reduction, device)?;
         // What the faster modes change in the pixels: their keyframes against the raw mode's.
         let difference = match mode {
             BenchMode::Raw => None,
@@ -256,12 +256,14 @@ fn bench_cmd(a: &BenchArgs) -> anyhow::Result<()> {
         let mut r = serde_json::json!({
             "mode": mode,
             "manifest": path.display().to_string(),
-            "samples_in_manifest": n,
-            "frames_per_sample": frames,
-            "samples_per_second": samples_per_second,
-            "samples_per_second_per_worker": samples_per_second / workers as f64,
-            "projected_16_workers": samples_per_second / workers as f64 * 16.0,
-            "skipped": skipped,
+            "samples_in_manifest": t.samples_in_manifest,
+            "frames_per_sample": t.frames,
+            "samples_per_second": t.samples_per_second,
+            "samples_per_second_per_worker": t.samples_per_second / workers as f64,
+            "projected_16_workers": t.samples_per_second / workers as f64 * 16.0,
+            "to_device_ms_per_batch": t.to_device_ms,
+            "to_cpu_inputs_ms_per_batch": t.to_cpu_ms,
+            "skipped": t.skipped,
         });
         if let Some((mean, max, frames)) = difference {
             r["levels_from_raw"] = serde_json::json!({"mean_abs": mean, "max_abs": max, "keyframes": frames});
@@ -279,8 +281,13 @@ fn bench_cmd(a: &BenchArgs) -> anyhow::Result<()> {
         "batches_timed": a.batches,
         "workers": workers,
         "augmentation": if a.no_augmentation { "none" } else { "md4all (8-bit jitter on every sample, Gaussian noise on half)" },
+        "device": format!("{device:?}"),
         "projection": "per-worker rate × 16: assumes the loader scales linearly with cores, as it does \
                        while workers decode independent samples",
+        "timing": "samples_per_second: host batches delivered, each staged on --device and, on a GPU, \
+                   converted to the network inputs there (to_device_ms_per_batch: the host time that \
+                   took); to_cpu_inputs_ms_per_batch: the same conversion on this CPU, measured apart, \
+                   which a CPU trainer does on its own thread",
         "results": results,
         "peak_rss_mb": md4all_runtime::fsutil::peak_rss_bytes().map(|b| b as f64 / 1048576.0),
     });
@@ -333,13 +340,25 @@ fn keyframe_difference(
     Ok((sum as f64 / count.max(1) as f64, max, frames))
 }
 
-/// Samples per second of md4all's training loader on `manifest` (after one warm-up batch),
-/// frames per sample, samples skipped, samples in the manifest.
+/// What `time_loader` measured.
+struct LoaderTiming {
+    samples_per_second: f64,
+    frames: usize,
+    skipped: usize,
+    samples_in_manifest: usize,
+    to_device_ms: f64,
+    to_cpu_ms: f64,
+}
+
+/// md4all's training loader on `manifest`, after one warm-up batch: every host batch is staged
+/// on `device` and, on a GPU, made into network inputs there (as `md4all-depth train` does); the
+/// same conversion on the CPU is timed apart, on the warm-up batch.
 fn time_loader(
     a: &BenchArgs,
     manifest: &std::path::Path,
     reduction: md4all_dataset::augment::Reduction,
-) -> anyhow::Result<(f64, usize, usize, usize)> {
+    device: tch::Device,
+) -> anyhow::Result<LoaderTiming> {
     use md4all_dataset::loader::{Loader, LoaderConfig};
     use md4all_dataset::normalize::{DaytimeStats, Normalization};
     let (h, w) = a.size.hw();
@@ -368,12 +387,34 @@ fn time_loader(
     let mut batches = loader.epoch(0, 0);
     let first = batches.next().context("the manifest yields no batch")??;
     let start = std::time::Instant::now();
-    let mut timed = 0usize;
+    let (mut timed, mut to_device, mut batches_timed) = (0usize, 0.0, 0usize);
     for b in batches.by_ref().take(a.batches) {
-        timed += b?.len();
+        let b = b?;
+        let t = std::time::Instant::now();
+        if device.is_cuda() {
+            let _on_device = b.to_device(device);
+        }
+        to_device += t.elapsed().as_secs_f64();
+        timed += b.len();
+        batches_timed += 1;
+    }
+    if let tch::Device::Cuda(i) = device {
+        tch::Cuda::synchronize(i as i64);
     }
     let secs = start.elapsed().as_secs_f64();
-    Ok((timed as f64 / secs.max(1e-9), first.color.len(), loader.skipped(), n_samples))
+    let reps = 3;
+    let t = std::time::Instant::now();
+    for _ in 0..reps {
+        let _inputs = first.to_device(tch::Device::Cpu);
+    }
+    Ok(LoaderTiming {
+        samples_per_second: timed as f64 / secs.max(1e-9),
+        frames: first.color.len(),
+        skipped: loader.skipped(),
+        samples_in_manifest: n_samples,
+        to_device_ms: 1e3 * to_device / batches_timed.max(1) as f64,
+        to_cpu_ms: 1e3 * t.elapsed().as_secs_f64() / reps as f64,
+    })
 }
 
 fn main() {
@@ -385,7 +426,7 @@ fn main() {
             Command::Synth(a) => synth_cmd(a),
             Command::Check(a) => check_cmd(a),
             Command::Stats(a) => stats_cmd(a),
-            Command::Bench(a) => bench_cmd(a),
+            Command::Bench(a) => bench_cmd(a, args.runtime.device()?),
             Command::Prepare(a) => prepare_cmd(a),
             Command::Manifest(c) => manifest_cmd(c),
             Command::Export(c) => export_cmd(c),

@@ -75,37 +75,73 @@ pub enum Normalization {
     None,
 }
 
-impl Normalization {
-    /// Normalizes an image (any layout, all channels) in place, for an input labelled `condition`.
-    pub fn apply(&self, pixels: &mut [f32], condition: Condition) {
-        let (mean, std) = match self {
-            Self::None => return,
-            Self::Imagenet => {
-                assert_eq!(pixels.len() % 3, 0, "ImageNet normalization needs planar RGB");
-                let plane = pixels.len() / 3;
-                for (c, chunk) in pixels.chunks_mut(plane).enumerate() {
-                    let (mean, inv) = (IMAGENET_MEAN[c], 1.0 / IMAGENET_STD[c]);
-                    for p in chunk {
-                        *p = (*p - mean) * inv;
-                    }
-                }
-                return;
+/// The map `(x − mean) · inv` per channel that a normalization applies to [0, 1] values: what
+/// the loader computes per image on the CPU and the device applies to the batch
+/// (`loader::HostBatch::to_device`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Affine {
+    pub mean: [f32; 3],
+    pub inv: [f32; 3],
+}
+
+impl Affine {
+    /// The identity (`none`): `(x − 0) · 1` is `x` exactly.
+    pub const IDENTITY: Self = Self { mean: [0.0; 3], inv: [1.0; 3] };
+
+    fn scalar(mean: f64, std: f64) -> Self {
+        let (mean, inv) = (mean as f32, 1.0 / std as f32);
+        Self { mean: [mean; 3], inv: [inv; 3] }
+    }
+
+    /// Applies the map in place: per plane of planar RGB, or to every value of any layout when
+    /// the three channels share it.
+    ///
+    /// # Panics
+    ///
+    /// If the channels differ and `pixels` is not whole planes of RGB.
+    pub fn apply(&self, pixels: &mut [f32]) {
+        let shared =
+            self.mean.iter().all(|m| *m == self.mean[0]) && self.inv.iter().all(|i| *i == self.inv[0]);
+        let plane = if shared {
+            pixels.len().max(1)
+        } else {
+            assert_eq!(pixels.len() % 3, 0, "per-channel normalization needs planar RGB");
+            (pixels.len() / 3).max(1)
+        };
+        for (c, chunk) in pixels.chunks_mut(plane).enumerate() {
+            let (mean, inv) = (self.mean[c], self.inv[c]);
+            for p in chunk {
+                *p = (*p - mean) * inv;
             }
-            Self::Dataset => (0.45, 0.225),
+        }
+    }
+}
+
+impl Normalization {
+    /// The map this normalization applies to an input labelled `condition`; `stats` gives the
+    /// image's own statistics over its [0, 1] values, and only `image` asks for them.
+    pub fn affine(&self, condition: Condition, stats: impl FnOnce() -> Accumulator) -> Affine {
+        match self {
+            Self::None => Affine::IDENTITY,
+            Self::Imagenet => Affine { mean: IMAGENET_MEAN, inv: IMAGENET_STD.map(|s| 1.0 / s) },
+            Self::Dataset => Affine::scalar(0.45, 0.225),
             Self::Daytime { stats } => {
                 let s = stats.of(condition);
-                (s.mean, s.std)
+                Affine::scalar(s.mean, s.std)
             }
             Self::Image => {
                 // md4all's `img.std()`: torch's unbiased (n − 1) std.
-                let s = Accumulator::of(pixels);
-                (s.mean(), s.sample_std().max(1e-6))
+                let s = stats();
+                Affine::scalar(s.mean(), s.sample_std().max(1e-6))
             }
-        };
-        let (mean, inv) = (mean as f32, 1.0 / std as f32);
-        for p in pixels {
-            *p = (*p - mean) * inv;
         }
+    }
+
+    /// Normalizes an image (planar RGB, or any layout for the modes that treat all channels
+    /// alike) in place, for an input labelled `condition`.
+    pub fn apply(&self, pixels: &mut [f32], condition: Condition) {
+        let a = self.affine(condition, || Accumulator::of(pixels));
+        a.apply(pixels);
     }
 
     /// [`Normalization::apply`] on a batch of [0, 1] images [B, 3, H, W] as a tensor op (training,
@@ -168,6 +204,21 @@ impl Accumulator {
     pub fn of(pixels: &[f32]) -> Self {
         let mut a = Self::default();
         a.add_image(pixels);
+        a
+    }
+    /// [`Accumulator::of`] the planar [0, 1] image (x/255) of interleaved 8-bit RGB: the same
+    /// values added in the same order (channel by channel), so the same sums to the bit.
+    pub fn of_rgb8(rgb: &[u8]) -> Self {
+        let mut a = Self::default();
+        for c in 0..3 {
+            for &x in rgb.iter().skip(c).step_by(3) {
+                let p = (f32::from(x) / 255.0) as f64;
+                a.sum += p;
+                a.sum_sq += p * p;
+            }
+        }
+        a.n = rgb.len() as u64;
+        a.images = 1;
         a
     }
     pub fn add_image(&mut self, pixels: &[f32]) {

@@ -13,6 +13,7 @@ use md4all_dataset::synth::{self, SynthConfig};
 use md4all_dataset::translations::{attach, TranslationSource};
 use md4all_dataset::Condition;
 use std::path::Path;
+use tch::Tensor;
 
 fn world(dir: &Path) -> Manifest {
     let cfg =
@@ -311,4 +312,63 @@ fn md4alls_augmentation_runs_in_8_bit_in_a_fixed_order() {
     let orders: std::collections::BTreeSet<[usize; 4]> =
         (0..64).map(|i| Jitter::draw(&random, &mut SampleRng::new(1, 0, i, Purpose::Jitter)).order).collect();
     assert!(orders.len() > 10, "random orders vary: {}", orders.len());
+}
+
+/// The host batch holds 8-bit images and each input's normalization; on the device they become
+/// exactly what normalizing the 8-bit images' [0, 1] values on the CPU gives, per sample: by its
+/// (target) condition, or by its own statistics.
+#[test]
+fn host_batches_become_the_cpu_normalized_inputs_on_the_device() {
+    use md4all_dataset::normalize::DaytimeStats;
+    let dir = tempfile::tempdir().unwrap();
+    let m = world(dir.path());
+    let planar = |t: &Tensor| -> Vec<f32> {
+        let levels = Vec::<u8>::try_from(t.flatten(0, -1)).unwrap();
+        levels.iter().map(|x| f32::from(*x) / 255.0).collect()
+    };
+    let values = |t: &Tensor| Vec::<f32>::try_from(t.flatten(0, -1)).unwrap();
+    let stats = DaytimeStats::nuscenes();
+    for normalization in
+        [Normalization::Daytime { stats }, Normalization::Image, Normalization::Imagenet, Normalization::None]
+    {
+        let cfg = LoaderConfig {
+            batch_size: 4,
+            shuffle: false,
+            mix: Some(Mixer { probability: 0.5 }),
+            jitter: Some(JitterConfig::default()),
+            noise: NoiseConfig::default(),
+            flip_probability: 0.5,
+            arithmetic: PixelArithmetic::Pil8,
+            normalization,
+            ..plain()
+        };
+        let loader = Loader::new(m.clone(), cfg, 11);
+        let host = loader.epoch(0, 0).next().unwrap().unwrap();
+        assert_eq!(host.depth_input.kind(), tch::Kind::Uint8);
+        assert_eq!(host.color[0].size(), [4, 3, 32, 96]);
+        let b = host.to_device(tch::Device::Cpu);
+        let translated = host.translated.iter().filter(|t| t.is_some()).count();
+        assert!((1..4).contains(&translated), "{normalization:?}: {translated} of 4 translated");
+        for i in 0..4 {
+            let reference = |x: &Tensor, c: Condition| {
+                let mut v = planar(&x.get(i));
+                normalization.apply(&mut v, c);
+                v
+            };
+            let (own, target) = (host.condition[i as usize], host.depth_condition[i as usize]);
+            assert_eq!(
+                values(&b.depth_input.get(i)),
+                reference(&host.depth_input, target),
+                "{normalization:?} {i}"
+            );
+            assert_eq!(values(&b.teacher_input.get(i)), reference(&host.color[0], own));
+            for f in 0..3 {
+                assert_eq!(values(&b.pose_inputs[f].get(i)), reference(&host.pose_inputs[f], own));
+                assert_eq!(values(&b.color[f].get(i)), planar(&host.color[f].get(i)));
+            }
+            // Loader::item is the same sample through a batch of one.
+            let it = loader.item(0, i as usize).unwrap();
+            assert_eq!(it.depth_input.data, values(&b.depth_input.get(i)));
+        }
+    }
 }

@@ -79,6 +79,7 @@ pub fn random_batch(cfg: &DepthConfig) -> Batch {
         depth_condition: vec![Condition::DayClear; n],
         translated: vec![None; n],
         flipped: vec![false; n],
+        noised: vec![false; n],
     }
 }
 

@@ -171,7 +171,7 @@ pub fn evaluate(
     let mut images = 0;
     for b in loader.epoch(0, 0) {
         let b = b?;
-        let (raw, pp) = predictor.disparities(&b.color[0], &b.condition, true);
+        let (raw, pp) = predictor.disparities(&b.frame(0, Device::Cpu), &b.condition, true);
         let (raw, pp) = (raw.to_device(Device::Cpu), pp.expect("post-processed").to_device(Device::Cpu));
         for (i, id) in b.ids.iter().enumerate() {
             let s = &samples[id];

@@ -13,7 +13,7 @@ use crate::losses::{
 };
 use crate::model::{self, DepthNet, LoadedDepthNet, PoseNet, DEPTH_PREFIX, KIND, POSE_PREFIX};
 use anyhow::{bail, Context};
-use md4all_dataset::loader::{Batch, Loader, LoaderConfig};
+use md4all_dataset::loader::{Batch, HostBatch, Loader, LoaderConfig};
 use md4all_dataset::manifest::Manifest;
 use md4all_dataset::mix::Mixer;
 use md4all_dataset::rng::{Purpose, SampleRng};
@@ -523,8 +523,9 @@ struct DepthSteps<'a> {
 }
 
 /// A loader's batches, epoch after epoch, each one staged on `device` a step ahead: while a
-/// step runs on the current batch, the next one is already on its way (`Batch::to_device`:
-/// pinned memory and a non-blocking copy to a GPU; on the CPU nothing moves).
+/// step runs on the current batch, the next one is already on its way (`HostBatch::to_device`:
+/// pinned memory and a non-blocking copy of the 8-bit images to a GPU, which makes the network
+/// inputs; on the CPU the conversion runs here).
 pub struct Feed<'a> {
     loader: &'a Loader,
     iter: md4all_dataset::loader::BatchIter,
@@ -540,7 +541,7 @@ impl<'a> Feed<'a> {
     }
 
     /// The loader's next batch on the host, moving to the next epoch when one runs out.
-    fn next_host(&mut self) -> anyhow::Result<Batch> {
+    fn next_host(&mut self) -> anyhow::Result<HostBatch> {
         loop {
             match self.iter.next() {
                 Some(b) => return Ok(b?),

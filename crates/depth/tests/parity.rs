@@ -82,7 +82,7 @@ fn tiny(method: Method) -> DepthConfig {
 
 fn first_batch(cfg: &DepthConfig) -> Batch {
     let loader = Loader::new(training_manifest(cfg).unwrap(), loader_config(cfg), cfg.train.seed);
-    loader.epoch(0, 0).next().unwrap().unwrap()
+    loader.epoch(0, 0).next().unwrap().unwrap().to_device(tch::Device::Cpu)
 }
 
 /// md4all's `depth_estimation`: the depth net sees the flipped input and its outputs are flipped

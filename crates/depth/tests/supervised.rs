@@ -32,7 +32,7 @@ fn config() -> DepthConfig {
 
 fn first_batch(cfg: &DepthConfig) -> md4all_dataset::loader::Batch {
     let loader = Loader::new(training_manifest(cfg).unwrap(), loader_config(cfg), cfg.train.seed);
-    loader.epoch(0, 0).next().unwrap().unwrap()
+    loader.epoch(0, 0).next().unwrap().unwrap().to_device(tch::Device::Cpu)
 }
 
 #[test]

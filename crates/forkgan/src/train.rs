@@ -128,7 +128,7 @@ impl Stream {
     fn next(&mut self) -> anyhow::Result<Tensor> {
         loop {
             match self.iter.next() {
-                Some(b) => return Ok(b?.color[0].shallow_clone()),
+                Some(b) => return Ok(b?.frame(0, tch::Device::Cpu)),
                 None => {
                     self.epoch += 1;
                     self.iter = self.loader.epoch(self.epoch, 0);
