@@ -88,4 +88,13 @@ step "md4all-depth bench baseline 320x576 b8" 60 depth-320x576.json \
 pytorch_step "pytorch depth 320x576 b8" 60 depth-pytorch-320x576.json \
   "$py" benches/depth_pytorch.py --device cuda --height 320 --width 576 --batch 8 --steps 10
 
+# The loader feeding the GPU: every mode with 16 workers, host batches staged and converted on
+# the GPU (to_device_ms_per_batch), then the baseline training on the prepared set with its data
+# waits (data_wait_share).
+step "md4all-data bench cuda 16 workers" 300 loader-cuda.json \
+  "$bin/md4all-data" bench --device cuda --workers 16 --batches 20
+step "md4all-depth bench baseline 320x576 b16 prepared" 300 depth-prepared.json \
+  "$bin/md4all-depth" bench --device cuda --preset md4all --size 320x576 --batch 16 \
+  --steps 10 --manifest data/bench-loader-900x1600-prepared-320x576-png/train.jsonl --workers 14
+
 cat "$summary"
