@@ -86,6 +86,27 @@ pub struct LoaderConfig {
     /// block mean first (faster; within a level or two of it, docs/design/data.md §4.8).
     #[serde(default)]
     pub reduction: Reduction,
+    /// Data-parallel training: this process's share of every epoch (docs/design/toolkit.md §5).
+    #[serde(default)]
+    pub shard: Shard,
+}
+
+/// One rank's share of an epoch: global batch `k` is entries `k·B·ranks …` of the epoch's order
+/// (`B` the per-rank batch size), and rank `r` takes the `r`-th `B` of them, so the ranks of a
+/// step see together exactly the samples one process with a batch of `B·ranks` would, no entry
+/// twice and none skipped. With more than one rank a last, partial global batch is dropped
+/// (every rank must take part in every step).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Shard {
+    pub rank: usize,
+    pub ranks: usize,
+}
+
+impl Default for Shard {
+    fn default() -> Self {
+        Self { rank: 0, ranks: 1 }
+    }
 }
 
 impl LoaderConfig {
@@ -122,6 +143,7 @@ impl Default for LoaderConfig {
             random_crop: None,
             workers: 0,
             reduction: Reduction::None,
+            shard: Shard::default(),
         }
     }
 }
@@ -203,6 +225,29 @@ impl Batch {
             translated: self.translated.clone(),
             flipped: self.flipped.clone(),
             noised: self.noised.clone(),
+        }
+    }
+
+    /// Samples `start .. start + len` of the batch (views of its tensors): a micro-batch.
+    pub fn narrow(&self, start: usize, len: usize) -> Batch {
+        let t = |x: &Tensor| x.narrow(0, start as i64, len as i64);
+        let v = |x: &[Condition]| x[start..start + len].to_vec();
+        Batch {
+            epoch: self.epoch,
+            batch: self.batch,
+            ids: self.ids[start..start + len].to_vec(),
+            color: self.color.iter().map(t).collect(),
+            depth_input: t(&self.depth_input),
+            pose_inputs: self.pose_inputs.iter().map(t).collect(),
+            teacher_input: t(&self.teacher_input),
+            intrinsics: t(&self.intrinsics),
+            translation: t(&self.translation),
+            depth: self.depth.as_ref().map(t),
+            condition: v(&self.condition),
+            depth_condition: v(&self.depth_condition),
+            translated: self.translated[start..start + len].to_vec(),
+            flipped: self.flipped[start..start + len].to_vec(),
+            noised: self.noised[start..start + len].to_vec(),
         }
     }
 
@@ -395,14 +440,24 @@ impl Loader {
         self.manifest.samples.len() * self.config.repeat.max(1)
     }
 
+    /// This rank's batches per epoch (with one rank, all of them).
     pub fn batches_per_epoch(&self) -> usize {
         let n = self.epoch_len();
         let b = self.config.batch_size.max(1);
-        if self.config.drop_last {
-            n / b
+        let ranks = self.config.shard.ranks.max(1);
+        if self.config.drop_last || ranks > 1 {
+            n / (b * ranks)
         } else {
             n.div_ceil(b)
         }
+    }
+
+    /// The entries of this rank's batch `batch` in an epoch of `order`.
+    fn batch_entries<'o>(&self, order: &'o [usize], batch: usize) -> &'o [usize] {
+        let b = self.config.batch_size.max(1);
+        let Shard { rank, ranks } = self.config.shard;
+        let global = batch * ranks.max(1) + rank;
+        &order[(global * b).min(order.len())..((global + 1) * b).min(order.len())]
     }
 
     /// The order of an epoch's entries (indices into the repeated list).
@@ -449,8 +504,9 @@ impl Loader {
     /// The batches of `epoch` from batch `start` on, produced in the background.
     pub fn epoch(&self, epoch: u64, start: usize) -> BatchIter {
         let order = self.order(epoch);
-        let b = self.config.batch_size.max(1);
         let n_batches = self.batches_per_epoch();
+        let batches: Vec<Vec<usize>> =
+            (start..n_batches).map(|k| self.batch_entries(&order, k).to_vec()).collect();
         let (tx, rx) = sync_channel(self.config.prefetch.max(1));
         let manifest = Arc::clone(&self.manifest);
         let cfg = self.config.clone();
@@ -459,8 +515,7 @@ impl Loader {
         let handle = std::thread::spawn(move || {
             let pool =
                 (cfg.workers > 1).then(|| rayon::ThreadPoolBuilder::new().num_threads(cfg.workers).build());
-            for batch in start..n_batches {
-                let entries = &order[batch * b..((batch + 1) * b).min(order.len())];
+            for (batch, entries) in (start..n_batches).zip(&batches) {
                 let load = |&e: &usize| load_item(&manifest, &cfg, seed, epoch, e);
                 let items: Vec<Result<RawItem, LoaderError>> = match (&pool, cfg.workers) {
                     (_, 1) => entries.iter().map(load).collect(),

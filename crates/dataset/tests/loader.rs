@@ -372,3 +372,46 @@ fn host_batches_become_the_cpu_normalized_inputs_on_the_device() {
         }
     }
 }
+
+/// Data-parallel shards: in every epoch each rank's batch k is its share of global batch k of
+/// the one-process epoch with a batch of B·ranks, so the ranks together cover the epoch's entries
+/// once each (the last partial global batch dropped), and an entry's augmentation does not
+/// depend on the rank that loads it.
+#[test]
+fn epoch_shards_cover_the_set_exactly_once() {
+    use md4all_dataset::loader::Shard;
+    let dir = tempfile::tempdir().unwrap();
+    let m = world(dir.path());
+    let cfg = LoaderConfig { batch_size: 2, repeat: 3, noise: NoiseConfig::default(), ..plain() };
+    for ranks in [2usize, 3] {
+        let whole =
+            Loader::new(m.clone(), LoaderConfig { batch_size: 2 * ranks, drop_last: true, ..cfg.clone() }, 4);
+        let shards: Vec<Loader> = (0..ranks)
+            .map(|rank| {
+                Loader::new(m.clone(), LoaderConfig { shard: Shard { rank, ranks }, ..cfg.clone() }, 4)
+            })
+            .collect();
+        let per_epoch = whole.batches_per_epoch();
+        assert_eq!(per_epoch, 24 / (2 * ranks));
+        for epoch in [0u64, 3] {
+            let global: Vec<_> = whole.epoch(epoch, 0).map(|b| b.unwrap()).collect();
+            let parts: Vec<Vec<_>> =
+                shards.iter().map(|s| s.epoch(epoch, 0).map(|b| b.unwrap()).collect()).collect();
+            let mut seen = Vec::new();
+            for (k, g) in global.iter().enumerate() {
+                let ids: Vec<String> = parts.iter().flat_map(|p| p[k].ids.clone()).collect();
+                assert_eq!(ids, g.ids, "ranks {ranks}, epoch {epoch}, batch {k}");
+                let inputs: Vec<Tensor> = parts.iter().map(|p| p[k].depth_input.shallow_clone()).collect();
+                assert!(Tensor::cat(&inputs, 0).equal(&g.depth_input), "the same augmented samples");
+                seen.extend(ids);
+            }
+            assert_eq!(parts.iter().map(Vec::len).collect::<Vec<_>>(), vec![per_epoch; ranks]);
+            let order = whole.order(epoch);
+            let expected: Vec<String> = order[..per_epoch * 2 * ranks]
+                .iter()
+                .map(|&e| m.samples[e % m.samples.len()].id.clone())
+                .collect();
+            assert_eq!(seen, expected, "every entry of the epoch once, in order");
+        }
+    }
+}

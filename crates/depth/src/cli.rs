@@ -317,6 +317,20 @@ pub struct TrainArgs {
     /// Continue the run in --run from its newest checkpoint.
     #[arg(long)]
     pub resume: bool,
+    /// Micro-batches per step: --batch is split into this many parts, each forward and backward
+    /// on its own, and the step takes the mean of their gradients (a batch that does not fit in
+    /// memory at once; what data-parallel ranks compute together).
+    #[arg(long)]
+    pub accumulate: Option<usize>,
+    /// Data-parallel training on this machine: start this many ranks (one process each, one GPU
+    /// each on CUDA), each with --batch samples per step, joined on 127.0.0.1. Under torchrun or
+    /// Slurm (RANK/WORLD_SIZE or SLURM_PROCID/SLURM_NTASKS set) each process is one rank already.
+    #[arg(long, default_value_t = 1)]
+    pub nproc: usize,
+    /// Seconds a data-parallel rank waits for the others (the rendezvous, each gradient average)
+    /// before the job stops with an error naming it.
+    #[arg(long, default_value_t = 1800)]
+    pub dist_timeout: u64,
 }
 
 #[derive(Debug, Clone, clap::Args, Serialize)]

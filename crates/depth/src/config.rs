@@ -264,6 +264,9 @@ mod earlier {
     pub fn teacher_normalization() -> TeacherNormalization {
         TeacherNormalization::Own
     }
+    pub fn accumulate() -> usize {
+        1
+    }
     pub fn drop_last() -> bool {
         true
     }
@@ -317,6 +320,12 @@ pub struct TrainConfig {
     /// dropped. md4all: false.
     #[serde(default = "earlier::drop_last")]
     pub drop_last: bool,
+    /// Micro-batches per step: the batch is split into this many equal parts, each forward and
+    /// backward on its own (with its own BatchNorm statistics), and the step takes the mean of
+    /// their gradients, as data-parallel ranks do with their shares (docs/design/toolkit.md §5).
+    /// 1: the whole batch at once (md4all).
+    #[serde(default = "earlier::accumulate")]
+    pub accumulate: usize,
     /// How the intrinsics follow the crop and resize to the network size. md4all: md4all
     /// (K·scale, no half-pixel term); pixel-centre.
     #[serde(default = "earlier::intrinsics_scaling")]
@@ -379,6 +388,7 @@ impl Default for TrainConfig {
             flip_probability: 0.5,
             flip: FlipMode::DepthInput,
             drop_last: false,
+            accumulate: 1,
             intrinsics_scaling: IntrinsicsScaling::Md4all,
             pixel_arithmetic: PixelArithmetic::Pil8,
             teacher_bn: TeacherBatchNorm::Train,
@@ -573,6 +583,13 @@ impl DepthConfig {
             return Err(anyhow::anyhow!(
                 "the learning rate ({}) must be a positive number and the batch ({}) at least 1",
                 self.train.lr,
+                self.train.batch_size
+            ));
+        }
+        let k = self.train.accumulate;
+        if k == 0 || !self.train.batch_size.is_multiple_of(k) {
+            return Err(anyhow::anyhow!(
+                "the batch ({}) must split into --accumulate {k} equal micro-batches",
                 self.train.batch_size
             ));
         }

@@ -80,7 +80,25 @@ fn implied_method(a: &TrainArgs) -> Option<Method> {
 }
 
 fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
-    let device = rt.device()?;
+    let distributed = md4all_distributed::DistConfig::from_env()?.map(|mut d| {
+        d.timeout = std::time::Duration::from_secs(a.dist_timeout);
+        d
+    });
+    if a.nproc > 1 {
+        if let Some(d) = &distributed {
+            anyhow::bail!(
+                "--nproc {}: this process is already rank {} of {} (its launcher's)",
+                a.nproc,
+                d.rank,
+                d.world_size
+            );
+        }
+        return Ok(md4all_distributed::launch::run_local(a.nproc)?);
+    }
+    let device = match (rt.device()?, distributed.as_ref().and_then(|d| d.local_rank)) {
+        (tch::Device::Cuda(_), Some(local)) => tch::Device::Cuda(local),
+        (d, _) => d,
+    };
     let method = implied_method(a);
     let run = a.run.clone().unwrap_or_else(|| {
         PathBuf::from(format!("runs/depth-{:?}", method.unwrap_or(Method::Baseline)).to_lowercase())
@@ -164,6 +182,9 @@ fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
         if let Some(r) = a.reduction {
             cfg.train.reduction = r;
         }
+        if let Some(k) = a.accumulate {
+            cfg.train.accumulate = k;
+        }
         match a.daytime_stats {
             Some(DaytimeStatsChoice::Nuscenes) => {
                 cfg.train.daytime_stats = Some(md4all_dataset::normalize::DaytimeStats::nuscenes())
@@ -176,9 +197,14 @@ fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
         }
         Some(cfg)
     };
-    let opts = TrainOptions { run, resume: a.resume, max_steps: a.max_steps, device, progress: true };
+    let rank = distributed.as_ref().map_or(0, |d| d.rank);
+    let opts =
+        TrainOptions { run, resume: a.resume, max_steps: a.max_steps, device, progress: true, distributed };
     let report = md4all_depth::train::train(config, &opts)?;
-    println!("{}", serde_json::to_string_pretty(&report)?);
+    // Rank 0 reports for the job (the same run; the other ranks wrote nothing).
+    if rank == 0 {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    }
     Ok(())
 }
 

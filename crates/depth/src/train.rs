@@ -161,6 +161,40 @@ pub struct StepOutput {
     pub reference_depth: Option<Tensor>,
 }
 
+impl StepOutput {
+    /// One output of a step's micro-batches: the mean of their losses (equal sizes), their depths
+    /// in batch order.
+    fn merge(mut outs: Vec<StepOutput>) -> StepOutput {
+        if outs.len() == 1 {
+            return outs.remove(0);
+        }
+        let n = outs.len() as f64;
+        let mean = |f: fn(&Losses) -> f64| outs.iter().map(|o| f(&o.losses)).sum::<f64>() / n;
+        let losses = Losses {
+            total: mean(|l| l.total),
+            photometric: mean(|l| l.photometric),
+            smoothness: mean(|l| l.smoothness),
+            velocity: mean(|l| l.velocity),
+            distillation: mean(|l| l.distillation),
+            silog: mean(|l| l.silog),
+            chamfer: mean(|l| l.chamfer),
+            automask: mean(|l| l.automask),
+            translation_norm: mean(|l| l.translation_norm),
+            translation_target: mean(|l| l.translation_target),
+        };
+        let losses_t: Vec<Tensor> = outs.iter().map(|o| o.loss.detach()).collect();
+        let depth: Vec<Tensor> = outs.iter().map(|o| o.depth.shallow_clone()).collect();
+        let reference: Option<Vec<Tensor>> =
+            outs.iter().map(|o| o.reference_depth.as_ref().map(Tensor::shallow_clone)).collect();
+        StepOutput {
+            loss: Tensor::stack(&losses_t, 0).mean(tch::Kind::Float),
+            losses,
+            depth: Tensor::cat(&depth, 0),
+            reference_depth: reference.map(|r| Tensor::cat(&r, 0)),
+        }
+    }
+}
+
 /// The trained networks of a run.
 #[allow(clippy::large_enum_variant)] // one per run: the size does not matter
 pub enum Networks {
@@ -178,7 +212,15 @@ pub struct DepthTrainer {
     pub nets: Networks,
     pub opt: Adam,
     pub device: Device,
+    /// Data-parallel training: the process group whose ranks average their gradients every step
+    /// (docs/design/toolkit.md §5); None alone.
+    pub group: Option<md4all_distributed::ProcessGroup>,
+    /// Seconds spent averaging gradients across the ranks so far.
+    pub allreduce_seconds: f64,
 }
+
+/// Gradients are averaged across ranks in buckets of this size (PyTorch DDP's default, 25 MiB).
+const BUCKET_BYTES: usize = 25 << 20;
 
 impl DepthTrainer {
     pub fn new(cfg: &DepthConfig, device: Device) -> anyhow::Result<Self> {
@@ -223,7 +265,7 @@ impl DepthTrainer {
         ];
         let opt = Adam::new(AdamConfig::adam(cfg.train.lr, 0.9, 0.999), groups);
         let nets = Networks::SelfSupervised { depth, pose, teacher };
-        Ok(Self { cfg: cfg.clone(), vs, nets, opt, device })
+        Ok(Self { cfg: cfg.clone(), vs, nets, opt, device, group: None, allreduce_seconds: 0.0 })
     }
 
     /// AdaBins with AdamW over an encoder group (lr × `encoder_lr_factor`, docs/design/depth.md
@@ -242,7 +284,15 @@ impl DepthTrainer {
         ];
         let mut opt = Adam::new(AdamConfig::adamw(cfg.train.lr, st.weight_decay), groups);
         opt.set_beta1(st.max_momentum);
-        Ok(Self { cfg: cfg.clone(), vs, nets: Networks::Supervised(net), opt, device })
+        Ok(Self {
+            cfg: cfg.clone(),
+            vs,
+            nets: Networks::Supervised(net),
+            opt,
+            device,
+            group: None,
+            allreduce_seconds: 0.0,
+        })
     }
 
     /// AdaBins' forward pass and losses: L = SILog + w·chamfer against the batch's sparse ground
@@ -424,11 +474,38 @@ impl DepthTrainer {
         // Every random draw of a step (AdaBins' dropout) follows from the step alone, so a
         // resumed run draws what an unbroken one would.
         tch::manual_seed(md4all_runtime::device::step_seed(self.cfg.train.seed, step) as i64);
-        let out = self.forward(batch, self.flips(step))?;
         const KEPT: &str = "the run stops before the update, the last good checkpoint is kept";
-        ensure_finite(step, &[("loss", out.losses.total)], KEPT)?;
+        let k = self.cfg.train.accumulate.max(1);
+        let size = batch.len() / k;
+        let flip = self.flips(step);
+        let mut outs = Vec::with_capacity(k);
+        for j in 0..k {
+            let part;
+            let micro = if k == 1 {
+                batch
+            } else {
+                part = batch.narrow(j * size, size);
+                &part
+            };
+            let out = self.forward(micro, flip)?;
+            ensure_finite(step, &[("loss", out.losses.total)], KEPT)?;
+            if j == 0 {
+                self.opt.backward(&out.loss);
+            } else {
+                self.opt.backward_add(&out.loss);
+            }
+            outs.push(out);
+        }
+        if k > 1 {
+            self.opt.divide_grads(k as f64);
+        }
+        if let Some(group) = &self.group {
+            let t = std::time::Instant::now();
+            group.average_gradient_tensors(&self.opt.gradients(), BUCKET_BYTES)?;
+            self.allreduce_seconds += t.elapsed().as_secs_f64();
+        }
+        let out = StepOutput::merge(outs);
         self.opt.set_lr(lr);
-        self.opt.backward(&out.loss);
         let norm = match self.nets {
             Networks::Supervised(_) => self.opt.clip_grad_norm(self.cfg.train.supervised.grad_clip),
             Networks::SelfSupervised { .. } => self.opt.grad_norm(),
@@ -468,12 +545,22 @@ pub struct TrainOptions {
     pub max_steps: Option<u64>,
     pub device: Device,
     pub progress: bool,
+    /// Data-parallel training: this process's rank and the rendezvous (from the environment
+    /// torchrun or Slurm sets, or `--nproc`); None trains alone.
+    pub distributed: Option<md4all_distributed::DistConfig>,
 }
 
 #[derive(Debug, Clone, Serialize)]
 pub struct TrainReport {
     pub run: String,
     pub method: String,
+    /// Data-parallel ranks (1 alone), and the samples of one step over all of them: the
+    /// configured (per-rank) batch times the ranks. The learning rate is the configured one, not
+    /// scaled with the ranks (as md4all's).
+    pub ranks: usize,
+    pub global_batch: usize,
+    /// This rank's mean time per step in the gradient average (0 alone).
+    pub allreduce_s_per_step: f64,
     pub steps_done: u64,
     pub total_steps: u64,
     pub steps_per_epoch: u64,
@@ -669,22 +756,33 @@ pub fn train(config: Option<DepthConfig>, opts: &TrainOptions) -> anyhow::Result
     // Built before the run folder is written or resumed, so a run that cannot train (DD
     // without a readable teacher, a bad config) leaves nothing behind.
     let mut trainer = DepthTrainer::new(&cfg, opts.device)?;
-    let (mut run, start) = match resumed {
-        Some(ck) => {
-            let start = match &ck {
-                Some(ck) => {
-                    check_same_config(ck, &model::checkpoint_config(ck)?, &cfg)?;
-                    trainer.load(ck)?;
-                    tracing::info!("resuming {} from step {}", opts.run.display(), ck.step);
-                    ck.step
-                }
-                None => 0,
-            };
-            (RunDir::resume(&opts.run, start)?, start)
+    let start = match &resumed {
+        Some(Some(ck)) => {
+            check_same_config(ck, &model::checkpoint_config(ck)?, &cfg)?;
+            trainer.load(ck)?;
+            tracing::info!("resuming {} from step {}", opts.run.display(), ck.step);
+            ck.step
         }
-        None => (RunDir::create(&opts.run, &toml::to_string(&cfg)?)?, 0),
+        _ => 0,
     };
-    let loader = Loader::new(manifest, loader_config(&cfg), cfg.train.seed);
+    // Every rank joins before anything is written; rank 0 alone keeps the run folder.
+    let group = opts.distributed.as_ref().map(md4all_distributed::ProcessGroup::new).transpose()?;
+    let (rank, ranks) = group.as_ref().map_or((0, 1), |g| (g.rank(), g.world_size()));
+    if let Some(g) = &group {
+        // In name order, the same on every rank (a VarStore's map has none).
+        let vars: Vec<Tensor> = named_variables(&trainer.vs).into_iter().map(|(_, t)| t).collect();
+        g.broadcast_parameters(&vars)?;
+        tracing::info!("rank {rank} of {ranks}: global batch {}", cfg.train.batch_size * ranks);
+    }
+    trainer.group = group;
+    let mut run = match (rank, resumed.is_some()) {
+        (0, true) => Some(RunDir::resume(&opts.run, start)?),
+        (0, false) => Some(RunDir::create(&opts.run, &toml::to_string(&cfg)?)?),
+        _ => None,
+    };
+    let mut lc = loader_config(&cfg);
+    lc.shard = md4all_dataset::loader::Shard { rank, ranks };
+    let loader = Loader::new(manifest, lc, cfg.train.seed);
     let per_epoch = loader.batches_per_epoch() as u64;
     if per_epoch == 0 {
         bail!("{} has fewer samples than one batch ({})", cfg.data.train.display(), cfg.train.batch_size);
@@ -705,15 +803,19 @@ pub fn train(config: Option<DepthConfig>, opts: &TrainOptions) -> anyhow::Result
     };
     let t = &cfg.train;
     let every = Every { log: t.log_every, sample: t.sample_every, checkpoint: t.checkpoint_every };
-    let r = run_steps(&mut steps, &mut run, Span { start, total }, every, t.method.name(), opts.progress)?;
+    let progress = opts.progress && rank == 0;
+    let r = run_steps(&mut steps, run.as_mut(), Span { start, total }, every, t.method.name(), progress)?;
     Ok(TrainReport {
         run: opts.run.display().to_string(),
         method: t.method.name().into(),
+        ranks,
+        global_batch: t.batch_size * ranks,
+        allreduce_s_per_step: steps.trainer.allreduce_seconds / r.steps_done.max(1) as f64,
         steps_done: r.steps_done,
         total_steps: total,
         steps_per_epoch: per_epoch,
         seconds: r.seconds,
-        samples_per_second: r.steps_per_second() * t.batch_size as f64,
+        samples_per_second: r.steps_per_second() * (t.batch_size * ranks) as f64,
         data_seconds: r.data_seconds,
         step_seconds: r.step_seconds,
         last_checkpoint: r.last_checkpoint,

@@ -499,6 +499,7 @@ fn md4alls_teacher_teaches_our_dd() {
             max_steps: Some(2),
             device: Device::Cpu,
             progress: false,
+            distributed: None,
         },
     )
     .unwrap();

@@ -26,6 +26,7 @@
 //! ```
 
 mod config;
+pub mod launch;
 
 use std::ffi::{c_char, c_int, CStr, CString};
 use std::ptr;
@@ -258,16 +259,24 @@ impl ProcessGroup {
     /// some ranks only is an error, reported on every rank alike (data-parallel replicas run
     /// the same graph, so it points to a model whose control flow depends on the data).
     pub fn average_gradients(&self, params: &[Tensor], bucket_bytes: usize) -> Result<(), DistError> {
+        let grads: Vec<Tensor> = params.iter().map(Tensor::grad).collect();
+        self.average_gradient_tensors(&grads, bucket_bytes)
+    }
+
+    /// [`ProcessGroup::average_gradients`] of gradients held apart from their parameters (an
+    /// optimizer's own, as `torch.autograd.grad` returns them), in place; an undefined tensor is
+    /// a parameter without a gradient.
+    pub fn average_gradient_tensors(&self, grads: &[Tensor], bucket_bytes: usize) -> Result<(), DistError> {
         const OP: &str = "average_gradients";
         if bucket_bytes == 0 {
             return Err(self.error(OP, "bucket_bytes must be positive"));
         }
         let torch = |e: tch::TchError| self.error(OP, e.to_string());
         tch::no_grad(|| {
-            let grads: Vec<Tensor> = params.iter().map(Tensor::grad).collect();
+            let grads: Vec<Tensor> = grads.iter().map(Tensor::shallow_clone).collect();
             let mask: Vec<i32> = grads.iter().map(|g| i32::from(g.defined())).collect();
             let mut counts = [Tensor::f_from_slice(&mask).map_err(torch)?];
-            if let Some(first) = params.first() {
+            if let Some(first) = grads.iter().find(|g| g.defined()) {
                 // The mask goes where the gradients are, as NCCL reduces only CUDA tensors.
                 counts[0] = counts[0].f_to_device(first.device()).map_err(torch)?;
             }

@@ -493,7 +493,7 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
         sample: steps.cfg.log.sample_every,
         checkpoint: steps.cfg.log.checkpoint_every,
     };
-    let r = run_steps(&mut steps, &mut run, Span { start, total }, every, "forkgan", opts.progress)?;
+    let r = run_steps(&mut steps, Some(&mut run), Span { start, total }, every, "forkgan", opts.progress)?;
     Ok(TrainReport {
         run: opts.run.display().to_string(),
         steps_done: r.steps_done,

@@ -120,6 +120,48 @@ impl Adam {
         self.fresh = Some(Tensor::run_backward(&[loss], &params, false, false));
     }
 
+    /// [`Adam::backward`] of another micro-batch's `loss`, added to the fresh gradients the
+    /// previous call left (gradient accumulation: the sum of the micro-batches' gradients, in
+    /// their order).
+    pub fn backward_add(&mut self, loss: &Tensor) {
+        let Some(previous) = self.fresh.take() else {
+            return self.backward(loss);
+        };
+        self.backward(loss);
+        let _guard = tch::no_grad_guard();
+        let fresh = self.fresh.as_mut().expect("backward sets the fresh gradients");
+        for (g, p) in fresh.iter_mut().zip(previous) {
+            *g = match (p.defined(), g.defined()) {
+                (true, true) => p + &*g,
+                (true, false) => p,
+                _ => g.shallow_clone(),
+            };
+        }
+    }
+
+    /// Divides every gradient by `k` in place (the mean of `k` accumulated micro-batches; a
+    /// true division, as a data-parallel average divides by the ranks).
+    pub fn divide_grads(&mut self, k: f64) {
+        let _guard = tch::no_grad_guard();
+        for g in self.gradients() {
+            if g.defined() {
+                let _ = g.shallow_clone().g_div_scalar_(k);
+            }
+        }
+    }
+
+    /// Every parameter's gradient in group order (undefined where it has none), sharing the
+    /// gradients' memory: writing one writes the gradient the next [`Adam::step`] uses (a
+    /// data-parallel average).
+    pub fn gradients(&self) -> Vec<Tensor> {
+        self.groups
+            .iter()
+            .flat_map(|g| g.params.iter())
+            .enumerate()
+            .map(|(i, p)| Self::grad(&self.fresh, i, &p.var))
+            .collect()
+    }
+
     /// The gradient of parameter `i` (group order): the fresh one, or the accumulated `.grad`.
     fn grad(fresh: &Option<Vec<Tensor>>, i: usize, var: &Tensor) -> Tensor {
         match fresh {

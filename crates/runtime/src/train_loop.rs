@@ -69,10 +69,11 @@ impl LoopReport {
 }
 
 /// Runs `steps` from `span.start` to `span.total` in `run`, with a progress bar named `name`
-/// (hidden unless `progress`).
+/// (hidden unless `progress`). Without a run folder (a data-parallel rank other than 0) the
+/// steps run and nothing is logged, sampled or saved: rank 0 writes for all.
 pub fn run_steps<S: Steps>(
     steps: &mut S,
-    run: &mut RunDir,
+    mut run: Option<&mut RunDir>,
     span: Span,
     every: Every,
     name: &str,
@@ -97,24 +98,26 @@ pub fn run_steps<S: Steps>(
         let last = done == span.total;
         bar.inc(1);
         bar.set_prefix(steps.progress(&out));
-        if done % every.log == 0 || last {
-            run.log(done, &steps.scalars(&out, step))?;
-        }
-        if done % every.sample == 0 || last {
-            let (tag, img) = steps.sample(&batch, &out);
-            run.log_image(done, tag, &img)?;
-        }
-        if done % every.checkpoint == 0 || last {
-            let path = run.checkpoint_path(done);
-            steps.save(&path, done)?;
-            report.last_checkpoint = Some(path.display().to_string());
+        if let Some(run) = run.as_deref_mut() {
+            if done % every.log == 0 || last {
+                run.log(done, &steps.scalars(&out, step))?;
+            }
+            if done % every.sample == 0 || last {
+                let (tag, img) = steps.sample(&batch, &out);
+                run.log_image(done, tag, &img)?;
+            }
+            if done % every.checkpoint == 0 || last {
+                let path = run.checkpoint_path(done);
+                steps.save(&path, done)?;
+                report.last_checkpoint = Some(path.display().to_string());
+            }
         }
         report.io_seconds += t_io.elapsed().as_secs_f64();
     }
     bar.finish_and_clear();
     report.seconds = t0.elapsed().as_secs_f64();
     report.steps_done = span.total.saturating_sub(span.start);
-    if report.last_checkpoint.is_none() {
+    if let (None, Some(run)) = (&report.last_checkpoint, run) {
         report.last_checkpoint = RunDir::latest_checkpoint(run.root()).map(|p| p.display().to_string());
     }
     Ok(report)
@@ -199,7 +202,7 @@ mod tests {
         let mut run = RunDir::create(&root, "x = 1\n").unwrap();
         let mut c = Counter { batches: 0, fail_at: None };
         let every = Every { log: 2, sample: 3, checkpoint: 4 };
-        let r = run_steps(&mut c, &mut run, Span { start: 0, total: 7 }, every, "t", false).unwrap();
+        let r = run_steps(&mut c, Some(&mut run), Span { start: 0, total: 7 }, every, "t", false).unwrap();
         assert_eq!((r.steps_done, c.batches), (7, 7));
         assert_eq!(metrics_steps(&root), [2, 4, 6, 7]);
         let cks: Vec<String> = std::fs::read_dir(root.join("checkpoints"))
@@ -221,7 +224,8 @@ mod tests {
         let mut run = RunDir::create(&root, "x = 1\n").unwrap();
         let mut c = Counter { batches: 0, fail_at: Some(5) };
         let every = Every { log: 2, sample: 100, checkpoint: 100 };
-        let e = run_steps(&mut c, &mut run, Span { start: 3, total: 9 }, every, "t", false).unwrap_err();
+        let e =
+            run_steps(&mut c, Some(&mut run), Span { start: 3, total: 9 }, every, "t", false).unwrap_err();
         assert_eq!(e.to_string(), "step 5: the loss is not finite (NaN); the last good checkpoint is kept");
         assert_eq!(metrics_steps(&root), [4], "step 4 logged, nothing of the failed step");
         assert_eq!(c.batches, 3);

@@ -315,3 +315,23 @@ fn the_grad_scaler_unscales_skips_non_finite_steps_and_adapts_its_scale() {
     back.load_state(&Checkpoint::load(&path, Some("toy")).unwrap(), "scaler").unwrap();
     assert_eq!((back.scale, back.growth_tracker), (1024.0, 1));
 }
+
+/// Accumulated micro-batches: the gradient of each loss added in order, then divided by their
+/// count, as `loss₁.backward(); loss₂.backward(); grad /= 2` does in PyTorch; a parameter
+/// outside one loss keeps the other's gradient.
+#[test]
+fn accumulated_gradients_are_the_mean_of_the_micro_batches() {
+    let vs = nn::VarStore::new(Device::Cpu);
+    let w = vs.root().var("w", &[3], nn::Init::Const(1.0));
+    let v = vs.root().var("v", &[1], nn::Init::Const(1.0));
+    let mut opt = Adam::for_var_store(AdamConfig::default(), &vs);
+    let x1 = Tensor::from_slice(&[1.0f32, 2.0, 3.0]);
+    let x2 = Tensor::from_slice(&[0.5f32, -1.0, 4.0]);
+    opt.backward(&(&w * &x1).sum(Kind::Float));
+    opt.backward_add(&((&w * &x2).sum(Kind::Float) + (&v * 3.0).sum(Kind::Float)));
+    opt.divide_grads(2.0);
+    let grads: BTreeMap<Vec<i64>, Vec<f32>> =
+        opt.gradients().iter().map(|g| (g.size(), Vec::<f32>::try_from(g).unwrap())).collect();
+    assert_eq!(grads[&vec![3]], [0.75, 0.5, 3.5]);
+    assert_eq!(grads[&vec![1]], [1.5]);
+}

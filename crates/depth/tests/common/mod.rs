@@ -129,7 +129,14 @@ pub fn world() -> &'static Path {
 }
 
 pub fn opts(run: &Path, resume: bool, max: u64) -> TrainOptions {
-    TrainOptions { run: run.into(), resume, max_steps: Some(max), device: Device::Cpu, progress: false }
+    TrainOptions {
+        run: run.into(),
+        resume,
+        max_steps: Some(max),
+        device: Device::Cpu,
+        progress: false,
+        distributed: None,
+    }
 }
 
 pub fn tensors(path: &Path) -> Vec<(String, Tensor)> {

@@ -1,0 +1,168 @@
+//! `--nproc N` on one machine: the process starts its N ranks as children of itself, with the
+//! variables torchrun would set, and watches them. When a rank fails the others are stopped at
+//! once (a collective would otherwise leave them waiting for it until the timeout), and the
+//! error names the rank; whatever rank 0 saved before stays as it was.
+
+use std::process::{Child, Command, ExitStatus};
+use std::time::Duration;
+
+use thiserror::Error;
+
+/// How a local data-parallel job ended badly.
+#[derive(Debug, Error)]
+pub enum LaunchError {
+    #[error("starting rank {rank}: {source}")]
+    Spawn { rank: usize, source: std::io::Error },
+    #[error("rank {rank} of {ranks} {status}; the other ranks were stopped")]
+    RankFailed { rank: usize, ranks: usize, status: String },
+    #[error("no free port for the rendezvous on 127.0.0.1: {0}")]
+    Port(std::io::Error),
+    #[error("--nproc {0}: a job needs at least one rank")]
+    NoRanks(usize),
+}
+
+/// The command line of a rank: `args` (the launcher's own, program name first) without
+/// `--nproc N` or `--nproc=N`.
+pub fn rank_args(args: &[String]) -> Vec<String> {
+    let mut out = Vec::with_capacity(args.len());
+    let mut skip = false;
+    for a in args.iter().skip(1) {
+        if std::mem::take(&mut skip) {
+            continue;
+        }
+        if a == "--nproc" {
+            skip = true;
+        } else if !a.starts_with("--nproc=") {
+            out.push(a.clone());
+        }
+    }
+    out
+}
+
+/// A port that was free a moment ago on 127.0.0.1 (the OS's choice), for rank 0's store.
+pub fn free_port() -> Result<u16, LaunchError> {
+    let l = std::net::TcpListener::bind(("127.0.0.1", 0)).map_err(LaunchError::Port)?;
+    l.local_addr().map(|a| a.port()).map_err(LaunchError::Port)
+}
+
+fn describe(status: ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    match (status.code(), status.signal()) {
+        (Some(c), _) => format!("exited with status {c}"),
+        (None, Some(s)) => format!("was killed by signal {s}"),
+        _ => format!("ended ({status})"),
+    }
+}
+
+/// Runs this executable `nproc` times with `rank_args` of this process's arguments, as ranks
+/// 0 … nproc − 1 of one job on 127.0.0.1 (`RANK`, `WORLD_SIZE`, `LOCAL_RANK`, `MASTER_ADDR`,
+/// `MASTER_PORT`), and waits for all of them. The first rank to fail stops the others.
+pub fn run_local(nproc: usize) -> Result<(), LaunchError> {
+    if nproc == 0 {
+        return Err(LaunchError::NoRanks(nproc));
+    }
+    let exe = std::env::current_exe().map_err(|source| LaunchError::Spawn { rank: 0, source })?;
+    let args = rank_args(&std::env::args().collect::<Vec<_>>());
+    let port = free_port()?;
+    let mut children: Vec<Option<Child>> = Vec::with_capacity(nproc);
+    for rank in 0..nproc {
+        let child = Command::new(&exe)
+            .args(&args)
+            .env("RANK", rank.to_string())
+            .env("WORLD_SIZE", nproc.to_string())
+            .env("LOCAL_RANK", rank.to_string())
+            .env("MASTER_ADDR", "127.0.0.1")
+            .env("MASTER_PORT", port.to_string())
+            .spawn();
+        match child {
+            Ok(c) => children.push(Some(c)),
+            Err(source) => {
+                stop(&mut children);
+                return Err(LaunchError::Spawn { rank, source });
+            }
+        }
+    }
+    watch(children)
+}
+
+/// Waits until every child has ended well, or one has not: then the others are killed. A rank
+/// that fails takes its peers' collectives down with it, so one poll may find several ended:
+/// the error names a rank killed by a signal first (the peers' own errors follow from it), else
+/// the lowest, and lists the others.
+fn watch(mut children: Vec<Option<Child>>) -> Result<(), LaunchError> {
+    let ranks = children.len();
+    loop {
+        let mut running = 0;
+        let mut failed: Vec<(usize, ExitStatus)> = Vec::new();
+        for rank in 0..ranks {
+            let Some(child) = children[rank].as_mut() else { continue };
+            match child.try_wait() {
+                Ok(None) => running += 1,
+                Ok(Some(status)) => {
+                    children[rank] = None;
+                    if !status.success() {
+                        failed.push((rank, status));
+                    }
+                }
+                Err(e) => {
+                    stop(&mut children);
+                    return Err(LaunchError::RankFailed {
+                        rank,
+                        ranks,
+                        status: format!("could not be waited for: {e}"),
+                    });
+                }
+            }
+        }
+        if !failed.is_empty() {
+            stop(&mut children);
+            failed.sort_by_key(|(rank, status)| (status.code().is_some(), *rank));
+            let (rank, status) = failed[0];
+            let mut status = describe(status);
+            if failed.len() > 1 {
+                let others: Vec<String> =
+                    failed[1..].iter().map(|(r, s)| format!("rank {r} {}", describe(*s))).collect();
+                status = format!("{status} ({})", others.join(", "));
+            }
+            return Err(LaunchError::RankFailed { rank, ranks, status });
+        }
+        if running == 0 {
+            return Ok(());
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn stop(children: &mut [Option<Child>]) {
+    for child in children.iter_mut().filter_map(Option::take) {
+        let mut child = child;
+        let _ = child.kill();
+        let _ = child.wait();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ranks_run_the_launchers_command_without_nproc() {
+        let args: Vec<String> =
+            ["md4all-depth", "train", "--nproc", "2", "--batch", "4", "--nproc=3", "--run", "r"]
+                .map(String::from)
+                .into();
+        assert_eq!(rank_args(&args), ["train", "--batch", "4", "--run", "r"]);
+    }
+
+    #[test]
+    fn a_failing_rank_stops_the_others_and_is_named() {
+        let sleeper = || Command::new("sleep").arg("30").spawn().map(Some).unwrap();
+        let failing = Command::new("sh").args(["-c", "sleep 0.3; exit 3"]).spawn().map(Some).unwrap();
+        let t = std::time::Instant::now();
+        let e = watch(vec![sleeper(), failing, sleeper()]).unwrap_err();
+        assert!(t.elapsed() < Duration::from_secs(10), "the others were stopped, not waited for");
+        assert_eq!(e.to_string(), "rank 1 of 3 exited with status 3; the other ranks were stopped");
+        let ok = vec![Command::new("true").spawn().map(Some).unwrap()];
+        watch(ok).unwrap();
+    }
+}
