@@ -1,7 +1,8 @@
-//! Data-parallel training from the command line (`md4all-depth train --nproc 2`, Gloo on the
-//! CPU): two ranks give the weights of one process that averages the same two halves of each
-//! batch (`--accumulate 2`), rank 0 alone writes the run, and a rank that dies stops the job,
-//! named, with the last checkpoint left to resume from.
+//! Data-parallel training from the command line (`train --nproc 2`, Gloo on the CPU): two depth
+//! ranks give the weights of one process that averages the same two halves of each batch
+//! (`--accumulate 2`: BatchNorm takes each half's statistics, as each rank does), two ForkGAN
+//! ranks the weights of one process with the doubled batch, rank 0 alone writes the run, and a
+//! rank that dies stops the job, named, with the last checkpoint left to resume from.
 use md4all::{command, run_ok};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -59,6 +60,54 @@ fn two_ranks_train_as_one_process_averaging_the_two_halves() {
     let lines = std::fs::read_to_string(dir.path().join("two/metrics.jsonl")).unwrap().lines().count();
     let alone = std::fs::read_to_string(dir.path().join("one/metrics.jsonl")).unwrap().lines().count();
     assert_eq!(lines, alone);
+}
+
+/// ForkGAN's networks normalize per image (instance norm, or none) and its losses are means over
+/// the batch, so two ranks of one image pair each give the weights of one process with both pairs,
+/// up to the rounding of the means and of the convolutions at another batch size. The history
+/// pools (each rank keeps its own fakes) and the latent noise (each rank draws its own, for its
+/// own batch shape) are off here: they cannot match one process's draws.
+#[test]
+fn two_forkgan_ranks_train_as_one_process_with_the_doubled_batch() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |p: &str| dir.path().join(p).display().to_string();
+    for (name, batch) in [("one.toml", 2), ("two.toml", 1)] {
+        std::fs::write(
+            dir.path().join(name),
+            format!("batch_size = {batch}\npool_size = 0\nnoise_std = 0.0\n"),
+        )
+        .unwrap();
+    }
+    let common = ["--preset", "tiny", "--max-steps", "3"];
+    let two = run_ok(
+        "forkgan",
+        &[
+            &["--threads", "1", "train", "--config", &d("two.toml"), "--nproc", "2", "--run", &d("two")][..],
+            &common,
+        ]
+        .concat(),
+    );
+    run_ok(
+        "forkgan",
+        &[&["--threads", "1", "train", "--config", &d("one.toml"), "--run", &d("one")][..], &common].concat(),
+    );
+    let t: serde_json::Value = serde_json::from_str(&two).unwrap();
+    assert_eq!((t["ranks"].as_u64(), t["global_batch"].as_u64()), (Some(2), Some(2)), "{two}");
+    let ck = "checkpoints/step-00000003.safetensors";
+    let (a, b) =
+        (trained_state(&dir.path().join("two").join(ck)), trained_state(&dir.path().join("one").join(ck)));
+    let mut worst = (0.0f32, String::new());
+    let mut compared = 0;
+    for (name, x) in a.iter().filter(|(n, _)| !n.starts_with("optimizer.")) {
+        compared += x.len();
+        for (p, q) in x.iter().zip(&b[name]) {
+            if (p - q).abs() > worst.0 {
+                worst = ((p - q).abs(), name.clone());
+            }
+        }
+    }
+    assert!(compared > 10_000, "{compared} weights compared");
+    assert!(worst.0 <= 1e-6, "largest difference {} in {}", worst.0, worst.1);
 }
 
 /// The children of `pid` (Linux).

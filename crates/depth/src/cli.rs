@@ -322,15 +322,8 @@ pub struct TrainArgs {
     /// memory at once; what data-parallel ranks compute together).
     #[arg(long)]
     pub accumulate: Option<usize>,
-    /// Data-parallel training on this machine: start this many ranks (one process each, one GPU
-    /// each on CUDA), each with --batch samples per step, joined on 127.0.0.1. Under torchrun or
-    /// Slurm (RANK/WORLD_SIZE or SLURM_PROCID/SLURM_NTASKS set) each process is one rank already.
-    #[arg(long, default_value_t = 1)]
-    pub nproc: usize,
-    /// Seconds a data-parallel rank waits for the others (the rendezvous, each gradient average)
-    /// before the job stops with an error naming it.
-    #[arg(long, default_value_t = 1800)]
-    pub dist_timeout: u64,
+    #[command(flatten)]
+    pub dist: md4all_distributed::launch::DistArgs,
 }
 
 #[derive(Debug, Clone, clap::Args, Serialize)]

@@ -11,6 +11,7 @@ use md4all_depth::config::{DepthConfig, Method};
 use md4all_depth::eval::{self, Predictor};
 use md4all_depth::model::LoadedDepthNet;
 use md4all_depth::train::TrainOptions;
+use md4all_distributed::launch::Role;
 use md4all_runtime::cli::{self, RuntimeArgs};
 use std::path::PathBuf;
 
@@ -80,21 +81,10 @@ fn implied_method(a: &TrainArgs) -> Option<Method> {
 }
 
 fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
-    let distributed = md4all_distributed::DistConfig::from_env()?.map(|mut d| {
-        d.timeout = std::time::Duration::from_secs(a.dist_timeout);
-        d
-    });
-    if a.nproc > 1 {
-        if let Some(d) = &distributed {
-            anyhow::bail!(
-                "--nproc {}: this process is already rank {} of {} (its launcher's)",
-                a.nproc,
-                d.rank,
-                d.world_size
-            );
-        }
-        return Ok(md4all_distributed::launch::run_local(a.nproc)?);
-    }
+    let distributed = match a.dist.role()? {
+        Role::Launcher => return Ok(()),
+        Role::Trainer(d) => d,
+    };
     let device = match (rt.device()?, distributed.as_ref().and_then(|d| d.local_rank)) {
         (tch::Device::Cuda(_), Some(local)) => tch::Device::Cuda(local),
         (d, _) => d,

@@ -8,6 +8,58 @@ use std::time::Duration;
 
 use thiserror::Error;
 
+/// The data-parallel flags both trainers take.
+#[derive(Debug, Clone, clap::Args, serde::Serialize)]
+pub struct DistArgs {
+    /// Data-parallel training on this machine: start this many ranks (one process each, one GPU
+    /// each on CUDA), each with --batch samples per step, joined on 127.0.0.1. Under torchrun or
+    /// Slurm (RANK/WORLD_SIZE or SLURM_PROCID/SLURM_NTASKS set) each process is one rank already.
+    #[arg(long, default_value_t = 1)]
+    pub nproc: usize,
+    /// Seconds a data-parallel rank waits for the others (the rendezvous, each gradient average)
+    /// before the job stops with an error naming it.
+    #[arg(long, default_value_t = 1800)]
+    pub dist_timeout: u64,
+}
+
+/// What this process is in a job.
+#[derive(Debug)]
+pub enum Role {
+    /// It started the `--nproc` ranks, and they have all ended well.
+    Launcher,
+    /// It trains: alone (None), or as the rank its launcher's environment names.
+    Trainer(Option<crate::DistConfig>),
+}
+
+/// Errors of [`DistArgs::role`].
+#[derive(Debug, Error)]
+pub enum RoleError {
+    #[error(transparent)]
+    Env(#[from] crate::EnvError),
+    #[error(transparent)]
+    Launch(#[from] LaunchError),
+    #[error("--nproc {nproc}: this process is already rank {rank} of {ranks} (its launcher's)")]
+    Nested { nproc: usize, rank: usize, ranks: usize },
+}
+
+impl DistArgs {
+    /// Reads the environment, and with `--nproc N > 1` runs the job's N ranks and waits for them.
+    pub fn role(&self) -> Result<Role, RoleError> {
+        let config = crate::DistConfig::from_env()?.map(|mut d| {
+            d.timeout = Duration::from_secs(self.dist_timeout);
+            d
+        });
+        if self.nproc > 1 {
+            if let Some(d) = &config {
+                return Err(RoleError::Nested { nproc: self.nproc, rank: d.rank, ranks: d.world_size });
+            }
+            run_local(self.nproc)?;
+            return Ok(Role::Launcher);
+        }
+        Ok(Role::Trainer(config))
+    }
+}
+
 /// How a local data-parallel job ended badly.
 #[derive(Debug, Error)]
 pub enum LaunchError {

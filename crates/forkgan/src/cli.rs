@@ -168,6 +168,8 @@ pub struct TrainArgs {
     /// folder (its newest checkpoint).
     #[arg(long)]
     pub init_from: Option<PathBuf>,
+    #[command(flatten)]
+    pub dist: md4all_distributed::launch::DistArgs,
 }
 
 #[derive(Debug, Clone, clap::Args, Serialize)]

@@ -3,6 +3,7 @@ use anyhow::{bail, Context};
 use clap::Parser;
 use md4all_dataset::synth;
 use md4all_dataset::Condition;
+use md4all_distributed::launch::Role;
 use md4all_forkgan::cli::{BenchArgs, Cli, Command, EvalArgs, TrainArgs, TranslateArgs};
 use md4all_forkgan::model::{ForkGan, Translator};
 use md4all_forkgan::train::{DataConfig, RunConfig, TrainOptions};
@@ -14,7 +15,15 @@ use std::path::PathBuf;
 fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
     let domain = a.domain;
     let run = a.run.clone().unwrap_or_else(|| PathBuf::from(format!("runs/forkgan-{domain}")));
-    let device = rt.device()?;
+    let distributed = match a.dist.role()? {
+        Role::Launcher => return Ok(()),
+        Role::Trainer(d) => d,
+    };
+    let device = match (rt.device()?, distributed.as_ref().and_then(|d| d.local_rank)) {
+        (tch::Device::Cuda(_), Some(local)) => tch::Device::Cuda(local),
+        (d, _) => d,
+    };
+    let rank = distributed.as_ref().map_or(0, |d| d.rank);
     let opts = TrainOptions {
         run,
         resume: a.resume,
@@ -22,6 +31,7 @@ fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
         max_steps: a.max_steps,
         device,
         progress: true,
+        distributed,
     };
     let config = if a.resume {
         None
@@ -67,7 +77,10 @@ fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
         Some(RunConfig { model, data: DataConfig { domain, day, adverse } })
     };
     let report = md4all_forkgan::train::train(config, &opts)?;
-    println!("{}", serde_json::to_string_pretty(&report)?);
+    // Rank 0 reports for the job (the same run; the other ranks wrote nothing).
+    if rank == 0 {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    }
     Ok(())
 }
 

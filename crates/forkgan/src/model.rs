@@ -98,6 +98,9 @@ pub struct ForkGan {
     pools: Vec<ImagePool>,
     /// The loss scaler of fp16 autocast (`cfg.train.amp`); None = fp32.
     scaler: Option<GradScaler>,
+    /// Data-parallel training: every optimizer's gradients are averaged over the group's ranks
+    /// before its step (docs/design/toolkit.md §5); None alone.
+    pub group: Option<md4all_distributed::ProcessGroup>,
 }
 
 /// The port's name of a discriminator tensor stored under the names of checkpoints written
@@ -193,7 +196,17 @@ impl ForkGan {
             opt_c,
             pools,
             scaler,
+            group: None,
         }
+    }
+
+    /// Every variable of the three networks in name order, the same on every rank (what rank 0
+    /// broadcasts when data-parallel training starts).
+    pub fn variables_in_order(&self) -> Vec<Tensor> {
+        [&self.vs_g, &self.vs_d, &self.vs_c]
+            .iter()
+            .flat_map(|vs| md4all_runtime::checkpoint::named_variables(vs).into_iter().map(|(_, t)| t))
+            .collect()
     }
 
     /// Trainable parameters per network, for `forkgan info --model`.
@@ -225,6 +238,19 @@ impl ForkGan {
     /// One training step on day images `x` and adverse images `y` (both [B, 3, H, W] in
     /// [−1, 1]) at learning rate `lr`. All randomness is drawn after reseeding with the step's seed.
     pub fn train_step(&mut self, x: &Tensor, y: &Tensor, step: u64, lr: f64) -> (StepLosses, Visuals) {
+        assert!(self.group.is_none(), "a data-parallel step can fail: use try_train_step");
+        self.try_train_step(x, y, step, lr).expect("a step of one process does not fail")
+    }
+
+    /// [`ForkGan::train_step`], which fails only when averaging the gradients over the ranks
+    /// fails (a rank that died or hangs).
+    pub fn try_train_step(
+        &mut self,
+        x: &Tensor,
+        y: &Tensor,
+        step: u64,
+        lr: f64,
+    ) -> Result<(StepLosses, Visuals), md4all_distributed::DistError> {
         let cfg = self.cfg.clone();
         tch::manual_seed(step_seed(cfg.seed, step) as i64);
         self.set_lr(lr);
@@ -255,7 +281,13 @@ impl ForkGan {
         let fakes = [&fake_y, &fake_x, &rec_y, &rec_x, &refine_y, &refine_x];
         let scales = cfg.loss.disc_scale_reduction;
         self.opt_g.zero_grad();
-        backward_step(&mut self.scaler, cfg.train.amp_update, &mut self.opt_g, &g_total);
+        backward_step(
+            &mut self.scaler,
+            cfg.train.amp_update,
+            &mut self.opt_g,
+            &g_total,
+            self.group.as_ref(),
+        )?;
         self.vs_d.unfreeze();
         self.vs_c.unfreeze();
 
@@ -274,7 +306,13 @@ impl ForkGan {
                 }
             }
             self.opt_d[k].zero_grad();
-            backward_step(&mut self.scaler, cfg.train.amp_update, &mut self.opt_d[k], &loss);
+            backward_step(
+                &mut self.scaler,
+                cfg.train.amp_update,
+                &mut self.opt_d[k],
+                &loss,
+                self.group.as_ref(),
+            )?;
             *d_loss = loss.double_value(&[]);
         }
 
@@ -288,7 +326,13 @@ impl ForkGan {
             }
         });
         self.opt_c.zero_grad();
-        backward_step(&mut self.scaler, cfg.train.amp_update, &mut self.opt_c, &classifier);
+        backward_step(
+            &mut self.scaler,
+            cfg.train.amp_update,
+            &mut self.opt_c,
+            &classifier,
+            self.group.as_ref(),
+        )?;
         if let Some(scaler) = self.scaler.as_mut().filter(|_| cfg.train.amp_update == AmpUpdate::PerIteration)
         {
             scaler.update();
@@ -314,7 +358,7 @@ impl ForkGan {
             d_refinement: d_losses[2],
             classifier: s(&classifier),
         };
-        (losses, visuals)
+        Ok((losses, visuals))
     }
 
     /// Starts both residual translations at the tone match between the domains' per-channel
@@ -538,23 +582,39 @@ struct GeneratorPass {
     g_total: Tensor,
 }
 
+/// Gradients are averaged across ranks in buckets of this size (PyTorch DDP's default, 25 MiB).
+const BUCKET_BYTES: usize = 25 << 20;
+
 /// Backward and step: plain in fp32; under autocast the scaled loss, and the step skipped when
 /// the unscaled gradients are not finite; with [`AmpUpdate::PerOptimizer`] the scale updates right
-/// after the step, as the port's `scaler.update()` after each of its optimizers.
-fn backward_step(scaler: &mut Option<GradScaler>, update: AmpUpdate, opt: &mut Adam, loss: &Tensor) {
+/// after the step, as the port's `scaler.update()` after each of its optimizers. With a process
+/// group the gradients are averaged over its ranks between the backward and the step, as
+/// DistributedDataParallel does during the backward (scaled ones under autocast, so a rank with
+/// an overflow makes every rank skip the step).
+fn backward_step(
+    scaler: &mut Option<GradScaler>,
+    update: AmpUpdate,
+    opt: &mut Adam,
+    loss: &Tensor,
+    group: Option<&md4all_distributed::ProcessGroup>,
+) -> Result<(), md4all_distributed::DistError> {
+    match scaler {
+        Some(s) => s.scale(loss).backward(),
+        None => loss.backward(),
+    }
+    if let Some(g) = group {
+        g.average_gradient_tensors(&opt.gradients(), BUCKET_BYTES)?;
+    }
     match scaler {
         Some(s) => {
-            s.scale(loss).backward();
             s.step(opt);
             if update == AmpUpdate::PerOptimizer {
                 s.update();
             }
         }
-        None => {
-            loss.backward();
-            opt.step();
-        }
+        None => opt.step(),
     }
+    Ok(())
 }
 
 /// The config a checkpoint was trained with.
@@ -609,7 +669,7 @@ mod tests {
             opt.zero_grad();
             let loss = if k == 1 { (&w * f64::INFINITY).sum(Kind::Float) } else { w.sum(Kind::Float) };
             seen.push(scaler.as_ref().unwrap().scale);
-            backward_step(&mut scaler, update, &mut opt, &loss);
+            backward_step(&mut scaler, update, &mut opt, &loss, None).unwrap();
         }
         let mut s = scaler.unwrap();
         if update == AmpUpdate::PerIteration {

@@ -3,7 +3,7 @@
 use crate::config::{EpochLength, ForkGanConfig, LrScheduleKind};
 use crate::model::{checkpoint_config, ForkGan, StepLosses, Visuals, KIND};
 use anyhow::{bail, Context};
-use md4all_dataset::loader::{BatchIter, Loader, LoaderConfig};
+use md4all_dataset::loader::{BatchIter, Loader, LoaderConfig, Shard};
 use md4all_dataset::manifest::Manifest;
 use md4all_dataset::normalize::Normalization;
 use md4all_dataset::Condition;
@@ -110,8 +110,14 @@ struct Stream {
 }
 
 impl Stream {
-    fn new(manifest: Manifest, cfg: &ForkGanConfig, seed: u64, step: u64) -> anyhow::Result<Self> {
-        let loader = Loader::new(manifest, loader_config(cfg), seed);
+    fn new(
+        manifest: Manifest,
+        cfg: &ForkGanConfig,
+        seed: u64,
+        step: u64,
+        shard: Shard,
+    ) -> anyhow::Result<Self> {
+        let loader = Loader::new(manifest, LoaderConfig { shard, ..loader_config(cfg) }, seed);
         let n = loader.batches_per_epoch() as u64;
         if n == 0 {
             bail!(
@@ -146,7 +152,7 @@ const TONE_IMAGES: usize = 1024;
 /// domain's training crops, read one at a time: what the residual translation's skip starts from.
 fn tone_stats(m: &Manifest, cfg: &ForkGanConfig) -> anyhow::Result<[[f64; 3]; 2]> {
     let one = cfg.clone().with(|c| (c.train.batch_size, c.image.flip_probability) = (1, 0.0));
-    let mut s = Stream::new(m.clone(), &one, cfg.seed ^ 0x70E, 0)?;
+    let mut s = Stream::new(m.clone(), &one, cfg.seed ^ 0x70E, 0, Shard::default())?;
     let mut sums = ToneSums::default();
     for _ in 0..m.samples.len().min(TONE_IMAGES) {
         sums.add(&s.next()?);
@@ -200,12 +206,19 @@ pub struct TrainOptions {
     pub max_steps: Option<u64>,
     pub device: Device,
     pub progress: bool,
+    /// Data-parallel training: this process's rank and the rendezvous (from the environment
+    /// torchrun or Slurm sets, or `--nproc`); None trains alone.
+    pub distributed: Option<md4all_distributed::DistConfig>,
 }
 
 /// What a finished (or stopped) call did.
 #[derive(Debug, Clone, Serialize)]
 pub struct TrainReport {
     pub run: String,
+    /// Data-parallel ranks (1 alone), and the image pairs of one step over all of them (the
+    /// configured per-rank batch times the ranks; the learning rate is not scaled).
+    pub ranks: usize,
+    pub global_batch: usize,
     pub steps_done: u64,
     pub total_steps: u64,
     pub steps_per_epoch: u64,
@@ -339,7 +352,7 @@ impl Steps for GanSteps {
     fn step(&mut self, (x, y): &(Tensor, Tensor), step: u64) -> anyhow::Result<StepOutput> {
         let epoch = step / self.steps_per_epoch;
         let lr = epoch_lr(&self.cfg, epoch);
-        let (losses, visuals) = self.model.train_step(x, y, step, lr);
+        let (losses, visuals) = self.model.try_train_step(x, y, step, lr)?;
         ensure_finite(
             step,
             &[("generator loss", losses.g_total), ("translation discriminator loss", losses.d_translation)],
@@ -388,19 +401,22 @@ impl Steps for GanSteps {
 }
 
 /// The run's config and folder: a new run writes its config, a resumed one reads it and its
-/// newest checkpoint.
+/// newest checkpoint. Only the `writer` (rank 0) opens the folder for writing.
 fn open_run(
     config: Option<RunConfig>,
     opts: &TrainOptions,
-) -> anyhow::Result<(RunConfig, RunDir, Option<Checkpoint>)> {
+    writer: bool,
+) -> anyhow::Result<(RunConfig, Option<RunDir>, Option<Checkpoint>)> {
     if opts.resume {
         let (rc, ck) = read_resumed::<RunConfig>(&opts.run, KIND)?;
         let step = ck.as_ref().map_or(0, |c| c.step);
-        Ok((rc, RunDir::resume(&opts.run, step)?, ck))
+        let run = writer.then(|| RunDir::resume(&opts.run, step)).transpose()?;
+        Ok((rc, run, ck))
     } else {
         let rc = config.context("a new run needs a config")?;
         let text = toml::to_string(&rc)?;
-        Ok((rc.clone(), RunDir::create(&opts.run, &text)?, None))
+        let run = writer.then(|| RunDir::create(&opts.run, &text)).transpose()?;
+        Ok((rc, run, None))
     }
 }
 
@@ -441,7 +457,8 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
     if let Some(rc) = &config {
         check_amp(&rc.model, opts.device)?; // before the run folder is written
     }
-    let (rc, mut run, start_ck) = open_run(config, opts)?;
+    let rank = opts.distributed.as_ref().map_or(0, |d| d.rank);
+    let (rc, mut run, start_ck) = open_run(config, opts, rank == 0)?;
     let cfg = rc.model.clone();
     cfg.validate().with_context(|| format!("{}", opts.run.join("config.toml").display()))?;
     check_amp(&cfg, opts.device)?;
@@ -450,7 +467,8 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
     let start = restore(&mut model, &cfg, start_ck.as_ref(), opts)?;
     let day = read_domain(&rc.data.day, Condition::DayClear)?;
     let adverse = read_domain(&rc.data.adverse, rc.data.domain)?;
-    let batches = |n: usize| (n / cfg.train.batch_size.max(1)) as u64;
+    let ranks = opts.distributed.as_ref().map_or(1, |d| d.world_size);
+    let batches = |n: usize| (n / (cfg.train.batch_size.max(1) * ranks)) as u64;
     let (n_day, n_adverse) = (batches(day.samples.len()), batches(adverse.samples.len()));
     let steps_per_epoch = match cfg.train.epoch_length {
         EpochLength::Longer => n_day.max(n_adverse),
@@ -474,9 +492,16 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
             sy[1]
         );
     }
+    // Every rank joins once its model is built and restored; rank 0's weights become everyone's.
+    model.group = opts.distributed.as_ref().map(md4all_distributed::ProcessGroup::new).transpose()?;
+    if let Some(g) = &model.group {
+        g.broadcast_parameters(&model.variables_in_order())?;
+        tracing::info!("rank {rank} of {ranks}: global batch {}", cfg.train.batch_size * ranks);
+    }
+    let shard = md4all_dataset::loader::Shard { rank, ranks };
     let mut steps = GanSteps {
-        xs: Stream::new(day, &cfg, cfg.seed ^ 0xD4, start)?,
-        ys: Stream::new(adverse, &cfg, cfg.seed ^ 0xAD, start)?,
+        xs: Stream::new(day, &cfg, cfg.seed ^ 0xD4, start, shard)?,
+        ys: Stream::new(adverse, &cfg, cfg.seed ^ 0xAD, start, shard)?,
         model,
         domain: rc.data.domain,
         device: opts.device,
@@ -493,9 +518,12 @@ pub fn train(config: Option<RunConfig>, opts: &TrainOptions) -> anyhow::Result<T
         sample: steps.cfg.log.sample_every,
         checkpoint: steps.cfg.log.checkpoint_every,
     };
-    let r = run_steps(&mut steps, Some(&mut run), Span { start, total }, every, "forkgan", opts.progress)?;
+    let progress = opts.progress && rank == 0;
+    let r = run_steps(&mut steps, run.as_mut(), Span { start, total }, every, "forkgan", progress)?;
     Ok(TrainReport {
         run: opts.run.display().to_string(),
+        ranks,
+        global_batch: steps.cfg.train.batch_size * ranks,
         steps_done: r.steps_done,
         total_steps: total,
         steps_per_epoch,

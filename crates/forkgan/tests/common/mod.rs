@@ -78,6 +78,7 @@ pub fn train_options(run: &Path, resume: bool, init_from: Option<PathBuf>, max_s
         max_steps: Some(max_steps),
         device: Device::Cpu,
         progress: false,
+        distributed: None,
     }
 }
 
