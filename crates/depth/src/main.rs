@@ -89,6 +89,7 @@ fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
         (tch::Device::Cuda(_), Some(local)) => tch::Device::Cuda(local),
         (d, _) => d,
     };
+    let distributed = distributed.map(|d| d.with_backend_for(device.is_cuda()));
     let method = implied_method(a);
     let run = a.run.clone().unwrap_or_else(|| {
         PathBuf::from(format!("runs/depth-{:?}", method.unwrap_or(Method::Baseline)).to_lowercase())

@@ -73,6 +73,19 @@ impl DistConfig {
         }
     }
 
+    /// The backend for a trainer whose tensors live on CUDA (`cuda`) or on the CPU: NCCL for
+    /// CUDA when the crate is built with the `nccl` feature, else Gloo (which all-reduces and
+    /// broadcasts CUDA tensors too, through host memory: torch.distributed's backend table,
+    /// https://pytorch.org/docs/stable/distributed.html#backends).
+    pub fn with_backend_for(self, cuda: bool) -> Self {
+        #[cfg(feature = "nccl")]
+        if cuda {
+            return Self { backend: Backend::Nccl, ..self };
+        }
+        let _ = cuda;
+        self
+    }
+
     /// Reads the process environment; see [`DistConfig::from_lookup`].
     pub fn from_env() -> Result<Option<Self>, EnvError> {
         // A variable that is set but not valid Unicode is passed on as-is so that the parser

@@ -23,6 +23,7 @@ fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
         (tch::Device::Cuda(_), Some(local)) => tch::Device::Cuda(local),
         (d, _) => d,
     };
+    let distributed = distributed.map(|d| d.with_backend_for(device.is_cuda()));
     let rank = distributed.as_ref().map_or(0, |d| d.rank);
     let opts = TrainOptions {
         run,
