@@ -323,6 +323,7 @@ pub struct TrainArgs {
     #[arg(long)]
     pub accumulate: Option<usize>,
     #[command(flatten)]
+    #[serde(flatten)]
     pub dist: md4all_distributed::launch::DistArgs,
 }
 

@@ -169,6 +169,7 @@ pub struct TrainArgs {
     #[arg(long)]
     pub init_from: Option<PathBuf>,
     #[command(flatten)]
+    #[serde(flatten)]
     pub dist: md4all_distributed::launch::DistArgs,
 }
 
