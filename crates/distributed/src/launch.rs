@@ -65,12 +65,25 @@ impl DistArgs {
 pub enum LaunchError {
     #[error("starting rank {rank}: {source}")]
     Spawn { rank: usize, source: std::io::Error },
-    #[error("rank {rank} of {ranks} {status}; the other ranks were stopped")]
-    RankFailed { rank: usize, ranks: usize, status: String },
+    /// `running`: the ranks that had not ended when it failed (a hung rank is among them: its
+    /// peers' collectives time out while it still runs).
+    #[error("rank {rank} of {ranks} {status}; the other ranks were stopped{}", still_running(running))]
+    RankFailed { rank: usize, ranks: usize, status: String, running: Vec<usize> },
     #[error("no free port for the rendezvous on 127.0.0.1: {0}")]
     Port(std::io::Error),
     #[error("--nproc {0}: a job needs at least one rank")]
     NoRanks(usize),
+}
+
+fn still_running(ranks: &[usize]) -> String {
+    match ranks {
+        [] => String::new(),
+        [r] => format!(" (rank {r} was still running)"),
+        _ => format!(
+            " (ranks {} were still running)",
+            ranks.iter().map(usize::to_string).collect::<Vec<_>>().join(", ")
+        ),
+    }
 }
 
 /// The command line of a rank: `args` (the launcher's own, program name first) without
@@ -157,17 +170,18 @@ fn watch(mut children: Vec<Option<Child>>) -> Result<(), LaunchError> {
                     }
                 }
                 Err(e) => {
-                    stop(&mut children);
+                    let running = stop(&mut children);
                     return Err(LaunchError::RankFailed {
                         rank,
                         ranks,
                         status: format!("could not be waited for: {e}"),
+                        running,
                     });
                 }
             }
         }
         if !failed.is_empty() {
-            stop(&mut children);
+            let running = stop(&mut children);
             failed.sort_by_key(|(rank, status)| (status.code().is_some(), *rank));
             let (rank, status) = failed[0];
             let mut status = describe(status);
@@ -176,7 +190,7 @@ fn watch(mut children: Vec<Option<Child>>) -> Result<(), LaunchError> {
                     failed[1..].iter().map(|(r, s)| format!("rank {r} {}", describe(*s))).collect();
                 status = format!("{status} ({})", others.join(", "));
             }
-            return Err(LaunchError::RankFailed { rank, ranks, status });
+            return Err(LaunchError::RankFailed { rank, ranks, status, running });
         }
         if running == 0 {
             return Ok(());
@@ -185,12 +199,19 @@ fn watch(mut children: Vec<Option<Child>>) -> Result<(), LaunchError> {
     }
 }
 
-fn stop(children: &mut [Option<Child>]) {
-    for child in children.iter_mut().filter_map(Option::take) {
-        let mut child = child;
-        let _ = child.kill();
-        let _ = child.wait();
+/// Kills the children still running and waits for them; returns their ranks.
+fn stop(children: &mut [Option<Child>]) -> Vec<usize> {
+    let mut running = Vec::new();
+    for (rank, slot) in children.iter_mut().enumerate() {
+        if let Some(mut child) = slot.take() {
+            if matches!(child.try_wait(), Ok(None)) {
+                running.push(rank);
+            }
+            let _ = child.kill();
+            let _ = child.wait();
+        }
     }
+    running
 }
 
 #[cfg(test)]
@@ -213,7 +234,10 @@ mod tests {
         let t = std::time::Instant::now();
         let e = watch(vec![sleeper(), failing, sleeper()]).unwrap_err();
         assert!(t.elapsed() < Duration::from_secs(10), "the others were stopped, not waited for");
-        assert_eq!(e.to_string(), "rank 1 of 3 exited with status 3; the other ranks were stopped");
+        assert_eq!(
+            e.to_string(),
+            "rank 1 of 3 exited with status 3; the other ranks were stopped (ranks 0, 2 were still running)"
+        );
         let ok = vec![Command::new("true").spawn().map(Some).unwrap()];
         watch(ok).unwrap();
     }
