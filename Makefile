@@ -18,7 +18,7 @@ ifeq ($(TORCH_VARIANT),cu130)
   export CARGO_TARGET_DIR ?= target/cu130
 endif
 
-.PHONY: setup demo test gpu-tests build release lint fmt clean-demo
+.PHONY: setup demo test gpu-tests build release release-nccl lint fmt clean-demo
 
 setup:
 	@$(SETUP_ENV) scripts/setup-libtorch.sh $(TORCH_VARIANT)
@@ -28,6 +28,13 @@ build: setup
 
 release: setup
 	$(CARGO) build --workspace --release --bins
+
+# The release binaries with NCCL for data-parallel training on GPUs (MD4ALL_TORCH=cu130 make
+# release-nccl on a machine without a driver); the headers come from PyPI
+# (scripts/setup-cuda-headers.sh).
+release-nccl: setup
+	CUDA_HOME="$$(scripts/setup-cuda-headers.sh)" $(CARGO) build --workspace --release --bins \
+	  --features md4all-depth/nccl,md4all-forkgan/nccl
 
 demo: release
 	@scripts/demo.sh

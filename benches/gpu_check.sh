@@ -97,4 +97,11 @@ step "md4all-depth bench baseline 320x576 b16 prepared" 300 depth-prepared.json 
   "$bin/md4all-depth" bench --device cuda --preset md4all --size 320x576 --batch 16 \
   --steps 10 --manifest data/bench-loader-900x1600-prepared-320x576-png/train.jsonl --workers 14
 
+# Data-parallel training on the GPU: one rank of a job (the environment torchrun sets), so the
+# gradients go through the process group: NCCL with binaries from `make release-nccl`, else Gloo
+# on CUDA tensors.
+step "md4all-depth train, 1-rank process group on cuda" 120 dist-1rank.json \
+  env RANK=0 WORLD_SIZE=1 LOCAL_RANK=0 MASTER_ADDR=127.0.0.1 MASTER_PORT=29517 \
+  "$bin/md4all-depth" train --device cuda --preset tiny --max-steps 4 --run "$out/dist-1rank-run"
+
 cat "$summary"
