@@ -219,9 +219,6 @@ pub struct DepthTrainer {
     pub allreduce_seconds: f64,
 }
 
-/// Gradients are averaged across ranks in buckets of this size (PyTorch DDP's default, 25 MiB).
-const BUCKET_BYTES: usize = 25 << 20;
-
 impl DepthTrainer {
     pub fn new(cfg: &DepthConfig, device: Device) -> anyhow::Result<Self> {
         cfg.validate()?;
@@ -501,7 +498,8 @@ impl DepthTrainer {
         }
         if let Some(group) = &self.group {
             let t = std::time::Instant::now();
-            group.average_gradient_tensors(&self.opt.gradients(), BUCKET_BYTES)?;
+            group
+                .average_gradient_tensors(&self.opt.gradients(), md4all_distributed::DEFAULT_BUCKET_BYTES)?;
             self.allreduce_seconds += t.elapsed().as_secs_f64();
         }
         let out = StepOutput::merge(outs);

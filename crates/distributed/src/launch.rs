@@ -60,6 +60,19 @@ impl DistArgs {
     }
 }
 
+/// A trainer's device and process-group settings: on CUDA the GPU of its local rank (when the
+/// launcher names one), and the backend for that device ([`crate::DistConfig::with_backend_for`]).
+pub fn place(
+    config: Option<crate::DistConfig>,
+    device: tch::Device,
+) -> (tch::Device, Option<crate::DistConfig>) {
+    let device = match (device, config.as_ref().and_then(|d| d.local_rank)) {
+        (tch::Device::Cuda(_), Some(local)) => tch::Device::Cuda(local),
+        (d, _) => d,
+    };
+    (device, config.map(|d| d.with_backend_for(device.is_cuda())))
+}
+
 /// How a local data-parallel job ended badly.
 #[derive(Debug, Error)]
 pub enum LaunchError {
@@ -217,6 +230,17 @@ fn stop(children: &mut [Option<Child>]) -> Vec<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_rank_on_cuda_takes_its_local_gpu() {
+        let mut rank = crate::DistConfig::new(3, 4, "127.0.0.1", 29500);
+        rank.local_rank = Some(1);
+        assert_eq!(place(Some(rank.clone()), tch::Device::Cuda(0)).0, tch::Device::Cuda(1));
+        assert_eq!(place(Some(rank.clone()), tch::Device::Cpu).0, tch::Device::Cpu);
+        assert_eq!(place(None, tch::Device::Cuda(0)), (tch::Device::Cuda(0), None));
+        let (_, kept) = place(Some(rank.clone()), tch::Device::Cpu);
+        assert_eq!(kept, Some(rank), "Gloo on the CPU, settings unchanged");
+    }
 
     #[test]
     fn ranks_run_the_launchers_command_without_nproc() {

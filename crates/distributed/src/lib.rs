@@ -37,6 +37,9 @@ use torch_sys::C_tensor;
 
 pub use config::{Backend, DistConfig, EnvError, DEFAULT_TIMEOUT};
 
+/// The gradient buckets' size both trainers average in: PyTorch DDP's default, 25 MiB.
+pub const DEFAULT_BUCKET_BYTES: usize = 25 << 20;
+
 /// A failed distributed operation: which one, on which rank, and what c10d said.
 #[derive(Debug, Error)]
 #[error("{op} failed on rank {rank} of {world_size}: {message}")]

@@ -19,11 +19,7 @@ fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
         Role::Launcher => return Ok(()),
         Role::Trainer(d) => d,
     };
-    let device = match (rt.device()?, distributed.as_ref().and_then(|d| d.local_rank)) {
-        (tch::Device::Cuda(_), Some(local)) => tch::Device::Cuda(local),
-        (d, _) => d,
-    };
-    let distributed = distributed.map(|d| d.with_backend_for(device.is_cuda()));
+    let (device, distributed) = md4all_distributed::launch::place(distributed, rt.device()?);
     let rank = distributed.as_ref().map_or(0, |d| d.rank);
     let opts = TrainOptions {
         run,

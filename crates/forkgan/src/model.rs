@@ -582,9 +582,6 @@ struct GeneratorPass {
     g_total: Tensor,
 }
 
-/// Gradients are averaged across ranks in buckets of this size (PyTorch DDP's default, 25 MiB).
-const BUCKET_BYTES: usize = 25 << 20;
-
 /// Backward and step: plain in fp32; under autocast the scaled loss, and the step skipped when
 /// the unscaled gradients are not finite; with [`AmpUpdate::PerOptimizer`] the scale updates right
 /// after the step, as the port's `scaler.update()` after each of its optimizers. With a process
@@ -603,7 +600,7 @@ fn backward_step(
         None => loss.backward(),
     }
     if let Some(g) = group {
-        g.average_gradient_tensors(&opt.gradients(), BUCKET_BYTES)?;
+        g.average_gradient_tensors(&opt.gradients(), md4all_distributed::DEFAULT_BUCKET_BYTES)?;
     }
     match scaler {
         Some(s) => {
