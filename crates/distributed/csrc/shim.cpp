@@ -6,6 +6,7 @@
 #include <cstdlib>
 #include <cstring>
 #include <exception>
+#include <mutex>
 #include <string>
 #include <vector>
 
@@ -80,6 +81,17 @@ std::vector<at::Tensor> gather(md4all_dist_tensor* const* tensors, size_t count)
 // devices", not "several buffers", so it must hold exactly one tensor here. All are enqueued
 // before any wait, so the backend can overlap them; every Work is waited for even after a
 // failure, so none is left running when the caller sees the error.
+// Serializes the launch of every collective in this process. Enqueueing records the collective
+// in libtorch's flight recorder, one per process and shared by all its groups, and the recorder
+// registers a group on its first collective by inserting into a std::map outside its own lock
+// (recordWithResetEnabled in torch/csrc/distributed/c10d/FlightRecorderDetail.hpp). Two groups
+// of one process (ranks run as threads, or a job with several groups) launching at once could
+// corrupt that map. Only the enqueue is held, never the wait, so collectives still overlap.
+std::mutex& launch_mutex() {
+  static std::mutex m;
+  return m;
+}
+
 template <typename Launch>
 void run_each(
     md4all_dist_group* group,
@@ -93,6 +105,7 @@ void run_each(
   for (size_t i = 0; i < inputs.size(); ++i) {
     std::vector<at::Tensor> one{inputs[i]};
     try {
+      std::lock_guard<std::mutex> lock(launch_mutex());
       works.push_back(launch(one));
     } catch (const std::exception& e) {
       first_error = "tensor " + std::to_string(i) + ": " + describe(e);
@@ -231,7 +244,11 @@ char* md4all_dist_barrier(md4all_dist_group* group) {
     TORCH_CHECK(group != nullptr, "null group");
     c10d::BarrierOptions opts;
     opts.timeout = group->timeout;
-    auto work = group->backend->barrier(opts);
+    c10::intrusive_ptr<c10d::Work> work;
+    {
+      std::lock_guard<std::mutex> lock(launch_mutex());
+      work = group->backend->barrier(opts);
+    }
     work->wait(group->timeout);
   });
 }

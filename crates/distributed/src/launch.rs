@@ -117,10 +117,49 @@ pub fn rank_args(args: &[String]) -> Vec<String> {
     out
 }
 
-/// A port that was free a moment ago on 127.0.0.1 (the OS's choice), for rank 0's store.
+/// A port for rank 0's store that is free now and that the OS does not hand out on its own.
+///
+/// Between this choice and rank 0's bind the port is unheld. An ephemeral port (what binding
+/// port 0 gives) could be taken in that gap by any listener that binds port 0, Gloo's among
+/// them, in this job or a job beside it; the rank that then connects to it waits for a store
+/// that is not there. So the port comes from below the OS's ephemeral range
+/// (`/proc/sys/net/ipv4/ip_local_port_range`), where only an explicit bind can take it; the
+/// search starts at a place that differs by process and call, so that launchers started
+/// together try different ports. Where that range leaves no room, the OS's choice is used.
 pub fn free_port() -> Result<u16, LaunchError> {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static CALLS: AtomicU64 = AtomicU64::new(0);
+    let (low, high) = explicit_port_range();
+    if high > low {
+        let span = u64::from(high - low);
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.subsec_nanos() as u64)
+            .unwrap_or(0);
+        let call = CALLS.fetch_add(1, Ordering::Relaxed);
+        // Consecutive calls of one process start 4099 ports apart; the process id and the
+        // clock spread processes apart.
+        let start = u64::from(std::process::id()).wrapping_mul(7919) + nanos + call * 4099;
+        for i in 0..span {
+            let port = low + ((start + i) % span) as u16;
+            if std::net::TcpListener::bind(("0.0.0.0", port)).is_ok() {
+                return Ok(port);
+            }
+        }
+    }
     let l = std::net::TcpListener::bind(("127.0.0.1", 0)).map_err(LaunchError::Port)?;
     l.local_addr().map(|a| a.port()).map_err(LaunchError::Port)
+}
+
+/// Ports `[low, high)` that only an explicit bind takes: from 20000 up to the start of the
+/// OS's ephemeral range (Linux's default starts at 32768).
+fn explicit_port_range() -> (u16, u16) {
+    const LOW: u16 = 20000;
+    let ephemeral_start = std::fs::read_to_string("/proc/sys/net/ipv4/ip_local_port_range")
+        .ok()
+        .and_then(|s| s.split_whitespace().next().and_then(|p| p.parse::<u16>().ok()))
+        .unwrap_or(32768);
+    (LOW, ephemeral_start.max(LOW))
 }
 
 fn describe(status: ExitStatus) -> String {
@@ -230,6 +269,23 @@ fn stop(children: &mut [Option<Child>]) -> Vec<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn store_ports_are_free_and_outside_the_ephemeral_range() {
+        let (low, high) = explicit_port_range();
+        let ports: Vec<u16> = (0..4).map(|_| free_port().unwrap()).collect();
+        for &p in &ports {
+            if high > low {
+                assert!((low..high).contains(&p), "port {p} outside [{low}, {high})");
+            }
+            // Free: the store can bind it.
+            std::net::TcpListener::bind(("0.0.0.0", p)).unwrap();
+        }
+        let mut distinct = ports.clone();
+        distinct.sort_unstable();
+        distinct.dedup();
+        assert_eq!(distinct.len(), ports.len(), "{ports:?}");
+    }
 
     #[test]
     fn a_rank_on_cuda_takes_its_local_gpu() {

@@ -214,3 +214,37 @@ fn a_rank_that_skips_a_collective_times_out() {
     drop(pg);
     peer.join().unwrap();
 }
+
+/// Several process groups in one process, each starting its collectives at the same moment as
+/// the others. libtorch's flight recorder, shared by every group of a process, registers a
+/// group on its first collective without a lock (`recordWithResetEnabled` in
+/// torch/csrc/distributed/c10d/FlightRecorderDetail.hpp); the shim serializes the launches so
+/// that the registrations cannot corrupt the recorder's map and crash the process.
+#[test]
+fn groups_in_one_process_launch_side_by_side() {
+    let groups = 8;
+    for round in 0..ROUNDS {
+        // Every rank of every group waits here once its group is built, so that the first
+        // collectives, which register the groups, start together.
+        let start = std::sync::Arc::new(std::sync::Barrier::new(2 * groups));
+        let handles: Vec<_> = (0..groups)
+            .map(|g| {
+                let start = start.clone();
+                thread::spawn(move || {
+                    run_ranks(2, TIMEOUT, move |pg| {
+                        start.wait();
+                        let mut t = [Tensor::from_slice(&[(g * 100 + pg.rank()) as f32])];
+                        pg.all_reduce_sum(&mut t).unwrap();
+                        values(&t[0])[0]
+                    })
+                })
+            })
+            .collect();
+        for (g, h) in handles.into_iter().enumerate() {
+            let expected = (2 * g * 100 + 1) as f64;
+            assert_eq!(h.join().unwrap(), vec![expected; 2], "round {round}, group {g}");
+        }
+    }
+}
+
+const ROUNDS: usize = 5;

@@ -1,17 +1,15 @@
 //! Helpers shared by the integration tests.
 #![allow(dead_code)]
 
-use std::net::TcpListener;
 use std::thread;
 use std::time::Duration;
 
 use md4all_distributed::{DistConfig, ProcessGroup};
 
-/// A port that was free a moment ago: the OS picks it for a listener on port 0, which is then
-/// closed so that rank 0's TCPStore can bind it.
+/// A free port outside the OS's ephemeral range, as the launcher picks one for rank 0's
+/// store (`md4all_distributed::launch::free_port`, which says why).
 pub fn free_port() -> u16 {
-    let listener = TcpListener::bind("127.0.0.1:0").expect("bind an ephemeral port");
-    listener.local_addr().unwrap().port()
+    md4all_distributed::launch::free_port().expect("a free port for the store")
 }
 
 pub fn config(rank: usize, world_size: usize, port: u16, timeout: Duration) -> DistConfig {
