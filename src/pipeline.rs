@@ -48,6 +48,11 @@ pub struct Pipeline {
     /// The depth runs, in order (a DD run's teacher must come before it).
     #[serde(default)]
     pub depth: Vec<DepthRun>,
+    /// Training seeds: every depth run is trained once per seed (`--seed`, folder
+    /// `depth-<name>-seed-<s>`; a DD run learns from its teacher of the same seed), and each
+    /// table cell is the mean ± sd over the seeds. Empty: one run each, with the preset's seed.
+    #[serde(default)]
+    pub seeds: Vec<u64>,
     #[serde(default)]
     pub report: Report,
     /// The file's inputs by name (`nuscenes = "${MD4ALL_NUSCENES}"`), after expansion; every other
@@ -465,8 +470,17 @@ impl Pipeline {
                 bail!("[forkgan] pretrain.{d}: '{d}' is not one of the domains");
             }
         }
+        let mut seeds = self.seeds.clone();
+        seeds.sort_unstable();
+        seeds.dedup();
+        if seeds.len() != self.seeds.len() {
+            bail!("seeds = {:?}: a seed is given twice", self.seeds);
+        }
         let mut seen = Vec::new();
         for r in &self.depth {
+            if !self.seeds.is_empty() && r.args.iter().any(|a| a == "--seed" || a.starts_with("--seed=")) {
+                bail!("depth run '{}': --seed in its args, but the file's `seeds` sets the seeds", r.name);
+            }
             if seen.contains(&r.name.as_str()) {
                 bail!("depth run '{}' is named twice", r.name);
             }
@@ -522,11 +536,20 @@ impl Pipeline {
     fn translated_dir(&self, d: Condition) -> PathBuf {
         self.out.join("translated").join(d.name())
     }
-    fn run_dir(&self, name: &str) -> PathBuf {
-        self.out.join("runs").join(format!("depth-{}", slug(name)))
+    /// The training seeds of every depth run: `None` (the preset's) when the file gives none.
+    fn run_seeds(&self) -> Vec<Option<u64>> {
+        if self.seeds.is_empty() {
+            vec![None]
+        } else {
+            self.seeds.iter().copied().map(Some).collect()
+        }
     }
-    fn eval_stem(&self, name: &str, ground_truth: GroundTruth) -> PathBuf {
-        self.out.join("eval").join(format!("{}-{}", slug(name), ground_truth.name()))
+    /// The folder of run `name` trained with `seed`.
+    fn run_dir(&self, name: &str, seed: Option<u64>) -> PathBuf {
+        self.out.join("runs").join(format!("depth-{}", seeded(name, seed)))
+    }
+    fn eval_stem(&self, name: &str, seed: Option<u64>, ground_truth: GroundTruth) -> PathBuf {
+        self.out.join("eval").join(format!("{}-{}", seeded(name, seed), ground_truth.name()))
     }
     fn picture_runs(&self) -> Vec<&DepthRun> {
         if self.report.picture.is_empty() {
@@ -538,6 +561,14 @@ impl Pipeline {
         } else {
             self.report.picture.iter().filter_map(|n| self.depth.iter().find(|r| &r.name == n)).collect()
         }
+    }
+}
+
+/// The slug of run `name` trained with `seed` (`baseline-seed-1`; just the name's without one).
+fn seeded(name: &str, seed: Option<u64>) -> String {
+    match seed {
+        Some(s) => format!("{}-seed-{s}", slug(name)),
+        None => slug(name),
     }
 }
 
@@ -740,7 +771,9 @@ pub fn plan(p: &Pipeline) -> anyhow::Result<Vec<Stage>> {
     stages.extend(plan_data(p)?);
     stages.extend(plan_forkgan(p)?);
     for r in &p.depth {
-        stages.extend(plan_depth_run(p, r).with_context(|| format!("depth run '{}'", r.name))?);
+        for seed in p.run_seeds() {
+            stages.extend(plan_depth_run(p, r, seed).with_context(|| format!("depth run '{}'", r.name))?);
+        }
     }
     stages.extend(plan_report(p)?);
     Ok(stages)
@@ -874,11 +907,11 @@ fn forkgan_train(f: &Forkgan, r: &GanRun, extra: &[String], log: PathBuf) -> any
     Stage::new(Tool::Forkgan, "train", &a, extra, log)
 }
 
-/// One depth run trained (or resumed), then evaluated against each ground truth.
-fn plan_depth_run(p: &Pipeline, r: &DepthRun) -> anyhow::Result<Vec<Stage>> {
+/// One depth run trained (or resumed) with `seed`, then evaluated against each ground truth.
+fn plan_depth_run(p: &Pipeline, r: &DepthRun, seed: Option<u64>) -> anyhow::Result<Vec<Stage>> {
     use md4all_depth::cli::{EvalArgs, TrainArgs};
     let logs = p.out.join("logs");
-    let run_dir = p.run_dir(&r.name);
+    let run_dir = p.run_dir(&r.name, seed);
     let mut a: TrainArgs = argv::parse(&[])?;
     (a.run, a.max_steps) = (Some(run_dir.clone()), r.steps);
     let mut extra: &[String] = &[];
@@ -904,17 +937,18 @@ fn plan_depth_run(p: &Pipeline, r: &DepthRun) -> anyhow::Result<Vec<Stage>> {
             Some(Translations::Path(t)) => vec![t.clone()],
             None => Vec::new(),
         };
-        a.teacher = r.teacher.as_ref().map(|t| p.run_dir(t));
+        a.teacher = r.teacher.as_ref().map(|t| p.run_dir(t, seed));
+        a.seed = seed;
         extra = &r.args;
     }
-    let log = logs.join(format!("depth-{}.json", slug(&r.name)));
+    let log = logs.join(format!("depth-{}.json", seeded(&r.name, seed)));
     let mut stages = vec![Stage::new(Tool::Depth, "train", &a, extra, log)?];
     for &gt in &p.report.ground_truth {
-        let stem = p.eval_stem(&r.name, gt);
+        let stem = p.eval_stem(&r.name, seed, gt);
         let mut e: EvalArgs = argv::parse(&[])?;
         (e.run, e.manifest, e.ground_truth) = (Some(run_dir.clone()), Some(p.test()), gt);
         (e.cap, e.out) = (p.report.cap, Some(stem.clone()));
-        let log = logs.join(format!("eval-{}-{}.md", slug(&r.name), gt.name()));
+        let log = logs.join(format!("eval-{}-{}.md", seeded(&r.name, seed), gt.name()));
         stages.push(
             Stage::new(Tool::Depth, "eval", &e, &[], log)?
                 .current_if(stem.with_extension("json"), run_dir.clone()),
@@ -935,10 +969,14 @@ fn plan_report(p: &Pipeline) -> anyhow::Result<Vec<Stage>> {
         for &mode in &p.report.modes {
             let g = gt.name();
             let out = p.out.join(format!("results-{g}-{}.md", mode.as_str()));
+            // One NAME=REPORT per run and seed: the table makes a row of a name's seeds.
             let reports = p
                 .depth
                 .iter()
-                .map(|r| format!("{}={}", r.name, p.eval_stem(&r.name, gt).with_extension("json").display()))
+                .flat_map(|r| p.run_seeds().into_iter().map(move |s| (r, s)))
+                .map(|(r, s)| {
+                    format!("{}={}", r.name, p.eval_stem(&r.name, s, gt).with_extension("json").display())
+                })
                 .collect();
             let mut a = TableArgs::new(reports);
             (a.mode, a.cap, a.out, a.all) = (mode, p.report.cap, Some(out.clone()), p.report.all);
@@ -964,7 +1002,9 @@ fn plan_report(p: &Pipeline) -> anyhow::Result<Vec<Stage>> {
     }
     let picture = p.picture_runs();
     let png = p.out.join("comparison.png");
-    let runs: Vec<PathBuf> = picture.iter().map(|r| p.run_dir(&r.name)).collect();
+    // The picture shows each run's first seed.
+    let first = p.run_seeds()[0];
+    let runs: Vec<PathBuf> = picture.iter().map(|r| p.run_dir(&r.name, first)).collect();
     let mut a = PictureArgs::new(&runs, png.clone());
     a.manifest = Some(p.test());
     a.ground_truth = p.report.ground_truth.last().copied().unwrap_or_default();
@@ -1271,6 +1311,64 @@ mod tests {
         let t = stages.iter().find(|s| s.argv[0] == "table").unwrap();
         assert_eq!(t.planned["mode"], "raw");
         assert!(t.command_line().contains("--cap 80"), "defaults are spelled out: {}", t.command_line());
+    }
+
+    #[test]
+    fn seeds_train_every_run_per_seed_and_the_tables_group_them() {
+        let p = parse(
+            "out = \"/nonexistent/s\"\nseeds = [3, 7]\n[world]\n\
+             [[depth]]\nname = \"baseline\"\nmethod = \"baseline\"\n\
+             [[depth]]\nname = \"md4all-DD (oracle)\"\nmethod = \"dd\"\ntranslations = \"oracle\"\nteacher = \"baseline\"\n",
+        )
+        .unwrap();
+        let stages = plan(&p).unwrap();
+        assert_round_trip(&stages);
+        let trains: Vec<&Stage> = stages.iter().filter(|s| s.argv[0] == "train").collect();
+        let runs: Vec<(String, u64)> = trains
+            .iter()
+            .map(|s| (s.planned["run"].as_str().unwrap().to_string(), s.planned["seed"].as_u64().unwrap()))
+            .collect();
+        assert_eq!(
+            runs,
+            [
+                ("/nonexistent/s/runs/depth-baseline-seed-3", 3),
+                ("/nonexistent/s/runs/depth-baseline-seed-7", 7),
+                ("/nonexistent/s/runs/depth-md4all-dd-oracle-seed-3", 3),
+                ("/nonexistent/s/runs/depth-md4all-dd-oracle-seed-7", 7),
+            ]
+            .map(|(r, s)| (r.to_string(), s))
+        );
+        // Each student learns from the teacher of its own seed.
+        assert_eq!(trains[3].planned["teacher"], "/nonexistent/s/runs/depth-baseline-seed-7");
+        let table = stages.iter().find(|s| s.argv[0] == "table").unwrap();
+        let reports: Vec<&str> =
+            table.planned["reports"].as_array().unwrap().iter().map(|r| r.as_str().unwrap()).collect();
+        assert_eq!(
+            reports,
+            [
+                "baseline=/nonexistent/s/eval/baseline-seed-3-lidar.json",
+                "baseline=/nonexistent/s/eval/baseline-seed-7-lidar.json",
+                "md4all-DD (oracle)=/nonexistent/s/eval/md4all-dd-oracle-seed-3-lidar.json",
+                "md4all-DD (oracle)=/nonexistent/s/eval/md4all-dd-oracle-seed-7-lidar.json",
+            ]
+        );
+        // Without seeds the folders are the rows' own, with the preset's seed.
+        let p = parse(
+            "out = \"/nonexistent/s\"\n[world]\n[[depth]]\nname = \"baseline\"\nmethod = \"baseline\"\n",
+        )
+        .unwrap();
+        let train = plan(&p).unwrap().into_iter().find(|s| s.argv[0] == "train").unwrap();
+        assert_eq!(train.planned["run"], "/nonexistent/s/runs/depth-baseline");
+        assert!(train.planned["seed"].is_null());
+        // A seed twice, or a seed in a run's own args beside `seeds`, is refused.
+        let twice = parse("out = \"x\"\nseeds = [1, 1]\n[world]\n").unwrap_err().to_string();
+        assert!(twice.contains("a seed is given twice"), "{twice}");
+        let own = parse(
+            "out = \"x\"\nseeds = [1]\n[world]\n[[depth]]\nname = \"a\"\nmethod = \"ad\"\nargs = [\"--seed\", \"4\"]\n",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(own.contains("--seed in its args"), "{own}");
     }
 
     #[test]

@@ -203,6 +203,43 @@ fn a_pipeline_file_runs_every_stage_and_a_second_run_skips_them() {
 }
 
 #[test]
+fn a_pipeline_with_seeds_trains_each_run_per_seed_and_tables_mean_and_sd() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |p: &str| dir.path().join(p).display().to_string();
+    write_pipeline(
+        dir.path(),
+        "[[depth]]\nname = \"baseline\"\nmethod = \"baseline\"\npreset = \"tiny\"\nsteps = 2\n\
+         [[depth]]\nname = \"md4all-DD\"\nmethod = \"dd\"\npreset = \"tiny\"\ntranslations = \"oracle\"\nteacher = \"baseline\"\nsteps = 2\n\
+         [report]\nconditions = [\"day-clear\", \"night\"]\n",
+    );
+    let text = std::fs::read_to_string(dir.path().join("p.toml")).unwrap();
+    std::fs::write(dir.path().join("p.toml"), format!("seeds = [1, 2]\n{text}")).unwrap();
+    let tables = run_ok("md4all", &["pipeline", &d("p.toml")]);
+    let abs_rel = |seed: u64| {
+        let path = dir.path().join(format!("out/eval/baseline-seed-{seed}-lidar.json"));
+        let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+        v["report"]["results"]["raw"]["80"]["day-clear"]["metrics"]["abs_rel"].as_f64().unwrap()
+    };
+    let (a, b) = (abs_rel(1), abs_rel(2));
+    assert_ne!(a, b, "the seeds trained the same model");
+    let mean = (a + b) / 2.0;
+    // The sample sd of two values is |a − b| / √2.
+    let sd = (a - b).abs() / 2f64.sqrt();
+    let row =
+        tables.lines().find(|l| l.starts_with("| baseline (n = 2) |")).unwrap_or_else(|| panic!("{tables}"));
+    assert!(row.starts_with(&format!("| baseline (n = 2) | {mean:.4} ± {sd:.4} |")), "{row}");
+    assert!(tables.contains("| md4all-DD (n = 2) |"), "{tables}");
+    // The students learnt from the teacher of their own seed.
+    for seed in [1, 2] {
+        let config = std::fs::read_to_string(
+            dir.path().join(format!("out/runs/depth-md4all-dd-seed-{seed}/config.toml")),
+        )
+        .unwrap();
+        assert!(config.contains(&format!("depth-baseline-seed-{seed}")), "{config}");
+    }
+}
+
+#[test]
 fn the_pipeline_finds_its_tools_beside_it_or_on_path_and_names_a_missing_one() {
     let dir = tempfile::tempdir().unwrap();
     let d = |p: &str| dir.path().join(p).display().to_string();

@@ -139,7 +139,8 @@ pub struct PipelineArgs {
 
 #[derive(Debug, Clone, clap::Args, Serialize)]
 pub struct TableArgs {
-    /// NAME=REPORT.json, one per row (the JSON `md4all-depth eval` writes).
+    /// NAME=REPORT.json, one per run (the JSON `md4all-depth eval` writes). A NAME given several
+    /// times (one per training seed) is one row whose cells are mean ± sd over its runs.
     #[arg(required = true)]
     pub reports: Vec<String>,
     /// raw, pp, gt (median-scaled) or pp_gt.

@@ -333,7 +333,8 @@ fn picture_cmd(rt: &RuntimeArgs, a: &PictureArgs) -> anyhow::Result<()> {
 }
 
 fn table_cmd(a: &TableArgs) -> anyhow::Result<()> {
-    let mut rows = Vec::new();
+    // A NAME given several times is one row over those runs (seeds): mean ± sd.
+    let mut rows: Vec<(String, Vec<md4all_depth::metrics::EvalReport>)> = Vec::new();
     for spec in &a.reports {
         let (name, path) =
             spec.split_once('=').with_context(|| format!("'{spec}': expected NAME=REPORT.json"))?;
@@ -341,13 +342,17 @@ fn table_cmd(a: &TableArgs) -> anyhow::Result<()> {
         let run: serde_json::Value = serde_json::from_str(&text).with_context(|| path.to_string())?;
         let report: md4all_depth::metrics::EvalReport = serde_json::from_value(run["report"].clone())
             .with_context(|| format!("{path}: not an `md4all-depth eval` report"))?;
-        rows.push((name.to_string(), report));
+        match rows.iter_mut().find(|(n, _)| n == name) {
+            Some((_, runs)) => runs.push(report),
+            None => rows.push((name.to_string(), vec![report])),
+        }
     }
     let all = a.all.then_some("all");
     let conditions: Vec<&str> = all.into_iter().chain(a.conditions.iter().map(|c| c.name())).collect();
-    let refs: Vec<(&str, &md4all_depth::metrics::EvalReport)> =
-        rows.iter().map(|(n, r)| (n.as_str(), r)).collect();
-    let table = md4all_depth::metrics::markdown_comparison(&refs, a.mode.as_str(), &a.cap.key(), &conditions);
+    let refs: Vec<(&str, Vec<&md4all_depth::metrics::EvalReport>)> =
+        rows.iter().map(|(n, r)| (n.as_str(), r.iter().collect())).collect();
+    let table =
+        md4all_depth::metrics::markdown_comparison_runs(&refs, a.mode.as_str(), &a.cap.key(), &conditions);
     print!("{table}");
     if let Some(out) = &a.out {
         md4all_runtime::fsutil::write_atomic(out, table.as_bytes())

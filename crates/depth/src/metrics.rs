@@ -560,26 +560,71 @@ pub fn markdown_comparison(
     cap: &str,
     conditions: &[&str],
 ) -> String {
+    let grouped: Vec<(&str, Vec<&EvalReport>)> = rows.iter().map(|&(n, r)| (n, vec![r])).collect();
+    markdown_comparison_runs(&grouped, mode, cap, conditions)
+}
+
+/// [`markdown_comparison`] with several runs per row (training seeds): a row of one run prints
+/// its numbers; a row of several prints `mean ± sd` per cell (the sample standard deviation,
+/// n − 1), over the runs that have that condition, and its name gains `(n = k)`. A cell that only
+/// some of the row's runs have is marked with the count it is over (`0.1234 ± 0.0100 (2)`).
+pub fn markdown_comparison_runs(
+    rows: &[(&str, Vec<&EvalReport>)],
+    mode: &str,
+    cap: &str,
+    conditions: &[&str],
+) -> String {
     let mut header = vec!["method".to_string()];
     for condition in conditions {
         header.extend(["absRel", "RMSE", "δ1"].map(|metric| format!("{condition} {metric}")));
     }
     let mut table = markdown_header(&header);
-    for (method, report) in rows {
-        let mut cells = vec![method.to_string()];
+    for (method, reports) in rows {
+        let mut cells = vec![if reports.len() > 1 {
+            format!("{method} (n = {})", reports.len())
+        } else {
+            method.to_string()
+        }];
         for condition in conditions {
-            match report.summary(mode, cap, condition) {
-                Some(summary) => cells.extend([
-                    error_cell(summary.metrics.abs_rel, 4),
-                    error_cell(summary.metrics.rmse, 3),
-                    delta_cell(summary.metrics.a1),
-                ]),
-                None => cells.extend(["–", "–", "–"].map(String::from)),
+            let found: Vec<&DepthMetrics> =
+                reports.iter().filter_map(|r| r.summary(mode, cap, condition)).map(|s| &s.metrics).collect();
+            if found.is_empty() {
+                cells.extend(["–", "–", "–"].map(String::from));
+                continue;
             }
+            let partial = (found.len() < reports.len()).then(|| format!(" ({})", found.len()));
+            let cell = |values: Vec<f64>, scale: f64, decimals: usize| {
+                let mut c = spread_cell(&values, scale, decimals);
+                c.push_str(partial.as_deref().unwrap_or(""));
+                c
+            };
+            cells.push(cell(found.iter().map(|m| m.abs_rel).collect(), 1.0, 4));
+            cells.push(cell(found.iter().map(|m| m.rmse).collect(), 1.0, 3));
+            cells.push(cell(found.iter().map(|m| m.a1).collect(), 100.0, 2));
         }
         table.push_str(&markdown_row(&cells));
     }
     table
+}
+
+/// One value as it is; several as `mean ± sd` (sample standard deviation), each times `scale`.
+fn spread_cell(values: &[f64], scale: f64, decimals: usize) -> String {
+    let (mean, sd) = mean_sd(values);
+    match sd {
+        None => format!("{:.decimals$}", scale * mean),
+        Some(sd) => format!("{:.decimals$} ± {:.decimals$}", scale * mean, scale * sd),
+    }
+}
+
+/// The mean, and the sample standard deviation (n − 1) where there are at least two values.
+pub fn mean_sd(values: &[f64]) -> (f64, Option<f64>) {
+    let n = values.len() as f64;
+    let mean = values.iter().sum::<f64>() / n;
+    if values.len() < 2 {
+        return (mean, None);
+    }
+    let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0);
+    (mean, Some(var.sqrt()))
 }
 
 /// The header row and the alignment row: the first column left, the numbers right.
@@ -979,6 +1024,30 @@ mod tests {
         let json = serde_json::to_string(&md4all).unwrap();
         let back: EvalReport = serde_json::from_str(&json).unwrap();
         assert_eq!(back, md4all);
+
+        // Three seeds of one row: absRel 0.1366, 0.1374, 0.1420 have mean 0.138667 and sample
+        // sd sqrt(((−0.002067)² + (−0.001267)² + 0.003333²)/2) = 0.0029143; RMSE 6.452, 6.5, 6.4
+        // → 6.450667 ± 0.050013; δ1 0.8461, 0.84, 0.85 → 84.5367 ± 0.5040 (in %). Night is in
+        // one run of the three.
+        let third = report_with(
+            "seed 2",
+            "raw",
+            "80",
+            BTreeMap::from([("day-clear".to_string(), summary(0.1420, 6.4, 0.85))]),
+        );
+        let table = markdown_comparison_runs(
+            &[("md4all-DD", vec![&md4all, &baseline, &third])],
+            "raw",
+            "80",
+            &["day-clear", "night"],
+        );
+        assert_eq!(
+            table.lines().nth(2).unwrap(),
+            "| md4all-DD (n = 3) | 0.1387 ± 0.0029 | 6.451 ± 0.050 | 84.54 ± 0.50 | 0.1921 (1) | 8.507 (1) | 71.07 (1) |"
+        );
+        let (mean, sd) = mean_sd(&[0.1366, 0.1374, 0.1420]);
+        assert!((mean - 0.1386667).abs() < 1e-6 && (sd.unwrap() - 0.0029143).abs() < 1e-6, "{mean} {sd:?}");
+        assert_eq!(mean_sd(&[2.5]), (2.5, None));
     }
 
     #[test]
