@@ -181,6 +181,22 @@ pub fn project(points: &Tensor, k: &Tensor, m: &Tensor, h: i64, w: i64, eps: f64
     g.view([b, 2, h, w]).permute([0, 2, 3, 1])
 }
 
+/// How far each key pixel moves to where [`project`] samples it in the source view, in pixels:
+/// ‖(u′, v′) − (u, v)‖ with (u′, v′) the grid undone from its align-corners normalization.
+/// Shapes: grid [B, H, W, 2] -> [B, H, W]. The optical flow the photometric loss has to explain
+/// (docs/design/depth.md §2.2); a point behind the camera gives a non-finite or huge value.
+pub fn flow_magnitude(grid: &Tensor) -> Tensor {
+    let (h, w) = (grid.size()[1], grid.size()[2]);
+    let opts = (grid.kind(), grid.device());
+    let u = Tensor::arange(w, opts).view([1, 1, w]);
+    let v = Tensor::arange(h, opts).view([1, h, 1]);
+    let gx = grid.select(3, 0);
+    let gy = grid.select(3, 1);
+    let du = (gx + 1.0) * ((w - 1).max(1) as f64 / 2.0) - u;
+    let dv = (gy + 1.0) * ((h - 1).max(1) as f64 / 2.0) - v;
+    (du.square() + dv.square()).sqrt()
+}
+
 /// What a sample that projects outside the source image reads (docs/design/depth.md §1.5).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -204,9 +220,31 @@ pub fn sample(source: &Tensor, grid: &Tensor, padding: Padding) -> Tensor {
 /// Warps `source` into the key view given the key depth, K and the key→source transform M.
 /// Shapes: source [B, C, H, W], depth [B, 1, H, W], K, M [B, 4, 4] -> [B, C, H, W].
 pub fn warp(source: &Tensor, depth: &Tensor, k: &Tensor, m: &Tensor, padding: Padding, eps: f64) -> Tensor {
+    warp_with_grid(source, depth, k, m, padding, eps).0
+}
+
+/// [`warp`], and the sampling grid it used ([`flow_magnitude`] turns it into pixels).
+pub fn warp_with_grid(
+    source: &Tensor,
+    depth: &Tensor,
+    k: &Tensor,
+    m: &Tensor,
+    padding: Padding,
+    eps: f64,
+) -> (Tensor, Tensor) {
     let (h, w) = (depth.size()[2], depth.size()[3]);
     let grid = project(&backproject(depth, k), k, m, h, w, eps);
-    sample(source, &grid, padding)
+    (sample(source, &grid, padding), grid)
+}
+
+/// The median over finite values of [`flow_magnitude`] of `grid` (pixels; NaN if none is finite).
+pub fn median_flow(grid: &Tensor) -> f64 {
+    let f = flow_magnitude(&grid.detach()).reshape([-1]);
+    let f = f.masked_select(&f.isfinite());
+    if f.numel() == 0 {
+        return f64::NAN;
+    }
+    f.median().double_value(&[])
 }
 
 /// Flip post-processing on inverse depth (docs/design/depth.md §5.1 step 2; Monodepth2

@@ -7,7 +7,7 @@ use crate::adabins::AdaBins;
 use crate::config::{
     DepthConfig, DisparityUpsampling, FlipMode, Method, TeacherBatchNorm, TeacherNormalization,
 };
-use crate::geometry::{disp_to_depth, intrinsics_matrix, warp};
+use crate::geometry::{disp_to_depth, intrinsics_matrix, median_flow, warp_with_grid};
 use crate::losses::{
     bin_chamfer, day_distillation, min_reprojection, photometric, silog, smoothness, velocity,
 };
@@ -128,6 +128,9 @@ pub struct Losses {
     /// Mean predicted translation norm to the neighbours (m) and the target's.
     pub translation_norm: f64,
     pub translation_target: f64,
+    /// Median over the key pixels of how far the predicted depth and pose move them into each
+    /// neighbour (pixels, full resolution; the mean of the two neighbours' medians).
+    pub median_flow_px: f64,
 }
 
 impl Losses {
@@ -146,6 +149,7 @@ impl Losses {
                 ("train/automask_share", self.automask),
                 ("train/translation_norm", self.translation_norm),
                 ("train/translation_target", self.translation_target),
+                ("train/median_flow_px", self.median_flow_px),
             ],
         }
     }
@@ -181,6 +185,7 @@ impl StepOutput {
             automask: mean(|l| l.automask),
             translation_norm: mean(|l| l.translation_norm),
             translation_target: mean(|l| l.translation_target),
+            median_flow_px: mean(|l| l.median_flow_px),
         };
         let losses_t: Vec<Tensor> = outs.iter().map(|o| o.loss.detach()).collect();
         let depth: Vec<Tensor> = outs.iter().map(|o| o.depth.shallow_clone()).collect();
@@ -417,6 +422,7 @@ impl DepthTrainer {
         let n_scales = disps.len();
         let (mut photo, mut smooth) = (zero(), zero());
         let mut automask = 0.0;
+        let mut flow = 0.0;
         // The identity terms of the automask do not depend on the scale: computed once.
         let identity: Vec<Tensor> = [1usize, 2].iter().map(|f| photometric(&color[*f], &color[0])).collect();
         for (s, (d, sigma)) in disps.iter().zip(&sigmas).enumerate() {
@@ -430,7 +436,11 @@ impl DepthTrainer {
             let depth = d_full.reciprocal();
             let mut errors = Vec::with_capacity(4);
             for (i, f) in [1usize, 2].iter().enumerate() {
-                let warped = warp(&color[*f], &depth, &k, &transforms[i], lc.padding, lc.projection_eps);
+                let (warped, grid) =
+                    warp_with_grid(&color[*f], &depth, &k, &transforms[i], lc.padding, lc.projection_eps);
+                if s == 0 {
+                    flow += median_flow(&grid) / 2.0;
+                }
                 errors.push(photometric(&warped, &color[0]));
                 errors.push(identity[i].shallow_clone());
             }
@@ -460,6 +470,7 @@ impl DepthTrainer {
             automask: automask / n_scales as f64,
             translation_norm: norms,
             translation_target: target_mean,
+            median_flow_px: flow,
             ..Default::default()
         };
         Ok(StepOutput { loss, losses, depth: full_depth, reference_depth: None })

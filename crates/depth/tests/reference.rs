@@ -148,6 +148,21 @@ fn a_known_translation_shifts_a_fronto_parallel_plane_by_its_disparity() {
         1e-6,
         "outside",
     );
+    // The flow is those 2 px at every pixel, in the grid warp sampled with.
+    let (again, grid) = geometry::warp_with_grid(&cols, &depth, &k, &m, Padding::Zeros, 0.0);
+    assert_close(&again, &warped, 0.0, "warp_with_grid warps as warp does");
+    let two = Tensor::full([1, h, w], 2.0, (Kind::Float, Device::Cpu));
+    assert_close(&geometry::flow_magnitude(&grid), &two, 1e-4, "flow of 2 px");
+    assert!((geometry::median_flow(&grid) - 2.0).abs() < 1e-4);
+    // Also 0.25 m down (y′ = y − 0.25): fy·0.25/10 = 1 px up, so ‖(−2, −1)‖ = √5 px.
+    let v = Tensor::from_slice(&[0.0f32, 0.0, 0.0, -0.5, -0.25, 0.0]).view([1, 6]);
+    let m = geometry::transformation_from_parameters(&v, PoseParameterization::Euler, false);
+    let (_, grid) = geometry::warp_with_grid(&cols, &depth, &k, &m, Padding::Zeros, 0.0);
+    assert!((geometry::median_flow(&grid) - 5f64.sqrt()).abs() < 1e-4, "{}", geometry::median_flow(&grid));
+    // No motion, no flow.
+    let eye = Tensor::eye(4, (Kind::Float, Device::Cpu)).unsqueeze(0);
+    let (_, grid) = geometry::warp_with_grid(&cols, &depth, &k, &eye, Padding::Zeros, 0.0);
+    assert!(geometry::median_flow(&grid).abs() < 1e-4);
 }
 
 #[test]
