@@ -64,6 +64,9 @@ pub enum Command {
     Bench(BenchArgs),
     /// Compare eval reports in the paper's table shape (absRel, RMSE, δ1 per condition).
     Table(TableArgs),
+    /// The true optical flow of a manifest's frames (recorded poses and depth), as JSON: how
+    /// many pixels the photometric loss has to explain.
+    Flow(FlowArgs),
     /// One row per condition: input | each model's depth | ground truth, as a PNG.
     Picture(PictureArgs),
     /// Run a whole pipeline file: the same as `md4all pipeline FILE`.
@@ -157,6 +160,22 @@ pub struct TableArgs {
     /// Also write the table to this file.
     #[arg(long)]
     pub out: Option<PathBuf>,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct FlowArgs {
+    /// A manifest whose samples have poses and depth (default: the training set of the
+    /// synthetic world of --synth-preset, rendered on first use).
+    #[arg(long)]
+    pub manifest: Option<PathBuf>,
+    #[arg(long, default_value = "tiny")]
+    pub synth_preset: String,
+    /// Report the flow at this image width (a network's input width); default the images' own.
+    #[arg(long)]
+    pub width: Option<u32>,
+    /// At most this many keyframes, evenly spread over the manifest.
+    #[arg(long, default_value = "64")]
+    pub samples: usize,
 }
 
 #[derive(Debug, clap::Args)]

@@ -26,6 +26,7 @@ pub mod config;
 pub mod decoder;
 pub mod eval;
 pub mod export;
+pub mod flow;
 pub mod geometry;
 pub mod losses;
 pub mod md4all_checkpoint;

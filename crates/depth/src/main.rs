@@ -4,8 +4,8 @@ use clap::Parser;
 use md4all_dataset::manifest::Manifest;
 use md4all_dataset::synth;
 use md4all_depth::cli::{
-    BenchArgs, Cli, Command, ConvertCommand, DaytimeStatsChoice, EvalArgs, ExportArgs, OnOff, PictureArgs,
-    PredictArgs, TableArgs, TrainArgs,
+    BenchArgs, Cli, Command, ConvertCommand, DaytimeStatsChoice, EvalArgs, ExportArgs, FlowArgs, OnOff,
+    PictureArgs, PredictArgs, TableArgs, TrainArgs,
 };
 use md4all_depth::config::{DepthConfig, Method};
 use md4all_depth::eval::{self, Predictor};
@@ -361,6 +361,18 @@ fn table_cmd(a: &TableArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn flow_cmd(a: &FlowArgs) -> anyhow::Result<()> {
+    let path = match &a.manifest {
+        Some(m) => m.clone(),
+        None => synth::default_world(&a.synth_preset)?.join("train.jsonl"),
+    };
+    let m = md4all_dataset::manifest::Manifest::read(&path)
+        .with_context(|| format!("reading {}", path.display()))?;
+    let report = md4all_depth::flow::true_flow(&path, &m, a.width, a.samples)?;
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}
+
 fn main() {
     let args = Cli::parse();
     cli::exit_on_error(|| {
@@ -373,6 +385,7 @@ fn main() {
             Command::Export(a) => export_cmd(&args.runtime, a),
             Command::Bench(a) => bench_cmd(&args.runtime, a),
             Command::Table(a) => table_cmd(a),
+            Command::Flow(a) => flow_cmd(a),
             Command::Picture(a) => picture_cmd(&args.runtime, a),
             Command::Convert(c) => convert_cmd(c),
             Command::Pipeline(a) => {
