@@ -11,7 +11,7 @@ use md4all_dataset::manifest::{Manifest, Sample};
 use serde::Serialize;
 use tch::{Kind, Tensor};
 
-use crate::geometry::{backproject, flow_magnitude, intrinsics_matrix, project};
+use crate::geometry::{backproject, flow_magnitude, intrinsics_matrix, project, rotation_degrees};
 
 /// Flow statistics over every key pixel of known depth, both neighbours, at `at_width` pixels of
 /// image width (flow scales with the image).
@@ -28,8 +28,10 @@ pub struct FlowReport {
     pub p90_px: f64,
     /// Share of the pixels that move less than one pixel.
     pub below_1px: f64,
-    /// Mean camera translation between a keyframe and a neighbour (m).
+    /// Mean camera translation (m) and rotation angle (degrees) between a keyframe and a
+    /// neighbour.
     pub mean_translation_m: f64,
+    pub mean_rotation_deg: f64,
 }
 
 fn matrix(p: &[f64; 16]) -> Tensor {
@@ -55,7 +57,8 @@ pub fn true_flow(
         bail!("{}: no sample has both a pose and depth, so its flow is unknown", path.display());
     }
     let stride = usable.len().div_ceil(max_samples.max(1));
-    let (mut flows, mut translations) = (Vec::<f32>::new(), Vec::<f64>::new());
+    let (mut flows, mut translations, mut rotations) =
+        (Vec::<f32>::new(), Vec::<f64>::new(), Vec::<f64>::new());
     let (mut samples, mut pairs, mut width) = (0, 0, None);
     for s in usable.iter().step_by(stride) {
         let file = s.dense_depth.as_ref().or(s.depth.as_ref()).expect("filtered on depth");
@@ -77,6 +80,7 @@ pub fn true_flow(
             // Key camera → neighbour camera: inv(P_neighbour)·P_key (camera-to-world poses).
             let m = matrix(&other).inverse().matmul(&key);
             translations.push(m.narrow(0, 0, 3).select(1, 3).norm().double_value(&[]));
+            rotations.push(rotation_degrees(&m).double_value(&[]));
             let grid = project(&points, &k, &m.unsqueeze(0), h as i64, w as i64, 0.0);
             let f = (flow_magnitude(&grid) * scale).masked_select(&valid);
             let f = f.masked_select(&f.isfinite()).to_kind(Kind::Float);
@@ -102,5 +106,6 @@ pub fn true_flow(
         p90_px: quantile(0.9),
         below_1px: below,
         mean_translation_m: translations.iter().sum::<f64>() / translations.len() as f64,
+        mean_rotation_deg: rotations.iter().sum::<f64>() / rotations.len() as f64,
     })
 }

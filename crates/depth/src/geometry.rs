@@ -237,6 +237,14 @@ pub fn warp_with_grid(
     (sample(source, &grid, padding), grid)
 }
 
+/// The rotation angle of each transform's rotation part, in degrees: acos((tr R − 1)/2).
+/// Shapes: [B, 4, 4] (or [4, 4]) -> [B] (or []).
+pub fn rotation_degrees(m: &Tensor) -> Tensor {
+    let r = m.narrow(-2, 0, 3).narrow(-1, 0, 3);
+    let trace = r.diagonal(0, -2, -1).sum_dim_intlist([-1i64].as_slice(), false, r.kind());
+    ((trace - 1.0) / 2.0).clamp(-1.0, 1.0).acos() * (180.0 / std::f64::consts::PI)
+}
+
 /// The median over finite values of [`flow_magnitude`] of `grid` (pixels; NaN if none is finite).
 pub fn median_flow(grid: &Tensor) -> f64 {
     let f = flow_magnitude(&grid.detach()).reshape([-1]);

@@ -7,7 +7,7 @@ use crate::adabins::AdaBins;
 use crate::config::{
     DepthConfig, DisparityUpsampling, FlipMode, Method, TeacherBatchNorm, TeacherNormalization,
 };
-use crate::geometry::{disp_to_depth, intrinsics_matrix, median_flow, warp_with_grid};
+use crate::geometry::{disp_to_depth, intrinsics_matrix, median_flow, rotation_degrees, warp_with_grid};
 use crate::losses::{
     bin_chamfer, day_distillation, min_reprojection, photometric, silog, smoothness, velocity,
 };
@@ -131,6 +131,9 @@ pub struct Losses {
     /// Median over the key pixels of how far the predicted depth and pose move them into each
     /// neighbour (pixels, full resolution; the mean of the two neighbours' medians).
     pub median_flow_px: f64,
+    /// Mean predicted rotation angle to the neighbours (degrees): rotation moves pixels whatever
+    /// their depth, so it can stand in for the translation the depth should explain.
+    pub rotation_deg: f64,
 }
 
 impl Losses {
@@ -150,6 +153,7 @@ impl Losses {
                 ("train/translation_norm", self.translation_norm),
                 ("train/translation_target", self.translation_target),
                 ("train/median_flow_px", self.median_flow_px),
+                ("train/rotation_deg", self.rotation_deg),
             ],
         }
     }
@@ -186,6 +190,7 @@ impl StepOutput {
             translation_norm: mean(|l| l.translation_norm),
             translation_target: mean(|l| l.translation_target),
             median_flow_px: mean(|l| l.median_flow_px),
+            rotation_deg: mean(|l| l.rotation_deg),
         };
         let losses_t: Vec<Tensor> = outs.iter().map(|o| o.loss.detach()).collect();
         let depth: Vec<Tensor> = outs.iter().map(|o| o.depth.shallow_clone()).collect();
@@ -460,6 +465,11 @@ impl DepthTrainer {
             .map(|t| t.norm_scalaropt_dim(2, [1i64].as_slice(), false).mean(Kind::Float).double_value(&[]))
             .sum::<f64>()
             / 2.0;
+        let rotation = transforms
+            .iter()
+            .map(|m| rotation_degrees(&m.detach()).mean(Kind::Float).double_value(&[]))
+            .sum::<f64>()
+            / 2.0;
         let known = target.isfinite();
         let target_mean = target.masked_select(&known).mean(Kind::Float).double_value(&[]);
         let losses = Losses {
@@ -471,6 +481,7 @@ impl DepthTrainer {
             translation_norm: norms,
             translation_target: target_mean,
             median_flow_px: flow,
+            rotation_deg: rotation,
             ..Default::default()
         };
         Ok(StepOutput { loss, losses, depth: full_depth, reference_depth: None })

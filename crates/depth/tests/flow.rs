@@ -42,6 +42,7 @@ fn a_plane_seen_from_shifted_cameras_moves_by_its_disparity() {
     }
     assert_eq!(r.below_1px, 0.0);
     assert!((r.mean_translation_m - 0.5).abs() < 1e-9);
+    assert!(r.mean_rotation_deg.abs() < 1e-6, "{}", r.mean_rotation_deg);
     // At twice the width every flow doubles.
     let r = true_flow(&path, &manifest, Some(24), 10).unwrap();
     assert!((r.median_px - 4.0).abs() < 1e-3 && r.at_width == 24, "{r:?}");
@@ -52,4 +53,20 @@ fn a_plane_seen_from_shifted_cameras_moves_by_its_disparity() {
     };
     let e = true_flow(&path, &no_pose, None, 10).unwrap_err().to_string();
     assert!(e.contains("m.jsonl") && e.contains("no sample has both a pose and depth"), "{e}");
+}
+
+#[test]
+fn rotation_degrees_of_known_rotations() {
+    use md4all_depth::geometry::rotation_degrees;
+    use tch::Tensor;
+    let about_y = |deg: f64| {
+        let (c, s) = (deg.to_radians().cos(), deg.to_radians().sin());
+        Tensor::from_slice(&[c, 0.0, s, 1.0, 0.0, 1.0, 0.0, 2.0, -s, 0.0, c, 3.0, 0.0, 0.0, 0.0, 1.0])
+            .view([4, 4])
+    };
+    let m = Tensor::stack(&[about_y(0.0), about_y(3.0), about_y(-30.0)], 0);
+    let got = Vec::<f64>::try_from(rotation_degrees(&m)).unwrap();
+    for (g, e) in got.iter().zip([0.0, 3.0, 30.0]) {
+        assert!((g - e).abs() < 1e-4, "{got:?}");
+    }
 }
