@@ -351,8 +351,7 @@ fn table_cmd(a: &TableArgs) -> anyhow::Result<()> {
     let conditions: Vec<&str> = all.into_iter().chain(a.conditions.iter().map(|c| c.name())).collect();
     let refs: Vec<(&str, Vec<&md4all_depth::metrics::EvalReport>)> =
         rows.iter().map(|(n, r)| (n.as_str(), r.iter().collect())).collect();
-    let table =
-        md4all_depth::metrics::markdown_comparison_runs(&refs, a.mode.as_str(), &a.cap.key(), &conditions);
+    let table = md4all_depth::metrics::markdown_comparison(&refs, a.mode.as_str(), &a.cap.key(), &conditions);
     print!("{table}");
     if let Some(out) = &a.out {
         md4all_runtime::fsutil::write_atomic(out, table.as_bytes())

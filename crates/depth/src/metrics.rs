@@ -551,24 +551,13 @@ pub fn markdown_conditions(report: &EvalReport, mode: &str, cap: &str) -> String
     table
 }
 
-/// Markdown in the paper's comparison shape: one row per method (its report), and for each of
-/// `conditions` the columns absRel | RMSE | δ1. A method without that mode, cap or condition gets
-/// "–" in those cells.
+/// Markdown in the paper's comparison shape: one row per method, and for each of `conditions`
+/// the columns absRel | RMSE | δ1. A method without that mode, cap or condition gets "–" in
+/// those cells. A row holds one or several runs (training seeds): a row of one run prints its
+/// numbers; a row of several prints `mean ± sd` per cell (the sample standard deviation, n − 1),
+/// over the runs that have that condition, and its name gains `(n = k)`. A cell that only some
+/// of the row's runs have is marked with the count it is over (`0.1234 ± 0.0100 (2)`).
 pub fn markdown_comparison(
-    rows: &[(&str, &EvalReport)],
-    mode: &str,
-    cap: &str,
-    conditions: &[&str],
-) -> String {
-    let grouped: Vec<(&str, Vec<&EvalReport>)> = rows.iter().map(|&(n, r)| (n, vec![r])).collect();
-    markdown_comparison_runs(&grouped, mode, cap, conditions)
-}
-
-/// [`markdown_comparison`] with several runs per row (training seeds): a row of one run prints
-/// its numbers; a row of several prints `mean ± sd` per cell (the sample standard deviation,
-/// n − 1), over the runs that have that condition, and its name gains `(n = k)`. A cell that only
-/// some of the row's runs have is marked with the count it is over (`0.1234 ± 0.0100 (2)`).
-pub fn markdown_comparison_runs(
     rows: &[(&str, Vec<&EvalReport>)],
     mode: &str,
     cap: &str,
@@ -1007,7 +996,7 @@ mod tests {
             BTreeMap::from([("day-clear".to_string(), summary(0.1374, 6.5, 0.84))]),
         );
         let table = markdown_comparison(
-            &[("md4all-DD", &md4all), ("Monodepth2", &baseline)],
+            &[("md4all-DD", vec![&md4all]), ("Monodepth2", vec![&baseline])],
             "raw",
             "80",
             &["day-clear", "night"],
@@ -1035,7 +1024,7 @@ mod tests {
             "80",
             BTreeMap::from([("day-clear".to_string(), summary(0.1420, 6.4, 0.85))]),
         );
-        let table = markdown_comparison_runs(
+        let table = markdown_comparison(
             &[("md4all-DD", vec![&md4all, &baseline, &third])],
             "raw",
             "80",
