@@ -53,6 +53,33 @@ fn train_eval_table_predict_export_from_the_command_line() {
     {
         assert!(table.contains(c), "{c} missing:\n{table}");
     }
+    // The curve over the run's checkpoints: its one point is the eval report's numbers, beside
+    // what training logged, with the constant-depth floor.
+    run_ok("md4all-depth", &["curve", "--run", &d("base"), "--manifest", &d("world/test.jsonl")]);
+    let eval: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("base/eval/test.json")).unwrap())
+            .unwrap();
+    let curve: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("base/eval/curve-test.json")).unwrap())
+            .unwrap();
+    let point = &curve["points"][0];
+    assert_eq!(point["step"], 2, "{curve}");
+    let r = &eval["report"]["results"];
+    assert_eq!(
+        point["buckets"]["day-clear"]["abs_rel_raw"],
+        r["raw"]["80"]["day-clear"]["metrics"]["abs_rel"]
+    );
+    assert_eq!(point["buckets"]["night"]["abs_rel_scaled"], r["gt"]["80"]["night"]["metrics"]["abs_rel"]);
+    assert!(point["train"]["train/translation_target"].as_f64().unwrap() > 0.0, "{curve}");
+    assert!(curve["constant_depth"]["day-clear"].as_f64().unwrap() > 0.0, "{curve}");
+    let md = std::fs::read_to_string(dir.path().join("base/eval/curve-test.md")).unwrap();
+    assert!(md.contains("A constant depth scores") && md.contains("\n| 2 | "), "{md}");
+    assert!(std::fs::read_to_string(dir.path().join("base/eval/curve-test.svg"))
+        .unwrap()
+        .contains("<polyline"));
+    let o = run("md4all-depth", &["curve", "--run", &d("nothing-here")]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("nothing-here holds no checkpoint"), "{}", stderr(&o));
     let cmp = run_ok(
         "md4all-depth",
         &["table", &format!("baseline={}", d("base/eval/test.json")), "--conditions", "day-clear,night"],

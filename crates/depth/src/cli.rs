@@ -37,6 +37,19 @@ pub enum DaytimeStatsChoice {
     Computed,
 }
 
+/// The order in which the pose net sees a keyframe and a neighbour (`--pose-order`,
+/// docs/design/depth.md §1.4).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum PoseOrder {
+    /// md4all: always [key, neighbour], the transform used as it comes; the net has to tell a
+    /// previous frame from a next one by the images alone.
+    KeyFirst,
+    /// Monodepth2: [earlier, later] frame, the transform inverted for the previous frame, so the
+    /// net always sees forward motion.
+    Temporal,
+}
+
 /// md4all depth: baseline, md4all-AD, md4all-DD and supervised training, evaluation per condition.
 #[derive(Debug, Parser)]
 #[command(name = "md4all-depth", version, about)]
@@ -67,6 +80,10 @@ pub enum Command {
     /// The true optical flow of a manifest's frames (recorded poses and depth), as JSON: how
     /// many pixels the photometric loss has to explain.
     Flow(FlowArgs),
+    /// Every checkpoint of a run evaluated on a test manifest, beside what training logged up to
+    /// it (translation against the velocity target, rotation, automask, flow): JSON, Markdown and
+    /// an SVG chart.
+    Curve(CurveArgs),
     /// One row per condition: input | each model's depth | ground truth, as a PNG.
     Picture(PictureArgs),
     /// Run a whole pipeline file: the same as `md4all pipeline FILE`.
@@ -176,6 +193,35 @@ pub struct FlowArgs {
     /// At most this many keyframes, evenly spread over the manifest.
     #[arg(long, default_value = "64")]
     pub samples: usize,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct CurveArgs {
+    /// The run whose checkpoints to evaluate.
+    #[arg(long)]
+    pub run: PathBuf,
+    /// A manifest with ground truth (default: the synthetic world's test.jsonl).
+    #[arg(long)]
+    pub manifest: Option<PathBuf>,
+    #[arg(long, default_value = "tiny")]
+    pub synth_preset: String,
+    /// Output stem (writes STEM.json, STEM.md, STEM.svg); default <run>/eval/curve-<manifest name>.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// The condition bucket of the Markdown table and the chart (the JSON has every bucket).
+    #[arg(long, default_value = "day-clear")]
+    pub bucket: String,
+    /// Evaluate every n-th checkpoint (and the newest).
+    #[arg(long, default_value_t = 1)]
+    pub every: usize,
+    #[arg(long, default_value = "80")]
+    pub cap: Cap,
+    #[arg(long, value_enum, default_value = "lidar")]
+    pub ground_truth: GroundTruth,
+    #[arg(long, value_enum, default_value = "lower")]
+    pub median: MedianRule,
+    #[arg(long, default_value_t = 8)]
+    pub batch: usize,
 }
 
 #[derive(Debug, clap::Args)]
@@ -326,6 +372,11 @@ pub struct TrainArgs {
     /// nuscenes; the CPU presets: computed).
     #[arg(long, value_enum)]
     pub daytime_stats: Option<DaytimeStatsChoice>,
+    /// How the pose net's input pairs are ordered: key-first (md4all, the md4all preset) or
+    /// temporal (Monodepth2; the CPU presets, where key-first does not reach metric scale in
+    /// their budget: docs/experiments/metric-scale.md).
+    #[arg(long, value_enum)]
+    pub pose_order: Option<PoseOrder>,
     /// Stop after this many steps in total.
     #[arg(long)]
     pub max_steps: Option<u64>,

@@ -14,6 +14,7 @@
 //! - [`md4all_checkpoint`]: md4all's released checkpoints, to and from this toolkit's;
 //! - [`train`]: the trainer of every method (baseline, md4all-AD, md4all-DD, supervised);
 //! - [`metrics`], [`eval`]: the evaluation protocol and its report;
+//! - [`curve`]: a run's test metrics over its checkpoints, beside its training scalars;
 //! - [`predict`]: `md4all-depth predict`, depth maps of a folder or manifest;
 //! - [`export`]: `md4all-depth export`, the depth net as TorchScript;
 //! - [`cli`]: the command line's argument structs (the pipeline builds its stages from them);
@@ -23,6 +24,7 @@ pub mod adabins;
 pub mod bench;
 pub mod cli;
 pub mod config;
+pub mod curve;
 pub mod decoder;
 pub mod eval;
 pub mod export;

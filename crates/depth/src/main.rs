@@ -172,6 +172,9 @@ fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
         if let Some(k) = a.accumulate {
             cfg.train.accumulate = k;
         }
+        if let Some(o) = a.pose_order {
+            cfg.model.pose_key_first = o == md4all_depth::cli::PoseOrder::KeyFirst;
+        }
         match a.daytime_stats {
             Some(DaytimeStatsChoice::Nuscenes) => {
                 cfg.train.daytime_stats = Some(md4all_dataset::normalize::DaytimeStats::nuscenes())
@@ -372,6 +375,29 @@ fn flow_cmd(a: &FlowArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn curve_cmd(rt: &RuntimeArgs, a: &md4all_depth::cli::CurveArgs) -> anyhow::Result<()> {
+    use md4all_depth::curve;
+    if !md4all_depth::metrics::BUCKETS.contains(&a.bucket.as_str()) {
+        anyhow::bail!("--bucket {}: not one of {}", a.bucket, md4all_depth::metrics::BUCKETS.join(", "));
+    }
+    let manifest = test_manifest(&a.manifest, &a.synth_preset)?;
+    let opts = curve::CurveOptions {
+        ground_truth: a.ground_truth,
+        median: a.median,
+        cap: a.cap.0,
+        batch: a.batch,
+        every: a.every,
+        device: rt.device()?,
+    };
+    let c = curve::curve(&a.run, &manifest, &opts)?;
+    let name = manifest.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or("eval".into());
+    let out = a.out.clone().unwrap_or_else(|| a.run.join("eval").join(format!("curve-{name}")));
+    curve::write(&c, &out, &a.bucket)?;
+    println!("{}", curve::markdown(&c, &a.bucket));
+    eprintln!("wrote {0}.json, {0}.md and {0}.svg ({1} checkpoints)", out.display(), c.points.len());
+    Ok(())
+}
+
 fn main() {
     let args = Cli::parse();
     cli::exit_on_error(|| {
@@ -385,6 +411,7 @@ fn main() {
             Command::Bench(a) => bench_cmd(&args.runtime, a),
             Command::Table(a) => table_cmd(a),
             Command::Flow(a) => flow_cmd(a),
+            Command::Curve(a) => curve_cmd(&args.runtime, a),
             Command::Picture(a) => picture_cmd(&args.runtime, a),
             Command::Convert(c) => convert_cmd(c),
             Command::Pipeline(a) => {

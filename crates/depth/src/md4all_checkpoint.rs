@@ -229,9 +229,18 @@ fn config_from_md4all(
             );
         }
     }
-    if let Some(ordering) = at(cfg.value.as_ref(), "MODEL.POSE.TEMPORAL_ORDERING") {
-        c.model.pose_key_first = !ordering.as_bool().unwrap_or(false);
+    // md4all's TEMPORAL_ORDERING true feeds [previous, key] and uses the transform as it comes
+    // (models/pose_net.py); this toolkit's temporal order is Monodepth2's, which also inverts it,
+    // so only md4all's released false has an equivalent here.
+    if let Some(true) = at(cfg.value.as_ref(), "MODEL.POSE.TEMPORAL_ORDERING").and_then(|v| v.as_bool()) {
+        return Err(cfg.bad(
+            "MODEL.POSE.TEMPORAL_ORDERING",
+            "true: md4all then pairs [previous, key] without inverting the transform, which is not built here \
+             (--pose-order temporal is Monodepth2's order, with the inversion)"
+                .into(),
+        ));
     }
+    c.model.pose_key_first = true;
     let mode = match cfg.str("DATASET.AUGMENTATION.NORMALIZE.MODE")? {
         None => None,
         Some("Dataset") => {
@@ -553,7 +562,7 @@ fn md4all_cfg(c: &DepthConfig) -> anyhow::Result<Value> {
                 "MIN_DEPTH": c.model.min_depth, "MAX_DEPTH": c.model.max_depth,
             },
             "POSE": {
-                "ROTATION_MODE": "euler", "TEMPORAL_ORDERING": !c.model.pose_key_first,
+                "ROTATION_MODE": "euler", "TEMPORAL_ORDERING": false,
                 "ENCODER": {"VERSION": version(c.model.pose_encoder), "PRETRAINED": false, "NUM_INPUT_IMAGES": 2},
                 "DECODER": {"NUM_INPUT_FEATURES": 1, "NUM_FRAMES_TO_PREDICT_FOR": 2},
             },
@@ -655,6 +664,14 @@ pub fn export(ours: &Path, out: &Path, teacher: Option<&Path>) -> Result<Exporte
         }
     };
     let pose_encoder: DepthConfig = pose_source.config()?;
+    if !pose_encoder.model.pose_key_first {
+        notes.push(
+            "the pose net was trained in Monodepth2's temporal order (--pose-order temporal), which md4all's \
+             TEMPORAL_ORDERING cannot express; it is written false, so md4all would misread the previous \
+             frame's pose if it trained on (its evaluation uses the depth net alone)"
+                .into(),
+        );
+    }
     for key in pose_net_keys(POSE_PREFIX, pose_encoder.model.pose_encoder) {
         let t = md4all_tensor(pose_source, &key, POSE_PREFIX, POSE_PREFIX, pose_encoder.model.pose_encoder)?;
         keys.push((key, t));

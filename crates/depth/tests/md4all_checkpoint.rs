@@ -323,6 +323,19 @@ fn what_does_not_fit_is_refused_naming_the_key() {
     write_safetensors(&raw, bad, &[("depth_model.x".into(), Tensor::zeros([1], (Kind::Float, Device::Cpu)))])
         .unwrap();
     refused(&raw, &out, &["MODEL.POSE.ROTATION_MODE", "'axis-angle'"]);
+    // md4all's temporal ordering (no inversion) is not Monodepth2's, the only one built here.
+    let mut temporal = metadata();
+    let mut cfg: Value = serde_json::from_str(&temporal["md4all_cfg"]).unwrap();
+    cfg["MODEL"]["POSE"]["TEMPORAL_ORDERING"] = true.into();
+    temporal.insert("md4all_cfg".into(), cfg.to_string());
+    let raw_t = dir.join("temporal.safetensors");
+    write_safetensors(
+        &raw_t,
+        temporal,
+        &[("depth_model.x".into(), Tensor::zeros([1], (Kind::Float, Device::Cpu)))],
+    )
+    .unwrap();
+    refused(&raw_t, &out, &["MODEL.POSE.TEMPORAL_ORDERING", "without inverting"]);
     // An existing output is never overwritten.
     std::fs::write(&out, b"keep").unwrap();
     let err = import(&raw, &out, &ImportOptions::default()).unwrap_err().to_string();

@@ -67,6 +67,18 @@ fn true_depth_and_pose_reconstruct_the_key_frame() {
             let truth = objective(&depth);
             let constant = objective(&depth.full_like(10.0));
             let inverted = objective(&(depth.clamp(1.0, 80.0).reciprocal() * 100.0));
+            // The depth at its true scale explains the motion better than the same depth nearer
+            // or farther: the intrinsics and poses agree on the metric scale the velocity term
+            // is meant to carry into the depth.
+            let sky = depth.ge(1000.0);
+            for sc in [0.5, 0.8, 1.25, 2.0] {
+                let scaled = objective(&(&depth * sc).where_self(&sky.logical_not(), &depth));
+                eprintln!("  depth × {sc}: {scaled:.4}");
+                assert!(
+                    truth < scaled,
+                    "flip {flip}, frame {f}: depth × {sc} gives {scaled}, the true depth {truth}"
+                );
+            }
             eprintln!("flip {flip} frame {f}: true {truth:.4} constant {constant:.4} inverted {inverted:.4} identity {err_id:.4}");
             assert!(
                 truth < constant && truth < inverted,

@@ -286,18 +286,25 @@ pub fn file_name(step: u64) -> String {
     format!("step-{step:08}.safetensors")
 }
 
-/// The checkpoint of the highest step in `dir`, if any (ignores temporary files).
-pub fn latest_in(dir: &Path) -> Option<PathBuf> {
-    let entries = std::fs::read_dir(dir).ok()?;
-    entries
+/// Every checkpoint in `dir` as (step, path), by step (ignores temporary files); empty when the
+/// folder is missing.
+pub fn list_in(dir: &Path) -> Vec<(u64, PathBuf)> {
+    let Ok(entries) = std::fs::read_dir(dir) else { return Vec::new() };
+    let mut v: Vec<(u64, PathBuf)> = entries
         .filter_map(|e| e.ok())
         .filter_map(|e| {
             let name = e.file_name().to_string_lossy().into_owned();
             let step: u64 = name.strip_prefix("step-")?.strip_suffix(".safetensors")?.parse().ok()?;
             Some((step, e.path()))
         })
-        .max_by_key(|(step, _)| *step)
-        .map(|(_, p)| p)
+        .collect();
+    v.sort();
+    v
+}
+
+/// The checkpoint of the highest step in `dir`, if any (ignores temporary files).
+pub fn latest_in(dir: &Path) -> Option<PathBuf> {
+    list_in(dir).pop().map(|(_, p)| p)
 }
 
 #[cfg(test)]
