@@ -377,6 +377,10 @@ pub struct TrainArgs {
     /// their budget: docs/experiments/metric-scale.md).
     #[arg(long, value_enum)]
     pub pose_order: Option<PoseOrder>,
+    /// Write a checkpoint every this many steps (the preset's otherwise; `md4all-depth curve`
+    /// evaluates each).
+    #[arg(long)]
+    pub checkpoint_every: Option<u64>,
     /// Stop after this many steps in total.
     #[arg(long)]
     pub max_steps: Option<u64>,

@@ -586,6 +586,15 @@ impl DepthConfig {
                 self.train.batch_size
             ));
         }
+        let t = &self.train;
+        if t.log_every == 0 || t.sample_every == 0 || t.checkpoint_every == 0 {
+            return Err(anyhow::anyhow!(
+                "log_every ({}), sample_every ({}) and checkpoint_every ({}) must be at least 1 step",
+                t.log_every,
+                t.sample_every,
+                t.checkpoint_every
+            ));
+        }
         let k = self.train.accumulate;
         if k == 0 || !self.train.batch_size.is_multiple_of(k) {
             return Err(anyhow::anyhow!(
@@ -616,5 +625,22 @@ impl DepthConfig {
             self.model.adabins.validate(h as i64, w as i64)?;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn zero_step_intervals_and_uneven_micro_batches_are_refused() {
+        assert!(DepthConfig::tiny().validate().is_ok());
+        let mut c = DepthConfig::tiny();
+        c.train.checkpoint_every = 0;
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("checkpoint_every (0) must be at least 1"), "{e}");
+        let mut c = DepthConfig::tiny();
+        c.train.accumulate = 3;
+        assert!(c.validate().unwrap_err().to_string().contains("--accumulate 3"));
     }
 }

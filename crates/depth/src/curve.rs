@@ -16,9 +16,10 @@ use crate::eval::{self, GroundTruth, Predictor};
 use crate::metrics::{cap_key, image_metrics, Aggregator, BucketSummary, EvalProtocol, MedianRule};
 
 /// The training scalars a curve point averages over the logged steps since the previous point.
-pub const TRAIN_KEYS: [&str; 6] = [
+pub const TRAIN_KEYS: [&str; 7] = [
     "train/translation_norm",
     "train/translation_target",
+    "train/translation_forward_cos",
     "train/rotation_deg",
     "train/automask_share",
     "train/median_flow_px",
@@ -211,21 +212,22 @@ pub fn markdown(c: &Curve, bucket: &str) -> String {
         cell(c.constant_depth.get(bucket).copied(), 4)
     );
     md.push_str(
-        "| step | absRel raw | absRel median-scaled | median ratio | translation (m) | target (m) | rotation (°) | automask | median flow (px) |\n",
+        "| step | absRel raw | absRel median-scaled | median ratio | translation (m) | target (m) | forward cos | rotation (°) | automask | median flow (px) |\n",
     );
-    md.push_str("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n");
+    md.push_str("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n");
     for p in &c.points {
         let b = p.buckets.get(bucket);
         let t = |k: &str| p.train.get(k).copied();
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
             p.step,
             cell(b.map(|b| b.abs_rel_raw), 4),
             cell(b.map(|b| b.abs_rel_scaled), 4),
             cell(b.and_then(|b| b.median_ratio), 3),
             cell(t("train/translation_norm"), 3),
             cell(t("train/translation_target"), 3),
+            cell(t("train/translation_forward_cos"), 3),
             cell(t("train/rotation_deg"), 3),
             cell(t("train/automask_share"), 3),
             cell(t("train/median_flow_px"), 2),

@@ -237,6 +237,14 @@ pub fn warp_with_grid(
     (sample(source, &grid, padding), grid)
 }
 
+/// The cosine between key → neighbour translations [B, 3] and the motion of a camera driving
+/// forward along its optical axis [B]: seen from the key camera, the previous camera is behind it
+/// (+z) and the next ahead (−z), so 1 is forward, 0 sideways and −1 backwards.
+pub fn forward_cosine(t: &Tensor, previous: bool) -> Tensor {
+    let sign = if previous { 1.0 } else { -1.0 };
+    t.select(1, 2) * sign / t.norm_scalaropt_dim(2, [1i64].as_slice(), false).clamp_min(1e-12)
+}
+
 /// The rotation angle of each transform's rotation part, in degrees: acos((tr R − 1)/2).
 /// Shapes: [B, 4, 4] (or [4, 4]) -> [B] (or []).
 pub fn rotation_degrees(m: &Tensor) -> Tensor {

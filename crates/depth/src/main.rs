@@ -172,6 +172,9 @@ fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
         if let Some(k) = a.accumulate {
             cfg.train.accumulate = k;
         }
+        if let Some(n) = a.checkpoint_every {
+            cfg.train.checkpoint_every = n;
+        }
         if let Some(o) = a.pose_order {
             cfg.model.pose_key_first = o == md4all_depth::cli::PoseOrder::KeyFirst;
         }

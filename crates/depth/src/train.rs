@@ -7,7 +7,9 @@ use crate::adabins::AdaBins;
 use crate::config::{
     DepthConfig, DisparityUpsampling, FlipMode, Method, TeacherBatchNorm, TeacherNormalization,
 };
-use crate::geometry::{disp_to_depth, intrinsics_matrix, median_flow, rotation_degrees, warp_with_grid};
+use crate::geometry::{
+    disp_to_depth, forward_cosine, intrinsics_matrix, median_flow, rotation_degrees, warp_with_grid,
+};
 use crate::losses::{
     bin_chamfer, day_distillation, min_reprojection, photometric, silog, smoothness, velocity,
 };
@@ -134,6 +136,10 @@ pub struct Losses {
     /// Mean predicted rotation angle to the neighbours (degrees): rotation moves pixels whatever
     /// their depth, so it can stand in for the translation the depth should explain.
     pub rotation_deg: f64,
+    /// Mean cosine between the predicted translation and the optical axis, signed so that a
+    /// camera driving forward gives 1 (+z into the previous frame, −z into the next), sideways 0
+    /// and backwards −1: the velocity term fixes the length only, not where it points.
+    pub translation_forward_cos: f64,
 }
 
 impl Losses {
@@ -154,6 +160,7 @@ impl Losses {
                 ("train/translation_target", self.translation_target),
                 ("train/median_flow_px", self.median_flow_px),
                 ("train/rotation_deg", self.rotation_deg),
+                ("train/translation_forward_cos", self.translation_forward_cos),
             ],
         }
     }
@@ -191,6 +198,7 @@ impl StepOutput {
             translation_target: mean(|l| l.translation_target),
             median_flow_px: mean(|l| l.median_flow_px),
             rotation_deg: mean(|l| l.rotation_deg),
+            translation_forward_cos: mean(|l| l.translation_forward_cos),
         };
         let losses_t: Vec<Tensor> = outs.iter().map(|o| o.loss.detach()).collect();
         let depth: Vec<Tensor> = outs.iter().map(|o| o.depth.shallow_clone()).collect();
@@ -470,6 +478,12 @@ impl DepthTrainer {
             .map(|m| rotation_degrees(&m.detach()).mean(Kind::Float).double_value(&[]))
             .sum::<f64>()
             / 2.0;
+        let forward = translations
+            .iter()
+            .zip([true, false])
+            .map(|(t, previous)| forward_cosine(&t.detach(), previous).mean(Kind::Float).double_value(&[]))
+            .sum::<f64>()
+            / 2.0;
         let known = target.isfinite();
         let target_mean = target.masked_select(&known).mean(Kind::Float).double_value(&[]);
         let losses = Losses {
@@ -482,6 +496,7 @@ impl DepthTrainer {
             translation_target: target_mean,
             median_flow_px: flow,
             rotation_deg: rotation,
+            translation_forward_cos: forward,
             ..Default::default()
         };
         Ok(StepOutput { loss, losses, depth: full_depth, reference_depth: None })

@@ -70,3 +70,18 @@ fn rotation_degrees_of_known_rotations() {
         assert!((g - e).abs() < 1e-4, "{got:?}");
     }
 }
+
+#[test]
+fn forward_cosine_of_known_translations() {
+    use md4all_depth::geometry::forward_cosine;
+    use tch::Tensor;
+    // Into the previous frame a forward-driving camera moves +z, into the next −z.
+    let t =
+        Tensor::from_slice(&[0.0f32, 0.0, 0.5, 3.0, 0.0, 0.0, 0.0, 0.0, -2.0, 1.0, 0.0, 1.0]).view([4, 3]);
+    let prev = Vec::<f32>::try_from(forward_cosine(&t, true)).unwrap();
+    let next = Vec::<f32>::try_from(forward_cosine(&t, false)).unwrap();
+    let h = std::f32::consts::FRAC_1_SQRT_2;
+    for (g, e) in prev.iter().zip([1.0, 0.0, -1.0, h]).chain(next.iter().zip([-1.0, 0.0, 1.0, -h])) {
+        assert!((g - e).abs() < 1e-6, "{prev:?} {next:?}");
+    }
+}
