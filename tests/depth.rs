@@ -100,6 +100,19 @@ fn train_eval_table_predict_export_from_the_command_line() {
     let again = std::fs::read_to_string(dir.path().join("again/config.toml")).unwrap();
     assert!(again.contains(&format!("train = \"{train}\"")), "{again}");
     assert!(again.contains("method = \"baseline\""), "{again}");
+    // The pose order, the velocity weight and the checkpoint interval from the command line.
+    let flags = ["--pose-order", "temporal", "--velocity-weight", "0.1", "--checkpoint-every", "1"];
+    run_ok(
+        "md4all-depth",
+        &[&["train", "--config", &cfg, "--max-steps", "1", "--run", &d("flags")][..], &flags].concat(),
+    );
+    let flagged = std::fs::read_to_string(dir.path().join("flags/config.toml")).unwrap();
+    for line in ["pose_key_first = false", "velocity_weight = 0.1", "checkpoint_every = 1"] {
+        assert!(flagged.contains(line), "{line}: {flagged}");
+    }
+    assert!(again.contains("pose_key_first = true"), "the preset's md4all order: {again}");
+    let o = run("md4all-depth", &["train", "--config", &cfg, "--velocity-weight", "-1", "--run", &d("neg")]);
+    assert!(stderr(&o).contains("--velocity-weight -1"), "{}", stderr(&o));
     let o = run(
         "md4all-depth",
         &["train", "--config", &cfg, "--method", "ad", "--max-steps", "1", "--run", &d("ad-cfg")],

@@ -377,6 +377,10 @@ pub struct TrainArgs {
     /// their budget: docs/experiments/metric-scale.md).
     #[arg(long, value_enum)]
     pub pose_order: Option<PoseOrder>,
+    /// The weight of the weak velocity supervision (md4all 0.02, PackNet 0.1; the preset's
+    /// otherwise).
+    #[arg(long)]
+    pub velocity_weight: Option<f64>,
     /// Write a checkpoint every this many steps (the preset's otherwise; `md4all-depth curve`
     /// evaluates each).
     #[arg(long)]

@@ -251,8 +251,16 @@ fn tick_step(span: f64, n: f64) -> f64 {
     [1.0, 2.0, 5.0, 10.0].into_iter().map(|m| m * p).find(|&s| s >= raw).unwrap_or(10.0 * p)
 }
 
-/// An SVG line chart (`width`×`height`, at `(x0, y0)`) of `series`, the y axis from 0.
-pub fn svg_chart(title: &str, x_label: &str, y_label: &str, series: &[Series], origin: (f64, f64)) -> String {
+/// An SVG line chart (560×260, at `origin`) of `series`, the y axis from 0 to the largest value
+/// or to `y_cap`, where larger values are drawn on the top edge.
+pub fn svg_chart(
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[Series],
+    origin: (f64, f64),
+    y_cap: Option<f64>,
+) -> String {
     let (w, h) = (560.0, 260.0);
     let (left, right, top, bottom) = (56.0, 150.0, 28.0, 40.0);
     let (pw, ph) = (w - left - right, h - top - bottom);
@@ -260,6 +268,7 @@ pub fn svg_chart(title: &str, x_label: &str, y_label: &str, series: &[Series], o
     let ys = series.iter().flat_map(|s| s.points.iter().map(|p| p.1));
     let x_max = xs.fold(1.0f64, f64::max);
     let y_max = ys.fold(0.0f64, f64::max).max(1e-6) * 1.05;
+    let y_max = y_cap.map_or(y_max, |c| y_max.min(c));
     let (xt, yt) = (tick_step(x_max, 5.0), tick_step(y_max, 5.0));
     let x_end = (x_max / xt).ceil() * xt;
     let y_end = (y_max / yt).ceil() * yt;
@@ -298,7 +307,8 @@ pub fn svg_chart(title: &str, x_label: &str, y_label: &str, series: &[Series], o
         escape(y_label)
     );
     for (i, se) in series.iter().enumerate() {
-        let pts: Vec<String> = se.points.iter().map(|&(x, y)| format!("{:.1},{:.1}", px(x), py(y))).collect();
+        let pts: Vec<String> =
+            se.points.iter().map(|&(x, y)| format!("{:.1},{:.1}", px(x), py(y.min(y_end)))).collect();
         let dash = if se.dashed { " stroke-dasharray=\"5 4\"" } else { "" };
         let _ = writeln!(
             s,
@@ -362,14 +372,23 @@ pub fn svg(c: &Curve, bucket: &str) -> String {
         },
     ];
     let mut s = String::from("<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"560\" height=\"520\" viewBox=\"0 0 560 520\">\n<rect width=\"560\" height=\"520\" fill=\"white\"/>\n");
+    let run = c.run.file_name().map_or(String::new(), |n| format!("{}: ", n.to_string_lossy()));
     s.push_str(&svg_chart(
-        &format!("{bucket}: test absRel (cap {} m)", c.cap),
+        &format!("{run}{bucket} absRel ({}, {} m cap)", c.ground_truth, c.cap),
         "training step",
-        "absRel",
+        "absRel (above 3 on the top edge)",
         &top,
         (0.0, 0.0),
+        Some(3.0),
     ));
-    s.push_str(&svg_chart("scale: translation and depth", "training step", "ratio", &bottom, (0.0, 260.0)));
+    s.push_str(&svg_chart(
+        "scale: translation and depth",
+        "training step",
+        "ratio (above 3 on the top edge)",
+        &bottom,
+        (0.0, 260.0),
+        Some(3.0),
+    ));
     s.push_str("</svg>\n");
     s
 }
@@ -466,10 +485,15 @@ mod tests {
             dashed: false,
             points: vec![(0.0, 0.0), (100.0, 1.0)],
         };
-        let svg = svg_chart("t", "x", "y", &[s], (0.0, 0.0));
+        let svg = svg_chart("t", "x", "y", &[s], (0.0, 0.0), None);
         // Plot area x 56..410, y 28..220; x ticks of 20 up to 100; the y axis to 1.05 × the
         // maximum, in ticks of 0.5 up to 1.5, so y = 1 sits a third below the top: 28 + 192/3.
         assert!(svg.contains("points=\"56.0,220.0 410.0,92.0\""), "{svg}");
         assert!(svg.contains("a&lt;b"), "{svg}");
+        // Capped at 0.5 (ticks of 0.1): the point at 1 is drawn on the top edge.
+        let s =
+            Series { name: "c".into(), color: "#000", dashed: false, points: vec![(0.0, 0.0), (100.0, 1.0)] };
+        let svg = svg_chart("t", "x", "y", &[s], (0.0, 0.0), Some(0.5));
+        assert!(svg.contains("points=\"56.0,220.0 410.0,28.0\""), "{svg}");
     }
 }

@@ -172,6 +172,12 @@ fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
         if let Some(k) = a.accumulate {
             cfg.train.accumulate = k;
         }
+        if let Some(v) = a.velocity_weight {
+            if !(v >= 0.0 && v.is_finite()) {
+                anyhow::bail!("--velocity-weight {v}: must be a number ≥ 0");
+            }
+            cfg.loss.velocity_weight = v;
+        }
         if let Some(n) = a.checkpoint_every {
             cfg.train.checkpoint_every = n;
         }
