@@ -111,8 +111,10 @@ fn train_eval_table_predict_export_from_the_command_line() {
         assert!(flagged.contains(line), "{line}: {flagged}");
     }
     assert!(again.contains("pose_key_first = true"), "the preset's md4all order: {again}");
-    let o = run("md4all-depth", &["train", "--config", &cfg, "--velocity-weight", "-1", "--run", &d("neg")]);
-    assert!(stderr(&o).contains("--velocity-weight -1"), "{}", stderr(&o));
+    let o = run("md4all-depth", &["train", "--config", &cfg, "--velocity-weight=-1", "--run", &d("neg")]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("--velocity-weight -1: must be a number ≥ 0"), "{}", stderr(&o));
+    assert!(!dir.path().join("neg/config.toml").exists(), "nothing written for a refused run");
     let o = run(
         "md4all-depth",
         &["train", "--config", &cfg, "--method", "ad", "--max-steps", "1", "--run", &d("ad-cfg")],
