@@ -75,10 +75,7 @@ pub fn constant_depth(
         let Some((_, _, gt)) = ground_truth.read(&manifest.root, s)? else { continue };
         let pred = vec![1.0f32; gt.len()];
         let condition = s.condition.to_string();
-        match image_metrics(&pred, &gt, &protocol) {
-            Some(r) => agg.add(&condition, &r),
-            None => agg.add_skipped(&condition),
-        }
+        agg.add_result(&condition, image_metrics(&pred, &gt, &protocol).as_ref())
     }
     Ok(agg.finish())
 }

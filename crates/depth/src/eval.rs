@@ -187,10 +187,7 @@ pub fn evaluate(
                         let protocol = EvalProtocol::new(cap, median_scaling).with_median(median);
                         let key = (mode_name(post, median_scaling).to_string(), cap_key(cap));
                         let agg = aggregators.entry(key).or_default();
-                        match image_metrics(&pred, &gt, &protocol) {
-                            Some(r) => agg.add(&condition, &r),
-                            None => agg.add_skipped(&condition),
-                        }
+                        agg.add_result(&condition, image_metrics(&pred, &gt, &protocol).as_ref())
                     }
                 }
             }

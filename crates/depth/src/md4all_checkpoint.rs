@@ -231,7 +231,7 @@ fn config_from_md4all(
     }
     // md4all's TEMPORAL_ORDERING true feeds [previous, key] and uses the transform as it comes
     // (models/pose_net.py); this toolkit's temporal order is Monodepth2's, which also inverts it,
-    // so only md4all's released false has an equivalent here.
+    // so only md4all's released false has an equivalent here: the md4all preset's key-first order.
     if let Some(true) = at(cfg.value.as_ref(), "MODEL.POSE.TEMPORAL_ORDERING").and_then(|v| v.as_bool()) {
         return Err(cfg.bad(
             "MODEL.POSE.TEMPORAL_ORDERING",
@@ -240,7 +240,6 @@ fn config_from_md4all(
                 .into(),
         ));
     }
-    c.model.pose_key_first = true;
     let mode = match cfg.str("DATASET.AUGMENTATION.NORMALIZE.MODE")? {
         None => None,
         Some("Dataset") => {

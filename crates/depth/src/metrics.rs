@@ -456,6 +456,14 @@ impl Aggregator {
         }
     }
 
+    /// Adds what [`image_metrics`] gave for an image: its result, or a skipped image for `None`.
+    pub fn add_result(&mut self, condition: &str, result: Option<&ImageResult>) {
+        match result {
+            Some(r) => self.add(condition, r),
+            None => self.add_skipped(condition),
+        }
+    }
+
     /// Counts an image skipped because no pixel was valid ([`image_metrics`] returned `None`).
     pub fn add_skipped(&mut self, condition: &str) {
         for bucket in Self::buckets_of(condition) {

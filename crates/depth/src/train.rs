@@ -468,22 +468,15 @@ impl DepthTrainer {
         let vel = velocity(&translations, &target);
         let loss =
             &photo * lc.photometric_weight + &smooth * lc.smoothness_weight + &vel * lc.velocity_weight;
-        let norms: f64 = translations
-            .iter()
-            .map(|t| t.norm_scalaropt_dim(2, [1i64].as_slice(), false).mean(Kind::Float).double_value(&[]))
-            .sum::<f64>()
-            / 2.0;
-        let rotation = transforms
-            .iter()
-            .map(|m| rotation_degrees(&m.detach()).mean(Kind::Float).double_value(&[]))
-            .sum::<f64>()
-            / 2.0;
-        let forward = translations
-            .iter()
-            .zip([true, false])
-            .map(|(t, previous)| forward_cosine(&t.detach(), previous).mean(Kind::Float).double_value(&[]))
-            .sum::<f64>()
-            / 2.0;
+        // Each of these diagnostics is the mean over the two neighbours (previous, next).
+        let over_neighbours =
+            |f: &dyn Fn(usize) -> Tensor| (0..2).map(|i| f(i).double_value(&[])).sum::<f64>() / 2.0;
+        let norms = over_neighbours(&|i| {
+            translations[i].norm_scalaropt_dim(2, [1i64].as_slice(), false).mean(Kind::Float)
+        });
+        let rotation = over_neighbours(&|i| rotation_degrees(&transforms[i].detach()).mean(Kind::Float));
+        let forward =
+            over_neighbours(&|i| forward_cosine(&translations[i].detach(), i == 0).mean(Kind::Float));
         let known = target.isfinite();
         let target_mean = target.masked_select(&known).mean(Kind::Float).double_value(&[]);
         let losses = Losses {
