@@ -1,5 +1,6 @@
 # The two commands of the README:
-#   make demo   the whole pipeline on the synthetic world (provisions libtorch on first use)
+#   make demo   the whole pipeline on the synthetic world (provisions libtorch on first use;
+#               THREADS=N sets every stage's libtorch threads)
 #   make test   the whole test suite, formatting and lints included
 # Both provision libtorch 2.11.0 from PyPI into a cache shared by every clone on this machine.
 SHELL := bash
@@ -37,7 +38,7 @@ release-nccl: setup
 	  --features md4all-depth/nccl,md4all-forkgan/nccl
 
 demo: release
-	@scripts/demo.sh
+	@THREADS="$(THREADS)" scripts/demo.sh
 
 # Binaries first: the end-to-end tests in tests/ drive them (cargo builds another package's
 # binaries only for that package's own tests). The tests run side by side on libtorch's OpenMP

@@ -30,6 +30,10 @@ enum Command {
         /// `[[manifest]]` entries by name): e.g. a recipe's tiny settings for a fixture run.
         #[arg(long = "with", value_name = "OVERRIDES")]
         overrides: Vec<PathBuf>,
+        /// libtorch intra-op threads of every stage (each tool's `--threads`; default:
+        /// libtorch's own choice). Float reductions depend on it, as on the CPU.
+        #[arg(long)]
+        threads: Option<usize>,
     },
 }
 
@@ -38,12 +42,12 @@ fn main() {
     md4all_runtime::cli::exit_on_error(|| {
         md4all_runtime::logging::init(false);
         match &args.command {
-            Command::Pipeline { file, dry_run, overrides } => {
+            Command::Pipeline { file, dry_run, overrides, threads } => {
                 let p = Pipeline::read_with(file, overrides)?;
                 if *dry_run {
                     print!("{}", pipeline::dry_run(&p)?);
                 } else {
-                    println!("{}", pipeline::execute(&p)?);
+                    println!("{}", pipeline::execute(&p, *threads)?);
                 }
                 Ok(())
             }

@@ -1023,10 +1023,21 @@ fn plan_report(p: &Pipeline) -> anyhow::Result<Vec<Stage>> {
     Ok(stages)
 }
 
-/// Runs `stage`'s tool, stdout into its log, stderr (progress bars) to ours.
-fn run(stage: &Stage) -> anyhow::Result<()> {
+/// The tools' global `--threads N` (libtorch's intra-op threads) when `threads` is given.
+fn thread_args(threads: Option<usize>) -> Vec<String> {
+    threads.map(|n| vec!["--threads".to_string(), n.to_string()]).unwrap_or_default()
+}
+
+/// Runs `stage`'s tool (with `--threads` when given), stdout into its log, stderr (progress
+/// bars) to ours. The thread count is not part of the stage's recorded command line: a run
+/// resumed with another count skips the stages it finished.
+fn run(stage: &Stage, threads: Option<usize>) -> anyhow::Result<()> {
     let path = argv::find_tool(stage.tool.binary())?;
-    eprintln!("== {}", stage.command_line());
+    let global = thread_args(threads);
+    match threads {
+        Some(n) => eprintln!("== {} (--threads {n})", stage.command_line()),
+        None => eprintln!("== {}", stage.command_line()),
+    }
     if let Some(d) = stage.log.parent() {
         std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
     }
@@ -1037,6 +1048,7 @@ fn run(stage: &Stage) -> anyhow::Result<()> {
     let out =
         std::fs::File::create(&stage.log).with_context(|| format!("creating {}", stage.log.display()))?;
     let status = Command::new(&path)
+        .args(&global)
         .args(&stage.argv)
         .stdout(Stdio::from(out))
         .stderr(Stdio::inherit())
@@ -1078,8 +1090,9 @@ pub fn dry_run(p: &Pipeline) -> anyhow::Result<String> {
     Ok(out)
 }
 
-/// Runs every stage of `p`; returns the Markdown tables it printed.
-pub fn execute(p: &Pipeline) -> anyhow::Result<String> {
+/// Runs every stage of `p` that is not done yet, the tools with `--threads threads` when given;
+/// returns the Markdown tables it printed.
+pub fn execute(p: &Pipeline, threads: Option<usize>) -> anyhow::Result<String> {
     let t0 = std::time::Instant::now();
     std::fs::create_dir_all(&p.out).with_context(|| format!("creating {}", p.out.display()))?;
     let stages = plan(p)?;
@@ -1092,7 +1105,7 @@ pub fn execute(p: &Pipeline) -> anyhow::Result<String> {
             _ if s.once && s.finished() => {
                 eprintln!("== {}: done before ({})", s.command_line(), s.log.display())
             }
-            _ => run(s)?,
+            _ => run(s, threads)?,
         }
         match &s.then {
             Then::Nothing => {}

@@ -101,13 +101,24 @@ fn train_eval_table_predict_export_from_the_command_line() {
     assert!(again.contains(&format!("train = \"{train}\"")), "{again}");
     assert!(again.contains("method = \"baseline\""), "{again}");
     // The pose order, the velocity weight and the checkpoint interval from the command line.
-    let flags = ["--pose-order", "temporal", "--velocity-weight", "0.1", "--checkpoint-every", "1"];
+    let flags = [
+        "--pose-order",
+        "temporal",
+        "--velocity-weight",
+        "0.1",
+        "--velocity-warmup",
+        "200",
+        "--checkpoint-every",
+        "1",
+    ];
     run_ok(
         "md4all-depth",
         &[&["train", "--config", &cfg, "--max-steps", "1", "--run", &d("flags")][..], &flags].concat(),
     );
     let flagged = std::fs::read_to_string(dir.path().join("flags/config.toml")).unwrap();
-    for line in ["pose_key_first = false", "velocity_weight = 0.1", "checkpoint_every = 1"] {
+    for line in
+        ["pose_key_first = false", "velocity_weight = 0.1", "velocity_warmup = 200", "checkpoint_every = 1"]
+    {
         assert!(flagged.contains(line), "{line}: {flagged}");
     }
     assert!(again.contains("pose_key_first = true"), "the preset's md4all order: {again}");
@@ -256,7 +267,11 @@ fn a_pipeline_with_seeds_trains_each_run_per_seed_and_tables_mean_and_sd() {
     );
     let text = std::fs::read_to_string(dir.path().join("p.toml")).unwrap();
     std::fs::write(dir.path().join("p.toml"), format!("seeds = [1, 2]\n{text}")).unwrap();
-    let tables = run_ok("md4all", &["pipeline", &d("p.toml")]);
+    let tables = run_ok("md4all", &["pipeline", "--threads", "1", &d("p.toml")]);
+    // --threads reaches every tool: the trainer reports the thread count it ran with.
+    let log = std::fs::read_to_string(dir.path().join("out/logs/depth-baseline-seed-2.json")).unwrap();
+    let report: serde_json::Value = serde_json::from_str(&log).unwrap();
+    assert_eq!(report["torch_threads"], 1, "{log}");
     let abs_rel = |seed: u64| {
         let path = dir.path().join(format!("out/eval/baseline-seed-{seed}-lidar.json"));
         let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();

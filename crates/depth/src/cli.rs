@@ -381,6 +381,14 @@ pub struct TrainArgs {
     /// otherwise).
     #[arg(long)]
     pub velocity_weight: Option<f64>,
+    /// How the pose net's last layer starts: torch (md4all's default init) or identity (zeroed,
+    /// so every pair starts at the identity transform; the preset's otherwise).
+    #[arg(long, value_enum)]
+    pub pose_init: Option<crate::config::PoseInit>,
+    /// Grow the velocity weight linearly from 0 over this many steps (0: md4all's full weight
+    /// from the first step; the preset's otherwise).
+    #[arg(long)]
+    pub velocity_warmup: Option<u64>,
     /// Write a checkpoint every this many steps (the preset's otherwise; `md4all-depth curve`
     /// evaluates each).
     #[arg(long)]

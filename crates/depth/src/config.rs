@@ -62,6 +62,22 @@ pub enum DisparityUpsampling {
     Bilinear,
 }
 
+/// How the pose net's last layer starts (`--pose-init`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum PoseInit {
+    /// md4all/Monodepth2: PyTorch's default init; the first transform is small but already
+    /// points somewhere.
+    #[default]
+    Torch,
+    /// The last 1×1 conv zeroed (weights and bias): every pair starts at the identity
+    /// transform and the photometric loss picks the translation's direction. With the default
+    /// init that direction comes from the random weights (forward cosine 0.81, −0.72 and −0.55
+    /// at the first step of three seeds of the demo preset), and the velocity term lengthens it
+    /// wherever it points (docs/experiments/metric-scale.md).
+    Identity,
+}
+
 /// The networks (docs/design/depth.md §1).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -87,6 +103,9 @@ pub struct ModelConfig {
     /// does not; the CPU presets start at 10 m.
     #[serde(default)]
     pub initial_depth: Option<f64>,
+    /// How the pose net's last layer starts. md4all: torch.
+    #[serde(default)]
+    pub pose_init: PoseInit,
     /// The supervised model (`--method supervised`).
     #[serde(default)]
     pub adabins: AdaBinsConfig,
@@ -103,6 +122,7 @@ impl Default for ModelConfig {
             pose_parameterization: PoseParameterization::Euler,
             pose_key_first: true,
             initial_depth: None,
+            pose_init: PoseInit::Torch,
             adabins: AdaBinsConfig::default(),
         }
     }
@@ -119,6 +139,13 @@ pub struct LossConfig {
     pub smoothness_weight: f64,
     /// w_v (weak velocity supervision). md4all: 0.02 (PackNet 0.1).
     pub velocity_weight: f64,
+    /// Steps over which w_v grows linearly from 0 to `velocity_weight` (step s trains with
+    /// w_v·min(1, s/N)); 0 = md4all's full weight from the first step. The velocity term fixes the
+    /// translation's length, not its direction: at full weight from the start it can fix the
+    /// length before the photometric loss has set a direction, and the pose net stays sideways or
+    /// backwards (docs/experiments/metric-scale.md).
+    #[serde(default)]
+    pub velocity_warmup: u64,
     /// w_sup of the distillation loss (DD). 1.
     pub distillation_weight: f64,
     pub disparity_upsampling: DisparityUpsampling,
@@ -184,12 +211,23 @@ impl Default for SupervisedTraining {
     }
 }
 
+impl LossConfig {
+    /// w_v at `step` (1-based), after the warm-up's linear ramp.
+    pub fn velocity_weight_at(&self, step: u64) -> f64 {
+        match self.velocity_warmup {
+            0 => self.velocity_weight,
+            n => self.velocity_weight * (step as f64 / n as f64).min(1.0),
+        }
+    }
+}
+
 impl Default for LossConfig {
     fn default() -> Self {
         Self {
             photometric_weight: 1.0,
             smoothness_weight: 1e-3,
             velocity_weight: 0.02,
+            velocity_warmup: 0,
             distillation_weight: 1.0,
             disparity_upsampling: DisparityUpsampling::Nearest,
             padding: Padding::Zeros,
@@ -642,5 +680,16 @@ mod tests {
         let mut c = DepthConfig::tiny();
         c.train.accumulate = 3;
         assert!(c.validate().unwrap_err().to_string().contains("--accumulate 3"));
+    }
+
+    #[test]
+    fn the_velocity_weight_ramps_over_its_warm_up() {
+        let mut l = LossConfig { velocity_weight: 0.1, ..LossConfig::default() };
+        assert_eq!(l.velocity_weight_at(1), 0.1, "no warm-up: full weight from step 1");
+        l.velocity_warmup = 200;
+        // 0.1 · s/200 for s = 1, 50, 200, 201, 1000.
+        for (s, w) in [(1, 0.0005), (50, 0.025), (200, 0.1), (201, 0.1), (1000, 0.1)] {
+            assert!((l.velocity_weight_at(s) - w).abs() < 1e-12, "step {s}: {}", l.velocity_weight_at(s));
+        }
     }
 }

@@ -142,6 +142,18 @@ impl PoseDecoder {
         Self { net, frames }
     }
 
+    /// Zeroes the last 1×1 conv (weights and bias): every input then maps to the identity
+    /// transform until training moves it.
+    pub fn zero_last_layer(&mut self) {
+        let last = self.net.last_mut().expect("four convs");
+        tch::no_grad(|| {
+            let _ = last.ws.zero_();
+            if let Some(b) = &mut last.bs {
+                let _ = b.zero_();
+            }
+        });
+    }
+
     /// Shapes: [B, C, h, w] -> [B, 6] (the first frame's 6-vector: channels 0–2 rotation,
     /// 3–5 translation; the reference predicts F = 2 and uses only the first).
     pub fn forward(&self, f4: &Tensor) -> Tensor {

@@ -178,6 +178,12 @@ fn train_cmd(rt: &RuntimeArgs, a: &TrainArgs) -> anyhow::Result<()> {
             }
             cfg.loss.velocity_weight = v;
         }
+        if let Some(i) = a.pose_init {
+            cfg.model.pose_init = i;
+        }
+        if let Some(n) = a.velocity_warmup {
+            cfg.loss.velocity_warmup = n;
+        }
         if let Some(n) = a.checkpoint_every {
             cfg.train.checkpoint_every = n;
         }

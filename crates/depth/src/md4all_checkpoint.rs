@@ -622,6 +622,13 @@ pub fn export(ours: &Path, out: &Path, teacher: Option<&Path>) -> Result<Exporte
     let c: DepthConfig = ck.config()?;
     check_md4all_architecture(ours, &c, "the checkpoint")?;
     let mut notes = Vec::new();
+    if c.loss.velocity_warmup > 0 {
+        notes.push(format!(
+            "the velocity weight grew from 0 over the first {} steps (--velocity-warmup), which md4all's \
+             config cannot express; VELOCITY_WEIGHT is written as the final weight",
+            c.loss.velocity_warmup
+        ));
+    }
     let mut keys: Vec<(String, Tensor)> = Vec::new();
     for key in depth_net_keys(DEPTH_PREFIX, c.model.encoder) {
         let t = md4all_tensor(&ck, &key, DEPTH_PREFIX, DEPTH_PREFIX, c.model.encoder)?;

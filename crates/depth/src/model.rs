@@ -62,7 +62,10 @@ pub struct PoseNet {
 impl PoseNet {
     pub fn new(p: &nn::Path, cfg: &ModelConfig) -> anyhow::Result<Self> {
         let encoder = ResNet::new(&(p / "encoder" / "encoder"), cfg.pose_encoder, 6)?;
-        let decoder = PoseDecoder::new(&(p / "decoder"), cfg.pose_encoder.tap_channels()[4], 2);
+        let mut decoder = PoseDecoder::new(&(p / "decoder"), cfg.pose_encoder.tap_channels()[4], 2);
+        if cfg.pose_init == crate::config::PoseInit::Identity {
+            decoder.zero_last_layer();
+        }
         Ok(Self { encoder, decoder })
     }
 

@@ -347,14 +347,16 @@ impl DepthTrainer {
     /// Forward pass and losses of one batch (train mode), without the update: the supervised,
     /// the distillation (md4all-DD) or the self-supervised forward. With `flip` the depth net
     /// sees its input mirrored and its outputs are mirrored back (md4all's `depth_estimation`),
-    /// so every loss compares in the original geometry.
-    pub fn forward(&self, batch: &Batch, flip: bool) -> anyhow::Result<StepOutput> {
+    /// so every loss compares in the original geometry. `step` (0-based) sets the velocity
+    /// term's weight during its warm-up.
+    pub fn forward(&self, batch: &Batch, flip: bool, step: u64) -> anyhow::Result<StepOutput> {
         match &self.nets {
             Networks::Supervised(net) => self.supervised_forward(net, batch),
             Networks::SelfSupervised { depth, teacher, .. } if self.cfg.train.method == Method::Dd => self
                 .distillation_forward(depth, teacher.as_ref().context("DD without a teacher")?, batch, flip),
             Networks::SelfSupervised { depth, pose, .. } => {
-                self.self_supervised_forward(depth, pose.as_ref().context("a pose net")?, batch, flip)
+                let w_v = self.cfg.loss.velocity_weight_at(step + 1);
+                self.self_supervised_forward(depth, pose.as_ref().context("a pose net")?, batch, flip, w_v)
             }
         }
     }
@@ -414,6 +416,7 @@ impl DepthTrainer {
         pose: &PoseNet,
         batch: &Batch,
         flip: bool,
+        velocity_weight: f64,
     ) -> anyhow::Result<StepOutput> {
         let dev = self.device;
         let lc = &self.cfg.loss;
@@ -466,8 +469,7 @@ impl DepthTrainer {
         let smooth = smooth / n_scales as f64;
         let target = batch.translation.to_device(dev);
         let vel = velocity(&translations, &target);
-        let loss =
-            &photo * lc.photometric_weight + &smooth * lc.smoothness_weight + &vel * lc.velocity_weight;
+        let loss = &photo * lc.photometric_weight + &smooth * lc.smoothness_weight + &vel * velocity_weight;
         // Each of these diagnostics is the mean over the two neighbours (previous, next).
         let over_neighbours =
             |f: &dyn Fn(usize) -> Tensor| (0..2).map(|i| f(i).double_value(&[])).sum::<f64>() / 2.0;
@@ -514,7 +516,7 @@ impl DepthTrainer {
                 part = batch.narrow(j * size, size);
                 &part
             };
-            let out = self.forward(micro, flip)?;
+            let out = self.forward(micro, flip, step)?;
             ensure_finite(step, &[("loss", out.losses.total)], KEPT)?;
             if j == 0 {
                 self.opt.backward(&out.loss);
@@ -589,6 +591,9 @@ pub struct TrainReport {
     pub global_batch: usize,
     /// This rank's mean time per step in the gradient average (0 alone).
     pub allreduce_s_per_step: f64,
+    /// libtorch's intra-op threads (`--threads`): float reductions, and so the trained model,
+    /// depend on it.
+    pub torch_threads: i32,
     pub steps_done: u64,
     pub total_steps: u64,
     pub steps_per_epoch: u64,
@@ -839,6 +844,7 @@ pub fn train(config: Option<DepthConfig>, opts: &TrainOptions) -> anyhow::Result
         ranks,
         global_batch: t.batch_size * ranks,
         allreduce_s_per_step: steps.trainer.allreduce_seconds / r.steps_done.max(1) as f64,
+        torch_threads: tch::get_num_threads(),
         steps_done: r.steps_done,
         total_steps: total,
         steps_per_epoch: per_epoch,

@@ -96,8 +96,8 @@ fn the_flip_mirrors_the_depth_input_and_flips_its_outputs_back() {
     let batch = first_batch(&cfg);
     assert!(batch.flipped.iter().all(|f| !f));
     let Networks::SelfSupervised { depth, .. } = &trainer.nets else { unreachable!() };
-    let flipped = trainer.forward(&batch, true).unwrap();
-    let plain = trainer.forward(&batch, false).unwrap();
+    let flipped = trainer.forward(&batch, true, 0).unwrap();
+    let plain = trainer.forward(&batch, false, 0).unwrap();
     // By hand: the net on the mirrored input, each scale's sigmoid mirrored back.
     let sigmas: Vec<Tensor> =
         depth.forward_t(&batch.depth_input.flip([3]), true).iter().map(|s| s.flip([3])).collect();
@@ -142,7 +142,7 @@ fn the_teacher_runs_in_train_mode_with_the_students_normalization() {
         let mut cfg = dd.clone();
         (cfg.train.teacher_bn, cfg.train.teacher_normalization) = (bn, norm);
         let trainer = DepthTrainer::new(&cfg, Device::Cpu).unwrap();
-        let out = trainer.forward(&batch, false).unwrap();
+        let out = trainer.forward(&batch, false, 0).unwrap();
         // A fresh copy: a train-mode forward updates the running statistics it holds.
         let teacher = LoadedDepthNet::load(&ck, Device::Cpu).unwrap();
         let tnet = teacher.net.monodepth().unwrap();

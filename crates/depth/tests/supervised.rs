@@ -87,7 +87,7 @@ fn gradients_reach_every_parameter_of_both_groups_and_are_clipped() {
     let mut trainer = DepthTrainer::new(&cfg, Device::Cpu).unwrap();
     let batch = first_batch(&cfg);
     assert!(batch.depth.is_some(), "the loader brings the sparse ground truth");
-    let out = trainer.forward(&batch, false).unwrap();
+    let out = trainer.forward(&batch, false, 0).unwrap();
     trainer.opt.zero_grad();
     out.loss.backward();
     let vars = trainer.vs.variables();

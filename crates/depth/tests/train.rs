@@ -297,3 +297,28 @@ fn export_of_a_daytime_normalized_model_reproduces_it() {
         "the night statistics change the input"
     );
 }
+
+#[test]
+fn an_identity_pose_init_starts_every_pair_at_the_identity_and_still_learns() {
+    let _g = RNG.lock().unwrap();
+    let mut cfg = config(Method::Baseline);
+    cfg.model.pose_init = md4all_depth::config::PoseInit::Identity;
+    let vs = tch::nn::VarStore::new(Device::Cpu);
+    let pose = md4all_depth::model::PoseNet::new(&vs.root(), &cfg.model).unwrap();
+    let a = Tensor::randn([2, 3, 64, 64], (Kind::Float, Device::Cpu));
+    let b = Tensor::rand_like(&a);
+    let eye = Tensor::eye(4, (Kind::Float, Device::Cpu)).expand([2, 4, 4], false);
+    for order_key_first in [true, false] {
+        cfg.model.pose_key_first = order_key_first;
+        for previous in [true, false] {
+            let (m, t) = pose.transform(&a, &b, previous, &cfg.model, true);
+            assert!(m.equal(&eye), "key-first {order_key_first}, previous {previous}: {m}");
+            assert_eq!(t.abs().max().double_value(&[]), 0.0);
+        }
+    }
+    // The zeroed layer still gets gradients: the first step sees no translation, the second does.
+    let dir = tempfile::tempdir().unwrap();
+    let r = train(Some(cfg), &opts(&dir.path().join("id"), false, 2)).unwrap();
+    assert_eq!(r.first_losses.translation_norm, 0.0);
+    assert!(r.last_losses.translation_norm > 0.0, "{:?}", r.last_losses);
+}
