@@ -322,3 +322,19 @@ fn an_identity_pose_init_starts_every_pair_at_the_identity_and_still_learns() {
     assert_eq!(r.first_losses.translation_norm, 0.0);
     assert!(r.last_losses.translation_norm > 0.0, "{:?}", r.last_losses);
 }
+
+#[test]
+fn the_velocity_warm_up_scales_the_velocity_term_in_the_loss() {
+    let _g = RNG.lock().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = config(Method::Baseline);
+    cfg.loss.velocity_weight = 0.1;
+    cfg.loss.velocity_warmup = 4;
+    let (w_ph, w_s) = (cfg.loss.photometric_weight, cfg.loss.smoothness_weight);
+    let r = train(Some(cfg), &opts(&dir.path().join("warm"), false, 2)).unwrap();
+    // Step 1 of a 4-step warm-up trains with w_v = 0.1 · 1/4; step 2 with 0.1 · 2/4.
+    for (l, w_v) in [(&r.first_losses, 0.025), (&r.last_losses, 0.05)] {
+        let total = w_ph * l.photometric + w_s * l.smoothness + w_v * l.velocity;
+        assert!((l.total - total).abs() < 1e-6 * total.abs(), "w_v {w_v}: {} against {total}", l.total);
+    }
+}
