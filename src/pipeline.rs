@@ -1034,10 +1034,11 @@ fn thread_args(threads: Option<usize>) -> Vec<String> {
 fn run(stage: &Stage, threads: Option<usize>) -> anyhow::Result<()> {
     let path = argv::find_tool(stage.tool.binary())?;
     let global = thread_args(threads);
-    match threads {
-        Some(n) => eprintln!("== {} (--threads {n})", stage.command_line()),
-        None => eprintln!("== {}", stage.command_line()),
-    }
+    eprintln!(
+        "== {}{}",
+        stage.command_line(),
+        threads.map(|n| format!(" (--threads {n})")).unwrap_or_default()
+    );
     if let Some(d) = stage.log.parent() {
         std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
     }

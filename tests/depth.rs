@@ -100,10 +100,13 @@ fn train_eval_table_predict_export_from_the_command_line() {
     let again = std::fs::read_to_string(dir.path().join("again/config.toml")).unwrap();
     assert!(again.contains(&format!("train = \"{train}\"")), "{again}");
     assert!(again.contains("method = \"baseline\""), "{again}");
-    // The pose order, the velocity weight and the checkpoint interval from the command line.
+    // The pose order and start, the velocity weight and warm-up and the checkpoint interval from
+    // the command line.
     let flags = [
         "--pose-order",
         "temporal",
+        "--pose-init",
+        "identity",
         "--velocity-weight",
         "0.1",
         "--velocity-warmup",
@@ -116,9 +119,13 @@ fn train_eval_table_predict_export_from_the_command_line() {
         &[&["train", "--config", &cfg, "--max-steps", "1", "--run", &d("flags")][..], &flags].concat(),
     );
     let flagged = std::fs::read_to_string(dir.path().join("flags/config.toml")).unwrap();
-    for line in
-        ["pose_key_first = false", "velocity_weight = 0.1", "velocity_warmup = 200", "checkpoint_every = 1"]
-    {
+    for line in [
+        "pose_key_first = false",
+        "pose_init = \"identity\"",
+        "velocity_weight = 0.1",
+        "velocity_warmup = 200",
+        "checkpoint_every = 1",
+    ] {
         assert!(flagged.contains(line), "{line}: {flagged}");
     }
     assert!(again.contains("pose_key_first = true"), "the preset's md4all order: {again}");
