@@ -980,6 +980,8 @@ fn plan_report(p: &Pipeline) -> anyhow::Result<Vec<Stage>> {
                 .collect();
             let mut a = TableArgs::new(reports);
             (a.mode, a.cap, a.out, a.all) = (mode, p.report.cap, Some(out.clone()), p.report.all);
+            // The floor beside the runs: a constant depth, median-scaled, on the same split.
+            (a.constant_depth, a.ground_truth) = (Some(p.test()), gt);
             if !p.report.conditions.is_empty() {
                 a.conditions = p.report.conditions.clone();
             }
@@ -1325,6 +1327,10 @@ mod tests {
         let t = stages.iter().find(|s| s.argv[0] == "table").unwrap();
         assert_eq!(t.planned["mode"], "raw");
         assert!(t.command_line().contains("--cap 80"), "defaults are spelled out: {}", t.command_line());
+        // The constant-depth floor on the runs' own test split and ground truth.
+        assert!(t
+            .command_line()
+            .contains("--constant-depth /nonexistent/out/world/test.jsonl --ground-truth lidar"));
     }
 
     #[test]

@@ -85,6 +85,26 @@ fn train_eval_table_predict_export_from_the_command_line() {
         &["table", &format!("baseline={}", d("base/eval/test.json")), "--conditions", "day-clear,night"],
     );
     assert!(cmp.starts_with("| method | day-clear absRel |") && cmp.contains("| baseline |"), "{cmp}");
+    // With --constant-depth the last row is a constant depth's median-scaled score on that
+    // split: the curve's floor, whatever the table's mode.
+    let floor = format!("{:.4}", curve["constant_depth"]["day-clear"].as_f64().unwrap());
+    for mode in ["raw", "gt"] {
+        let cmp = run_ok(
+            "md4all-depth",
+            &[
+                "table",
+                &format!("baseline={}", d("base/eval/test.json")),
+                "--conditions",
+                "day-clear,night",
+                "--mode",
+                mode,
+                "--constant-depth",
+                &d("world/test.jsonl"),
+            ],
+        );
+        let last = cmp.trim_end().lines().last().unwrap();
+        assert!(last.starts_with(&format!("| constant depth, median-scaled | {floor} |")), "{cmp}");
+    }
     run_ok(
         "md4all-depth",
         &["predict", "--run", &d("base"), "--in", &d("world/test.jsonl"), "--out", &d("pred")],
@@ -231,6 +251,7 @@ fn a_pipeline_file_runs_every_stage_and_a_second_run_skips_them() {
         "lidar ground truth",
         "dense ground truth",
         "each depth median-scaled to the ground truth",
+        "| constant depth, median-scaled |",
     ] {
         assert!(tables.contains(row), "{row} missing:\n{tables}");
     }

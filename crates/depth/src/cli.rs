@@ -177,6 +177,16 @@ pub struct TableArgs {
     /// Also write the table to this file.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Add a last row: the median-scaled score of a constant depth on this manifest (the
+    /// runs' test split), the floor a model that learned no structure scores (a flat disparity).
+    #[arg(long)]
+    pub constant_depth: Option<PathBuf>,
+    /// The ground truth of the constant-depth row (that of the runs' reports).
+    #[arg(long, value_enum, default_value = "lidar")]
+    pub ground_truth: GroundTruth,
+    /// The median rule of the constant-depth row (that of the runs' reports).
+    #[arg(long, value_enum, default_value = "lower")]
+    pub median: MedianRule,
 }
 
 #[derive(Debug, clap::Args)]

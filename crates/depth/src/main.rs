@@ -367,6 +367,18 @@ fn table_cmd(a: &TableArgs) -> anyhow::Result<()> {
     }
     let all = a.all.then_some("all");
     let conditions: Vec<&str> = all.into_iter().chain(a.conditions.iter().map(|c| c.name())).collect();
+    if let Some(path) = &a.constant_depth {
+        // A constant's median-scaled score, in the table's mode column whatever the mode: with
+        // median scaling a constant becomes each image's median ground truth.
+        let m = Manifest::read(path).with_context(|| format!("reading {}", path.display()))?;
+        let buckets = md4all_depth::curve::constant_depth(&m, a.ground_truth, a.cap.0, a.median)?;
+        let report = md4all_depth::metrics::EvalReport {
+            model: "constant depth".into(),
+            images: m.samples.len(),
+            results: [(a.mode.as_str().to_string(), [(a.cap.key(), buckets)].into())].into(),
+        };
+        rows.push(("constant depth, median-scaled".into(), vec![report]));
+    }
     let refs: Vec<(&str, Vec<&md4all_depth::metrics::EvalReport>)> =
         rows.iter().map(|(n, r)| (n.as_str(), r.iter().collect())).collect();
     let table = md4all_depth::metrics::markdown_comparison(&refs, a.mode.as_str(), &a.cap.key(), &conditions);
