@@ -58,7 +58,7 @@ def cell(values):
     return f"{statistics.mean(values):.3f} ± {statistics.stdev(values):.3f}"
 
 
-n = f" (mean ± sd, n = {len(seeds)})" if seeds else ""
+spread_note = f" (mean ± sd, n = {len(seeds)})" if seeds else ""
 print("| run | " + " | ".join(conds) + " |")
 print("| --- |" + " ---: |" * len(conds))
 for gt, mode, title in [
@@ -67,7 +67,7 @@ for gt, mode, title in [
     ("lidar", "gt", "LiDAR, median-scaled"),
     ("lidar", "raw", "LiDAR, metric (raw)"),
 ]:
-    print(f"| *{title}{n}* |" + " |" * len(conds))
+    print(f"| *{title}{spread_note}* |" + " |" * len(conds))
     rows = {}
     for name in runs:
         found = reports(name, gt)
