@@ -946,7 +946,7 @@ fn plan_depth_run(p: &Pipeline, r: &DepthRun, seed: Option<u64>) -> anyhow::Resu
     for &gt in &p.report.ground_truth {
         let stem = p.eval_stem(&r.name, seed, gt);
         let mut e: EvalArgs = argv::parse(&[])?;
-        (e.run, e.manifest, e.ground_truth) = (Some(run_dir.clone()), Some(p.test()), gt);
+        (e.run, e.manifest, e.scoring.ground_truth) = (Some(run_dir.clone()), Some(p.test()), gt);
         (e.cap, e.out) = (p.report.cap, Some(stem.clone()));
         let log = logs.join(format!("eval-{}-{}.md", seeded(&r.name, seed), gt.name()));
         stages.push(
@@ -981,7 +981,7 @@ fn plan_report(p: &Pipeline) -> anyhow::Result<Vec<Stage>> {
             let mut a = TableArgs::new(reports);
             (a.mode, a.cap, a.out, a.all) = (mode, p.report.cap, Some(out.clone()), p.report.all);
             // The floor beside the runs: a constant depth, median-scaled, on the same split.
-            (a.constant_depth, a.ground_truth) = (Some(p.test()), gt);
+            (a.constant_depth, a.scoring.ground_truth) = (Some(p.test()), gt);
             if !p.report.conditions.is_empty() {
                 a.conditions = p.report.conditions.clone();
             }
@@ -1161,6 +1161,24 @@ mod tests {
                 tools.contains(&(Tool::Forkgan, "translate")) && tools.contains(&(Tool::Depth, "picture"))
             );
         }
+    }
+
+    #[test]
+    fn the_second_street_changes_the_reproductions_world_seed_and_folder_only() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines");
+        let base = repository_pipeline("synthetic-reproduction.toml");
+        let street = Pipeline::read_with(
+            &dir.join("synthetic-reproduction.toml"),
+            &[dir.join("reproduction-street1.toml")],
+        )
+        .unwrap();
+        assert_eq!(street.out, PathBuf::from("runs/reproduction-street1"));
+        let (w, w0) = (street.world.as_ref().unwrap(), base.world.as_ref().unwrap());
+        assert_eq!((w.seed, w0.seed), (1, 0));
+        assert_eq!((&w.config, &w.preset), (&w0.config, &w0.preset));
+        assert_eq!(street.seeds, base.seeds);
+        let rows = |p: &Pipeline| p.depth.iter().map(|r| format!("{r:?}")).collect::<Vec<_>>();
+        assert_eq!(rows(&street), rows(&base));
     }
 
     /// A recipe with every dataset root and the weights pointing at an existing file, and the

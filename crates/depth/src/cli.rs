@@ -2,8 +2,8 @@
 //! pipeline (`md4all pipeline`) builds its stages' command lines from them
 //! (`md4all_runtime::argv`).
 use crate::config::{Method, NormalizationMode};
-use crate::eval::GroundTruth;
-use crate::metrics::{Cap, EvalMode, MedianRule};
+use crate::eval::{GroundTruth, Scoring};
+use crate::metrics::{Cap, EvalMode};
 use clap::{Parser, Subcommand};
 use md4all_dataset::Condition;
 use md4all_runtime::cli::{parse_hw, InfoArgs, RuntimeArgs, Size};
@@ -181,12 +181,10 @@ pub struct TableArgs {
     /// runs' test split), the floor a model that learned no structure scores (a flat disparity).
     #[arg(long)]
     pub constant_depth: Option<PathBuf>,
-    /// The ground truth of the constant-depth row (that of the runs' reports).
-    #[arg(long, value_enum, default_value = "lidar")]
-    pub ground_truth: GroundTruth,
-    /// The median rule of the constant-depth row (that of the runs' reports).
-    #[arg(long, value_enum, default_value = "lower")]
-    pub median: MedianRule,
+    /// The ground truth and median rule of the constant-depth row (those of the runs' reports).
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub scoring: Scoring,
 }
 
 #[derive(Debug, clap::Args)]
@@ -226,10 +224,8 @@ pub struct CurveArgs {
     pub every: usize,
     #[arg(long, default_value = "80")]
     pub cap: Cap,
-    #[arg(long, value_enum, default_value = "lidar")]
-    pub ground_truth: GroundTruth,
-    #[arg(long, value_enum, default_value = "lower")]
-    pub median: MedianRule,
+    #[command(flatten)]
+    pub scoring: Scoring,
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
 }
@@ -453,14 +449,9 @@ pub struct EvalArgs {
     pub cap: Cap,
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
-    /// lidar (the samples' `depth`, as a real dataset gives it) or dense (`dense_depth`, the
-    /// synthetic world's exact depth: clean in every condition).
-    #[arg(long, value_enum, default_value = "lidar")]
-    pub ground_truth: GroundTruth,
-    /// The median of median scaling (the `gt` modes) for an even pixel count: lower (md4all's
-    /// torch.median) or mean (numpy's).
-    #[arg(long, value_enum, default_value = "lower")]
-    pub median: MedianRule,
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub scoring: Scoring,
 }
 
 impl PictureArgs {

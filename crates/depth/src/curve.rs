@@ -12,8 +12,8 @@ use anyhow::Context;
 use md4all_dataset::manifest::Manifest;
 use serde::Serialize;
 
-use crate::eval::{self, GroundTruth, Predictor};
-use crate::metrics::{cap_key, image_metrics, Aggregator, BucketSummary, EvalProtocol, MedianRule};
+use crate::eval::{self, Predictor, Scoring};
+use crate::metrics::{cap_key, image_metrics, Aggregator, BucketSummary, EvalProtocol};
 
 /// The training scalars a curve point averages over the logged steps since the previous point.
 pub const TRAIN_KEYS: [&str; 7] = [
@@ -65,10 +65,10 @@ pub struct Curve {
 /// ground truth, so this is the floor below which a model has learned nothing about structure.
 pub fn constant_depth(
     manifest: &Manifest,
-    ground_truth: GroundTruth,
+    scoring: Scoring,
     cap: f32,
-    median: MedianRule,
 ) -> anyhow::Result<BTreeMap<String, BucketSummary>> {
+    let Scoring { ground_truth, median } = scoring;
     let protocol = EvalProtocol::new(cap, true).with_median(median);
     let mut agg = Aggregator::default();
     for s in &manifest.samples {
@@ -110,8 +110,7 @@ pub fn train_windows(metrics: &Path, steps: &[u64]) -> anyhow::Result<Vec<BTreeM
 
 /// Options of [`curve`].
 pub struct CurveOptions {
-    pub ground_truth: GroundTruth,
-    pub median: MedianRule,
+    pub scoring: Scoring,
     pub cap: f32,
     pub batch: usize,
     /// Evaluate every n-th checkpoint (the newest always).
@@ -141,7 +140,7 @@ pub fn curve(run: &Path, manifest_path: &Path, opts: &CurveOptions) -> anyhow::R
     let manifest =
         Manifest::read(manifest_path).with_context(|| format!("reading {}", manifest_path.display()))?;
     let cap = cap_key(opts.cap);
-    let constant = constant_depth(&manifest, opts.ground_truth, opts.cap, opts.median)?
+    let constant = constant_depth(&manifest, opts.scoring, opts.cap)?
         .into_iter()
         .map(|(b, s)| (b, s.metrics.abs_rel))
         .collect();
@@ -153,17 +152,9 @@ pub fn curve(run: &Path, manifest_path: &Path, opts: &CurveOptions) -> anyhow::R
         let model = crate::model::LoadedDepthNet::load(&ckpt, opts.device)?;
         let predictor = Predictor::new(model, true, opts.device);
         let name = ckpt.display().to_string();
-        let r = eval::evaluate(
-            &predictor,
-            manifest.clone(),
-            &name,
-            opts.batch,
-            false,
-            opts.ground_truth,
-            opts.median,
-        )
-        .with_context(|| format!("evaluating {}", ckpt.display()))?
-        .report;
+        let r = eval::evaluate(&predictor, manifest.clone(), &name, opts.batch, false, opts.scoring)
+            .with_context(|| format!("evaluating {}", ckpt.display()))?
+            .report;
         let mut buckets = BTreeMap::new();
         for bucket in crate::metrics::BUCKETS {
             let (Some(raw), Some(scaled)) = (r.summary("raw", &cap, bucket), r.summary("gt", &cap, bucket))
@@ -187,7 +178,7 @@ pub fn curve(run: &Path, manifest_path: &Path, opts: &CurveOptions) -> anyhow::R
     Ok(Curve {
         run: run.to_path_buf(),
         manifest: manifest_path.to_path_buf(),
-        ground_truth: opts.ground_truth.name().to_string(),
+        ground_truth: opts.scoring.ground_truth.name().to_string(),
         cap,
         constant_depth: constant,
         points,
@@ -408,6 +399,7 @@ pub fn write(c: &Curve, stem: &Path, bucket: &str) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::metrics::MedianRule;
 
     fn sample(id: &str, condition: &str, depth: &str) -> md4all_dataset::manifest::Sample {
         serde_json::from_value(serde_json::json!({
@@ -429,13 +421,14 @@ mod tests {
             root: dir.path().to_path_buf(),
             samples: vec![sample("a", "day-clear", "a.png"), sample("b", "night", "b.png")],
         };
-        let c = constant_depth(&m, GroundTruth::Lidar, 80.0, MedianRule::Lower).unwrap();
+        let c = constant_depth(&m, Scoring::default(), 80.0).unwrap();
         let abs_rel = |b: &str| c[b].metrics.abs_rel;
         assert!((abs_rel("day-clear") - 0.5).abs() < 1e-6, "{c:?}");
         assert!((abs_rel("night") - 1.0 / 3.0).abs() < 1e-6, "{c:?}");
         assert!((abs_rel("all") - (0.5 + 1.0 / 3.0) / 2.0).abs() < 1e-6, "{c:?}");
         // numpy's median of 1 and 3 is 2: |2−1|/1, |2−3|/3 → 2/3.
-        let mean = constant_depth(&m, GroundTruth::Lidar, 80.0, MedianRule::Mean).unwrap();
+        let mean =
+            constant_depth(&m, Scoring { median: MedianRule::Mean, ..Scoring::default() }, 80.0).unwrap();
         assert!((mean["night"].metrics.abs_rel - 2.0 / 3.0).abs() < 1e-6);
     }
 

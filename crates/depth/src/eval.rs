@@ -131,17 +131,31 @@ impl GroundTruth {
     }
 }
 
-/// Evaluates `predictor` on every sample of `manifest` that has the chosen ground truth, median
-/// scaling by `median` (md4all: [`MedianRule::Lower`]).
+/// What a score is computed against: the ground truth and the median rule of median scaling.
+/// `md4all-depth eval`, `curve` and `table --constant-depth` share these two options.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::Args, Serialize)]
+pub struct Scoring {
+    /// lidar (the samples' `depth`, as a real dataset gives it) or dense (`dense_depth`, the
+    /// synthetic world's exact depth: clean in every condition).
+    #[arg(long, value_enum, default_value = "lidar")]
+    pub ground_truth: GroundTruth,
+    /// The median of median scaling (the `gt` modes) for an even pixel count: lower (md4all's
+    /// torch.median) or mean (numpy's).
+    #[arg(long, value_enum, default_value = "lower")]
+    pub median: MedianRule,
+}
+
+/// Evaluates `predictor` on every sample of `manifest` that has the ground truth of `scoring`,
+/// median scaling by its rule (md4all: [`MedianRule::Lower`]).
 pub fn evaluate(
     predictor: &Predictor,
     manifest: Manifest,
     name: &str,
     batch: usize,
     progress: bool,
-    ground_truth: GroundTruth,
-    median: MedianRule,
+    scoring: Scoring,
 ) -> anyhow::Result<EvalRun> {
+    let Scoring { ground_truth, median } = scoring;
     let (h, w) = predictor.size();
     let samples: BTreeMap<String, md4all_dataset::manifest::Sample> =
         manifest.samples.iter().map(|s| (s.id.clone(), s.clone())).collect();

@@ -229,7 +229,7 @@ fn eval_cmd(rt: &RuntimeArgs, a: &EvalArgs) -> anyhow::Result<()> {
     let model = LoadedDepthNet::load(&ckpt, device)?;
     let name = format!("{} ({})", model.config.train.method.name(), ckpt.display());
     let predictor = predictor(model, a.normalization, a.test_time_normalization, device);
-    let run = eval::evaluate(&predictor, manifest, &name, a.batch, true, a.ground_truth, a.median)?;
+    let run = eval::evaluate(&predictor, manifest, &name, a.batch, true, a.scoring)?;
     let stem_name =
         manifest_path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or("eval".into());
     let out = match (&a.out, &a.run) {
@@ -371,7 +371,7 @@ fn table_cmd(a: &TableArgs) -> anyhow::Result<()> {
         // A constant's median-scaled score, in the table's mode column whatever the mode: with
         // median scaling a constant becomes each image's median ground truth.
         let m = Manifest::read(path).with_context(|| format!("reading {}", path.display()))?;
-        let buckets = md4all_depth::curve::constant_depth(&m, a.ground_truth, a.cap.0, a.median)?;
+        let buckets = md4all_depth::curve::constant_depth(&m, a.scoring, a.cap.0)?;
         let report = md4all_depth::metrics::EvalReport {
             model: "constant depth".into(),
             images: m.samples.len(),
@@ -409,8 +409,7 @@ fn curve_cmd(rt: &RuntimeArgs, a: &md4all_depth::cli::CurveArgs) -> anyhow::Resu
     }
     let manifest = test_manifest(&a.manifest, &a.synth_preset)?;
     let opts = curve::CurveOptions {
-        ground_truth: a.ground_truth,
-        median: a.median,
+        scoring: a.scoring,
         cap: a.cap.0,
         batch: a.batch,
         every: a.every,

@@ -4,8 +4,7 @@
 use md4all_dataset::loader::Loader;
 use md4all_dataset::Condition;
 use md4all_depth::config::{DepthConfig, Method, NormalizationMode};
-use md4all_depth::eval::{evaluate, GroundTruth, Predictor};
-use md4all_depth::metrics::MedianRule;
+use md4all_depth::eval::{evaluate, Predictor, Scoring};
 use md4all_depth::model::LoadedDepthNet;
 use md4all_depth::train::{loader_config, train, training_manifest, DepthTrainer};
 use std::sync::Mutex;
@@ -160,8 +159,7 @@ fn eval_predict_and_export_work_for_adabins() {
     let manifest = md4all_dataset::manifest::Manifest::read(&world().join("test.jsonl")).unwrap();
     let n = manifest.samples.len();
     let predictor = Predictor::new(LoadedDepthNet::load(&ck, Device::Cpu).unwrap(), true, Device::Cpu);
-    let run =
-        evaluate(&predictor, manifest, "adabins", 4, false, GroundTruth::Lidar, MedianRule::Lower).unwrap();
+    let run = evaluate(&predictor, manifest, "adabins", 4, false, Scoring::default()).unwrap();
     assert_eq!(run.report.images, n);
     for mode in ["raw", "pp", "gt", "pp_gt"] {
         let m = &run.report.results[mode]["80"]["all"].metrics;

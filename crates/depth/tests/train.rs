@@ -1,8 +1,7 @@
 //! The depth trainer, evaluation, prediction, export and weights loading end to end on a tiny
 //! synthetic world.
 use md4all_depth::config::{DepthConfig, Method};
-use md4all_depth::eval::{evaluate, write_report, GroundTruth, Predictor};
-use md4all_depth::metrics::MedianRule;
+use md4all_depth::eval::{evaluate, write_report, Predictor, Scoring};
 use md4all_depth::model::LoadedDepthNet;
 use md4all_depth::predict::{output_paths, predict, PredictOptions};
 use md4all_depth::train::train;
@@ -122,8 +121,7 @@ fn eval_reports_every_condition_mode_and_cap() {
     let manifest = md4all_dataset::manifest::Manifest::read(&world().join("test.jsonl")).unwrap();
     let n = manifest.samples.len();
     let predictor = Predictor::new(LoadedDepthNet::load(&ck, Device::Cpu).unwrap(), true, Device::Cpu);
-    let run =
-        evaluate(&predictor, manifest, "tiny", 4, false, GroundTruth::Lidar, MedianRule::Lower).unwrap();
+    let run = evaluate(&predictor, manifest, "tiny", 4, false, Scoring::default()).unwrap();
     assert_eq!(run.report.images, n, "every test sample has LiDAR ground truth");
     for mode in ["raw", "pp", "gt", "pp_gt"] {
         for cap in ["40", "50", "60", "80"] {
