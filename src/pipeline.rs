@@ -1048,8 +1048,10 @@ fn run(stage: &Stage, threads: Option<usize>) -> anyhow::Result<()> {
     if stage.once && stamp.exists() {
         std::fs::remove_file(&stamp).with_context(|| format!("removing {}", stamp.display()))?;
     }
-    let out =
-        std::fs::File::create(&stage.log).with_context(|| format!("creating {}", stage.log.display()))?;
+    // The output goes beside the log first: a resumed run that trains nothing keeps the log
+    // of the session that trained it (`settle_log`).
+    let fresh = partial_log(&stage.log);
+    let out = std::fs::File::create(&fresh).with_context(|| format!("creating {}", fresh.display()))?;
     let status = Command::new(&path)
         .args(&global)
         .args(&stage.argv)
@@ -1057,6 +1059,9 @@ fn run(stage: &Stage, threads: Option<usize>) -> anyhow::Result<()> {
         .stderr(Stdio::inherit())
         .status()
         .with_context(|| format!("starting {}", path.display()))?;
+    if !settle_log(&stage.log, &fresh, status.success())? {
+        eprintln!("   trained no step: {} keeps the report of the session that trained", stage.log.display());
+    }
     if !status.success() {
         bail!("{} failed ({status}); its output is in {}", stage.tool.binary(), stage.log.display());
     }
@@ -1066,6 +1071,33 @@ fn run(stage: &Stage, threads: Option<usize>) -> anyhow::Result<()> {
             .with_context(|| format!("writing {}", stamp.display()))?;
     }
     Ok(())
+}
+
+/// Where a stage's output is written before it becomes its log.
+fn partial_log(log: &Path) -> PathBuf {
+    let mut s = log.as_os_str().to_owned();
+    s.push(".partial");
+    PathBuf::from(s)
+}
+
+/// Moves a finished stage's output `fresh` onto its `log`, except a trainer's report of a
+/// session that trained no step (`"steps_done": 0`: a finished run resumed) while `log` holds
+/// an earlier report: that one, the record of the training, stays and `fresh` is dropped.
+/// Returns whether `log` now holds the new output. A failed stage's output always replaces the
+/// log (it is what the error message points at).
+fn settle_log(log: &Path, fresh: &Path, succeeded: bool) -> anyhow::Result<bool> {
+    let trained_nothing = || {
+        let text = std::fs::read_to_string(fresh).unwrap_or_default();
+        let report: Option<serde_json::Value> = serde_json::from_str(&text).ok();
+        report.and_then(|r| r.get("steps_done")?.as_u64()) == Some(0)
+    };
+    if succeeded && log.exists() && trained_nothing() {
+        std::fs::remove_file(fresh).with_context(|| format!("removing {}", fresh.display()))?;
+        return Ok(false);
+    }
+    std::fs::rename(fresh, log)
+        .with_context(|| format!("moving {} to {}", fresh.display(), log.display()))?;
+    Ok(true)
 }
 
 /// Whether `report` is newer than every checkpoint of `run` (then the evaluation is current).
@@ -1300,6 +1332,36 @@ mod tests {
         assert!(e.contains("unknown variant `kitti`"), "{e}");
         let e = parse(&format!("{text}[paths]\nout = \"/\"\n")).unwrap_err().to_string();
         assert!(e.contains("[paths] out"), "{e}");
+    }
+
+    #[test]
+    fn a_resumed_run_that_trains_nothing_keeps_the_log_of_its_training() {
+        let dir = tempfile::tempdir().unwrap();
+        let log = dir.path().join("depth-baseline.json");
+        let fresh = partial_log(&log);
+        let write = |path: &Path, text: &str| std::fs::write(path, text).unwrap();
+        let read = || std::fs::read_to_string(&log).unwrap();
+        // The first session: its report becomes the log.
+        write(&fresh, r#"{"steps_done": 800, "seconds": 369.0}"#);
+        assert!(settle_log(&log, &fresh, true).unwrap());
+        assert_eq!(read(), r#"{"steps_done": 800, "seconds": 369.0}"#);
+        // Resumed when finished: no step, the first report stays and the partial file goes.
+        write(&fresh, r#"{"steps_done": 0, "seconds": 0.0}"#);
+        assert!(!settle_log(&log, &fresh, true).unwrap());
+        assert_eq!(read(), r#"{"steps_done": 800, "seconds": 369.0}"#);
+        assert!(!fresh.exists());
+        // Resumed midway: the new session's report replaces it.
+        write(&fresh, r#"{"steps_done": 100, "seconds": 40.0}"#);
+        assert!(settle_log(&log, &fresh, true).unwrap());
+        assert_eq!(read(), r#"{"steps_done": 100, "seconds": 40.0}"#);
+        // A failure's output and any non-trainer output always replace it.
+        write(&fresh, "");
+        assert!(settle_log(&log, &fresh, false).unwrap());
+        assert_eq!(read(), "");
+        write(&fresh, r#"{"steps_done": 0}"#);
+        let other = dir.path().join("eval.md");
+        assert!(settle_log(&other, &fresh, true).unwrap(), "no earlier log: the report is kept");
+        assert_eq!(std::fs::read_to_string(&other).unwrap(), r#"{"steps_done": 0}"#);
     }
 
     #[test]
