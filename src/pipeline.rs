@@ -1048,9 +1048,9 @@ fn run(stage: &Stage, threads: Option<usize>) -> anyhow::Result<()> {
     if stage.once && stamp.exists() {
         std::fs::remove_file(&stamp).with_context(|| format!("removing {}", stamp.display()))?;
     }
-    // The output goes beside the log first: a resumed run that trains nothing keeps the log
-    // of the session that trained it (`settle_log`).
-    let fresh = partial_log(&stage.log);
+    // The output goes beside the log first: a finished run resumed, which trains nothing,
+    // keeps the log of its training (`settle_log`).
+    let fresh = md4all_runtime::fsutil::temp_sibling(&stage.log);
     let out = std::fs::File::create(&fresh).with_context(|| format!("creating {}", fresh.display()))?;
     let status = Command::new(&path)
         .args(&global)
@@ -1060,7 +1060,7 @@ fn run(stage: &Stage, threads: Option<usize>) -> anyhow::Result<()> {
         .status()
         .with_context(|| format!("starting {}", path.display()))?;
     if !settle_log(&stage.log, &fresh, status.success())? {
-        eprintln!("   trained no step: {} keeps the report of the session that trained", stage.log.display());
+        eprintln!("   trained no step: {} keeps the report of the training", stage.log.display());
     }
     if !status.success() {
         bail!("{} failed ({status}); its output is in {}", stage.tool.binary(), stage.log.display());
@@ -1073,16 +1073,9 @@ fn run(stage: &Stage, threads: Option<usize>) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Where a stage's output is written before it becomes its log.
-fn partial_log(log: &Path) -> PathBuf {
-    let mut s = log.as_os_str().to_owned();
-    s.push(".partial");
-    PathBuf::from(s)
-}
-
-/// Moves a finished stage's output `fresh` onto its `log`, except a trainer's report of a
-/// session that trained no step (`"steps_done": 0`: a finished run resumed) while `log` holds
-/// an earlier report: that one, the record of the training, stays and `fresh` is dropped.
+/// Moves a finished stage's output `fresh` onto its `log`, except a trainer's report of no
+/// step trained (`"steps_done": 0`: a finished run resumed) while `log` holds an earlier
+/// report: that one, the record of the training, stays and `fresh` is dropped.
 /// Returns whether `log` now holds the new output. A failed stage's output always replaces the
 /// log (it is what the error message points at).
 fn settle_log(log: &Path, fresh: &Path, succeeded: bool) -> anyhow::Result<bool> {
@@ -1338,10 +1331,10 @@ mod tests {
     fn a_resumed_run_that_trains_nothing_keeps_the_log_of_its_training() {
         let dir = tempfile::tempdir().unwrap();
         let log = dir.path().join("depth-baseline.json");
-        let fresh = partial_log(&log);
+        let fresh = md4all_runtime::fsutil::temp_sibling(&log);
         let write = |path: &Path, text: &str| std::fs::write(path, text).unwrap();
         let read = || std::fs::read_to_string(&log).unwrap();
-        // The first session: its report becomes the log.
+        // The first training: its report becomes the log.
         write(&fresh, r#"{"steps_done": 800, "seconds": 369.0}"#);
         assert!(settle_log(&log, &fresh, true).unwrap());
         assert_eq!(read(), r#"{"steps_done": 800, "seconds": 369.0}"#);
@@ -1350,7 +1343,7 @@ mod tests {
         assert!(!settle_log(&log, &fresh, true).unwrap());
         assert_eq!(read(), r#"{"steps_done": 800, "seconds": 369.0}"#);
         assert!(!fresh.exists());
-        // Resumed midway: the new session's report replaces it.
+        // Resumed midway: the new report replaces it.
         write(&fresh, r#"{"steps_done": 100, "seconds": 40.0}"#);
         assert!(settle_log(&log, &fresh, true).unwrap());
         assert_eq!(read(), r#"{"steps_done": 100, "seconds": 40.0}"#);

@@ -3,8 +3,9 @@ use std::fs;
 use std::io::{self, Write};
 use std::path::{Path, PathBuf};
 
-/// The temporary sibling a write goes to before it is renamed into place.
-fn temp_sibling(path: &Path) -> PathBuf {
+/// The temporary sibling a write goes to before it is renamed into place (hidden, named after
+/// `path` and this process).
+pub fn temp_sibling(path: &Path) -> PathBuf {
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     path.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
 }
