@@ -35,20 +35,27 @@ fn gaussian(size: i64, sigma: f64) -> Vec<f64> {
 /// σ 1.5, C₁ = 0.01², C₂ = 0.03², population (co)variances, averaged over the valid (unpadded)
 /// window positions and the channels — scikit-image's `gaussian_weights=True` definition.
 /// Computed in f64: in f32, E[x²] − μ² cancels to ±1e-7, which against C₂ = 9e-4 moves SSIM by 2e-4.
+/// The 11×11 window is the outer product of the 1-D Gaussian, so the five local means (x, y, x²,
+/// y², xy per channel) are one vertical and one horizontal 11-tap pass over all fifteen maps at
+/// once: 22 multiplies per pixel instead of 121, the same sums up to f64 rounding.
 pub fn ssim(a: &Tensor, b: &Tensor) -> f64 {
     let (a, b) = (&a.to_kind(Kind::Double), &b.to_kind(Kind::Double));
-    let g = gaussian(11, 1.5);
-    let k = Tensor::from_slice(&g);
-    let kernel = (k.view([11, 1]) * k.view([1, 11])).view([1, 1, 11, 11]).repeat([3, 1, 1, 1]);
-    let filt = |x: &Tensor| x.unsqueeze(0).conv2d(&kernel, None::<Tensor>, 1, 0, 1, 3);
-    let (mu_a, mu_b) = (filt(a), filt(b));
-    let saa = filt(&(a * a)) - &mu_a * &mu_a;
-    let sbb = filt(&(b * b)) - &mu_b * &mu_b;
-    let sab = filt(&(a * b)) - &mu_a * &mu_b;
+    let k = Tensor::from_slice(&gaussian(11, 1.5));
+    let maps = Tensor::cat(&[a, b, &(a * a), &(b * b), &(a * b)], 0).unsqueeze(0);
+    let groups = maps.size()[1];
+    let (kv, kh) =
+        (k.view([1, 1, 11, 1]).repeat([groups, 1, 1, 1]), k.view([1, 1, 1, 11]).repeat([groups, 1, 1, 1]));
+    let means =
+        maps.conv2d(&kv, None::<Tensor>, 1, 0, 1, groups).conv2d(&kh, None::<Tensor>, 1, 0, 1, groups);
+    let m = means.squeeze_dim(0).chunk(5, 0);
+    let (mu_a, mu_b) = (&m[0], &m[1]);
+    let saa = &m[2] - mu_a * mu_a;
+    let sbb = &m[3] - mu_b * mu_b;
+    let sab = &m[4] - mu_a * mu_b;
     let (c1, c2) = (0.01f64.powi(2), 0.03f64.powi(2));
-    let num = (&mu_a * &mu_b * 2.0 + c1) * (sab * 2.0 + c2);
+    let num = (mu_a * mu_b * 2.0 + c1) * (sab * 2.0 + c2);
     let den = (mu_a.square() + mu_b.square() + c1) * (saa + sbb + c2);
-    (num / den).mean(Kind::Float).double_value(&[])
+    (num / den).mean(Kind::Double).double_value(&[])
 }
 
 /// Per-channel 256-bin histograms of 8-bit images.
@@ -239,6 +246,26 @@ pub fn evaluate(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The pair and values of scripts/fixtures/ssim_skimage.py (scikit-image 0.26's
+    /// `structural_similarity` with the same window, covariances and data range).
+    #[test]
+    fn ssim_matches_scikit_image_on_a_textured_pair() {
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        for c in 0..3 {
+            for y in 0..20 {
+                for x in 0..24 {
+                    let (c, y, x) = (c as f64, y as f64, x as f64);
+                    let v = 0.5 + 0.4 * (0.37 * x + 0.23 * y * (c + 1.0) + c).sin();
+                    a.push(v);
+                    b.push((0.8 * v + 0.1 * (0.5 * x - 0.3 * y + c).cos() + 0.05).clamp(0.0, 1.0));
+                }
+            }
+        }
+        let (a, b) = (Tensor::from_slice(&a).view([3, 20, 24]), Tensor::from_slice(&b).view([3, 20, 24]));
+        assert!((ssim(&a, &b) - 0.917604277624).abs() < 1e-9, "{}", ssim(&a, &b));
+        assert!((ssim(&a, &(1.0 - &a)) - -0.743882831165).abs() < 1e-9, "{}", ssim(&a, &(1.0 - &a)));
+    }
 
     #[test]
     fn psnr_and_ssim_match_hand_values() {
