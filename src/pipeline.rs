@@ -1392,7 +1392,7 @@ mod tests {
             "--method dd",
             "--translations /nonexistent/out/translated/night --translations /nonexistent/out/translated/day-rain",
             "--teacher /nonexistent/out/runs/depth-baseline",
-            "--max-steps 300",
+            "--max-steps 900",
             "--run /nonexistent/out/runs/depth-md4all-dd",
         ] {
             assert!(line.contains(part), "{line} lacks {part}");
