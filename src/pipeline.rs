@@ -1206,6 +1206,35 @@ mod tests {
         assert_eq!(rows(&street), rows(&base));
     }
 
+    #[test]
+    fn the_demo_steps_overlay_adds_seeds_and_rows_and_keeps_the_demos_own() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines");
+        let base = repository_pipeline("demo.toml");
+        let steps = Pipeline::read_with(&dir.join("demo.toml"), &[dir.join("demo-steps.toml")]).unwrap();
+        assert_eq!((&steps.out, &steps.seeds), (&base.out, &vec![42, 1, 2]));
+        let rows = |p: &Pipeline| p.depth.iter().map(|r| format!("{r:?}")).collect::<Vec<_>>();
+        assert_eq!(
+            rows(&steps)[..base.depth.len()],
+            rows(&base)[..],
+            "the demo's rows come first, unchanged"
+        );
+        let extra: Vec<(&str, Option<u64>)> =
+            steps.depth[base.depth.len()..].iter().map(|r| (r.name.as_str(), r.steps)).collect();
+        assert_eq!(
+            extra,
+            [
+                ("md4all-DD (300 steps)", Some(300)),
+                ("md4all-DD (600 steps)", Some(600)),
+                ("md4all-AD (mix 0.33)", Some(400)),
+                ("baseline (1200 steps)", Some(1200)),
+                ("md4all-AD (1200 steps)", Some(1200)),
+            ]
+        );
+        let mut p = steps;
+        p.out = PathBuf::from("/nonexistent/out");
+        assert_round_trip(&plan(&p).unwrap());
+    }
+
     /// A recipe with every dataset root and the weights pointing at an existing file, and the
     /// fixture override laid over it when `tiny`.
     fn recipe(name: &str, tiny: bool) -> Pipeline {
