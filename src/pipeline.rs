@@ -1188,6 +1188,11 @@ mod tests {
         }
     }
 
+    /// Every `[[depth]]` row of `p`, each in full (its Debug form), to compare two files' rows.
+    fn depth_rows(p: &Pipeline) -> Vec<String> {
+        p.depth.iter().map(|r| format!("{r:?}")).collect()
+    }
+
     #[test]
     fn the_second_street_changes_the_reproductions_world_seed_and_folder_only() {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines");
@@ -1202,8 +1207,7 @@ mod tests {
         assert_eq!((w.seed, w0.seed), (1, 0));
         assert_eq!((&w.config, &w.preset), (&w0.config, &w0.preset));
         assert_eq!(street.seeds, base.seeds);
-        let rows = |p: &Pipeline| p.depth.iter().map(|r| format!("{r:?}")).collect::<Vec<_>>();
-        assert_eq!(rows(&street), rows(&base));
+        assert_eq!(depth_rows(&street), depth_rows(&base));
     }
 
     #[test]
@@ -1212,10 +1216,9 @@ mod tests {
         let base = repository_pipeline("demo.toml");
         let steps = Pipeline::read_with(&dir.join("demo.toml"), &[dir.join("demo-steps.toml")]).unwrap();
         assert_eq!((&steps.out, &steps.seeds), (&base.out, &vec![42, 1, 2]));
-        let rows = |p: &Pipeline| p.depth.iter().map(|r| format!("{r:?}")).collect::<Vec<_>>();
         assert_eq!(
-            rows(&steps)[..base.depth.len()],
-            rows(&base)[..],
+            depth_rows(&steps)[..base.depth.len()],
+            depth_rows(&base)[..],
             "the demo's rows come first, unchanged"
         );
         let extra: Vec<(&str, Option<u64>)> =
