@@ -327,21 +327,44 @@ pub fn crop_resize_rgb(
 }
 
 /// [`crop_resize_rgb`] with a rectangle in fractional pixels (a crop of a box-reduced image).
+///
+/// Pillow's resample (the one md4all's loaders call) runs the horizontal pass first, into an
+/// 8-bit image, and then the vertical pass; fast_image_resize runs the vertical pass first for
+/// 8-bit images. The two orders round and clip the intermediate differently: up to 5 levels at
+/// sharp edges. So the resize is two calls of one pass each, horizontal then vertical, which
+/// gives Pillow's bytes up to its filter windows and fixed point, at most 2 levels
+/// (`tests/lanczos_pil.rs`; docs/design/data.md §6.3). The first pass covers only the band of rows
+/// the vertical filter reads (Lanczos-3 reaches 3 source pixels per output pixel, scaled by the
+/// reduction factor), as Pillow's does.
 fn crop_resize_rgb_f(
     img: image::RgbImage,
     rect: (f64, f64, f64, f64),
     width: u32,
     height: u32,
 ) -> Result<image::RgbImage, String> {
+    use fr::images::{TypedImage, TypedImageRef};
+    use fr::pixels::U8x3;
     let (sw, sh) = img.dimensions();
-    let src = fr::images::Image::from_vec_u8(sw, sh, img.into_raw(), fr::PixelType::U8x3)
-        .map_err(|e| e.to_string())?;
-    let mut dst = fr::images::Image::new(width, height, fr::PixelType::U8x3);
-    let options = fr::ResizeOptions::new()
-        .resize_alg(fr::ResizeAlg::Convolution(fr::FilterType::Lanczos3))
-        .crop(rect.0, rect.1, rect.2.min(sw as f64 - rect.0), rect.3.min(sh as f64 - rect.1));
-    fr::Resizer::new().resize(&src, &mut dst, &options).map_err(|e| e.to_string())?;
-    Ok(image::RgbImage::from_raw(width, height, dst.into_vec()).expect("the resizer fills its buffer"))
+    let (left, top) = (rect.0, rect.1);
+    let (w, h) = (rect.2.min(sw as f64 - left), rect.3.min(sh as f64 - top));
+    let lanczos = fr::ResizeOptions::new().resize_alg(fr::ResizeAlg::Convolution(fr::FilterType::Lanczos3));
+    // The typed images and `resize_typed` compile the resizer for RGB8 alone: the untyped
+    // `resize` dispatches at run time over every pixel type the crate knows, which made its
+    // convolutions 60 % of this crate's generated code and most of its release build time.
+    let mut resizer = fr::Resizer::new();
+    let reach = 3.0 * (h / height as f64).max(1.0) + 2.0;
+    let y0 = (top - reach).floor().max(0.0) as u32;
+    let y1 = ((top + h + reach).ceil() as u32).min(sh);
+    let band = &img.as_raw()[(y0 * sw * 3) as usize..(y1 * sw * 3) as usize];
+    let src = TypedImageRef::<U8x3>::from_buffer(sw, y1 - y0, band).map_err(|e| e.to_string())?;
+    let mut rows = TypedImage::<U8x3>::new(width, y1 - y0);
+    let horizontal = lanczos.crop(left, 0.0, w, (y1 - y0) as f64);
+    resizer.resize_typed(&src, &mut rows, &horizontal).map_err(|e| e.to_string())?;
+    let mut dst = TypedImage::<U8x3>::new(width, height);
+    let vertical = lanczos.crop(0.0, top - y0 as f64, width as f64, h);
+    resizer.resize_typed(&rows, &mut dst, &vertical).map_err(|e| e.to_string())?;
+    let raw = dst.pixels().iter().flat_map(|p| p.0).collect();
+    Ok(image::RgbImage::from_raw(width, height, raw).expect("the resizer fills its buffer"))
 }
 
 /// `(v · 255).round().clamp(0, 255) as u8` (half away from zero, NaN → 0), without the libm
