@@ -4,7 +4,6 @@
 //! follows torchvision's tensor definitions (`transforms/_functional_tensor.py`): one parameter
 //! set and one order of the four operations per sample, shared by all its frames.
 use crate::rng::{SampleRng, StreamRng};
-use fast_image_resize as fr;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -300,71 +299,53 @@ pub fn load_rgb8_with(
         Reduction::None => 1,
         Reduction::Box => box_factor(rect, width, height),
     };
-    let resize = |img, rect| {
-        crop_resize_rgb_f(img, rect, width, height)
-            .map_err(|cause| LoadError::Resize { path: path.display().to_string(), cause })
-    };
     let resized = if f == 1 {
-        let (l, t, w, h) = rect;
-        resize(img, (l as f64, t as f64, w as f64, h as f64))?
+        crop_resize_rgb(img, rect, width, height)
     } else {
-        let fl = f as f64;
-        let (l, t, w, h) = rect;
-        resize(box_reduce(&img, f), (l as f64 / fl, t as f64 / fl, w as f64 / fl, h as f64 / fl))?
-    };
+        crop_resize_reduced(&box_reduce(&img, f), rect, f, width, height)
+    }
+    .map_err(|cause| LoadError::Resize { path: path.display().to_string(), cause })?;
     Ok((resized, (sw, sh)))
 }
 
 /// Cuts `rect` (`left, top, width, height`) out of `img` and resizes it to `width`×`height`
-/// with a Lanczos-3 filter (the intrinsics follow [`crop_resize_intrinsics`]).
+/// with Pillow's Lanczos filter, as md4all's `Crop` then `Resize` do: the filter reads no pixel
+/// outside the cut (the intrinsics follow [`crop_resize_intrinsics`]).
 pub fn crop_resize_rgb(
     img: image::RgbImage,
     rect: (u32, u32, u32, u32),
     width: u32,
     height: u32,
 ) -> Result<image::RgbImage, String> {
-    crop_resize_rgb_f(img, (rect.0 as f64, rect.1 as f64, rect.2 as f64, rect.3 as f64), width, height)
+    let (sw, sh) = img.dimensions();
+    let (l, t, w, h) = rect;
+    if w == 0 || h == 0 || l + w > sw || t + h > sh || width == 0 || height == 0 {
+        return Err(format!("cannot cut {w}x{h}+{l}+{t} out of {sw}x{sh} and resize it to {width}x{height}"));
+    }
+    Ok(crate::resample::resize(&img, rect, (0.0, 0.0, w as f64, h as f64), width, height))
 }
 
-/// [`crop_resize_rgb`] with a rectangle in fractional pixels (a crop of a box-reduced image).
-///
-/// Pillow's resample (the one md4all's loaders call) runs the horizontal pass first, into an
-/// 8-bit image, and then the vertical pass; fast_image_resize runs the vertical pass first for
-/// 8-bit images. The two orders round and clip the intermediate differently: up to 5 levels at
-/// sharp edges. So the resize is two calls of one pass each, horizontal then vertical, which
-/// gives Pillow's bytes up to its filter windows and fixed point, at most 2 levels
-/// (`tests/lanczos_pil.rs`; docs/design/data.md §6.3). The first pass covers only the band of rows
-/// the vertical filter reads (Lanczos-3 reaches 3 source pixels per output pixel, scaled by the
-/// reduction factor), as Pillow's does.
-fn crop_resize_rgb_f(
-    img: image::RgbImage,
-    rect: (f64, f64, f64, f64),
+/// The crop `rect` (in the pixels of the full image) of an image box-reduced by `f`, resized to
+/// `width`×`height`: the rectangle falls between the reduced pixels, so it is Pillow's `box`
+/// on the whole reduced image.
+fn crop_resize_reduced(
+    img: &image::RgbImage,
+    rect: (u32, u32, u32, u32),
+    f: u32,
     width: u32,
     height: u32,
 ) -> Result<image::RgbImage, String> {
-    use fr::images::{TypedImage, TypedImageRef};
-    use fr::pixels::U8x3;
-    let (sw, sh) = img.dimensions();
-    let (left, top) = (rect.0, rect.1);
-    let (w, h) = (rect.2.min(sw as f64 - left), rect.3.min(sh as f64 - top));
-    let lanczos = fr::ResizeOptions::new().resize_alg(fr::ResizeAlg::Convolution(fr::FilterType::Lanczos3));
-    // The typed images and `resize_typed` compile the resizer for RGB8 alone: the untyped
-    // `resize` dispatches at run time over every pixel type the crate knows, which made its
-    // convolutions 60 % of this crate's generated code and most of its release build time.
-    let mut resizer = fr::Resizer::new();
-    let reach = 3.0 * (h / height as f64).max(1.0) + 2.0;
-    let y0 = (top - reach).floor().max(0.0) as u32;
-    let y1 = ((top + h + reach).ceil() as u32).min(sh);
-    let band = &img.as_raw()[(y0 * sw * 3) as usize..(y1 * sw * 3) as usize];
-    let src = TypedImageRef::<U8x3>::from_buffer(sw, y1 - y0, band).map_err(|e| e.to_string())?;
-    let mut rows = TypedImage::<U8x3>::new(width, y1 - y0);
-    let horizontal = lanczos.crop(left, 0.0, w, (y1 - y0) as f64);
-    resizer.resize_typed(&src, &mut rows, &horizontal).map_err(|e| e.to_string())?;
-    let mut dst = TypedImage::<U8x3>::new(width, height);
-    let vertical = lanczos.crop(0.0, top - y0 as f64, width as f64, h);
-    resizer.resize_typed(&rows, &mut dst, &vertical).map_err(|e| e.to_string())?;
-    let raw = dst.pixels().iter().flat_map(|p| p.0).collect();
-    Ok(image::RgbImage::from_raw(width, height, raw).expect("the resizer fills its buffer"))
+    let (rw, rh) = img.dimensions();
+    let f = f as f64;
+    let (l, t) = (rect.0 as f64 / f, rect.1 as f64 / f);
+    let (r, b) =
+        (((rect.0 + rect.2) as f64 / f).min(rw as f64), ((rect.1 + rect.3) as f64 / f).min(rh as f64));
+    if r <= l || b <= t || width == 0 || height == 0 {
+        return Err(format!(
+            "cannot resize the crop {rect:?} of a {rw}x{rh} image reduced by {f} to {width}x{height}"
+        ));
+    }
+    Ok(crate::resample::resize(img, (0, 0, rw, rh), (l, t, r, b), width, height))
 }
 
 /// `(v · 255).round().clamp(0, 255) as u8` (half away from zero, NaN → 0), without the libm

@@ -34,6 +34,7 @@ pub mod normalize;
 pub mod pil;
 pub mod prepare;
 pub mod real;
+pub mod resample;
 pub mod rng;
 pub mod stats;
 pub mod synth;

@@ -436,19 +436,19 @@ fn md4alls_test_simple_is_predict_with_image_normalization_and_md4alls_format() 
     let (shape, depth) = read_npy(&out.join(format!("{stem}_depth.npy")));
     assert_eq!(shape, [1, 320, 576], "md4all writes the network size");
     assert!(out.join(format!("{stem}_inv_depth.jpg")).exists());
-    // md4all's depth from the same image. The Lanczos resize here and Pillow's may round a pixel
-    // to the neighbouring 8-bit level; measured: mean 5e-7, first values 2e-5 apart (relative).
+    // md4all's depth from the same image. The resize gives Pillow's bytes, so what is left is
+    // float summation order; measured: mean 6e-10, the first 16 values 3e-7 apart (relative).
     let got = Tensor::from_slice(&depth).view([1, 320, 576]);
     let want = &ts["depth_npy"];
     let mean = got.mean(Kind::Double).double_value(&[]);
     let wmean = want["mean"].as_f64().unwrap();
-    assert!((mean - wmean).abs() < 1e-5 * wmean, "mean depth {mean} vs md4all's {wmean}");
+    assert!((mean - wmean).abs() < 1e-8 * wmean, "mean depth {mean} vs md4all's {wmean}");
     let (std, wstd) = (got.std(false).double_value(&[]), want["std"].as_f64().unwrap());
     assert!((std - wstd).abs() < 1e-2 * wstd, "depth std {std} vs md4all's {wstd}");
     let head: Vec<f64> = want["head"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
     for (k, w) in head.iter().enumerate() {
         let g = depth[k] as f64;
-        assert!((g - w).abs() < 1e-4 * w, "depth[{k}] {g} vs md4all's {w}");
+        assert!((g - w).abs() < 2e-6 * w, "depth[{k}] {g} vs md4all's {w}");
     }
 }
 
