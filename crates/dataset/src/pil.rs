@@ -54,7 +54,7 @@ fn luma(r: u8, g: u8, b: u8) -> u8 {
 
 /// Pillow's `CLIP8` macro.
 #[inline]
-fn clip8(v: i32) -> u8 {
+pub(crate) fn clip8(v: i32) -> u8 {
     v.clamp(0, 255) as u8
 }
 

@@ -14,6 +14,8 @@ use rayon::prelude::*;
 
 /// Fraction bits of the fixed-point weights for 8-bit images (`32 - 8 - 2` in Pillow).
 const PRECISION_BITS: u32 = 22;
+/// 1.0 in those fixed-point weights.
+const ONE: f64 = (1u32 << PRECISION_BITS) as f64;
 
 /// Pillow's Lanczos window: `sinc(x)·sinc(x/3)` on `[-3, 3)`.
 fn lanczos(x: f64) -> f64 {
@@ -54,12 +56,11 @@ fn filters(in_size: usize, in0: f64, in1: f64, out_size: usize) -> Vec<Taps> {
             let k: Vec<f64> =
                 (xmin..xmax.max(xmin)).map(|x| lanczos((x as f64 - center + 0.5) * ss)).collect();
             let ww: f64 = k.iter().sum();
-            let one = f64::from(1u32 << PRECISION_BITS);
             let weights = k
                 .iter()
                 .map(|&w| {
                     let w = if ww != 0.0 { w / ww } else { w };
-                    (if w < 0.0 { -0.5 + w * one } else { 0.5 + w * one }) as i32
+                    (if w < 0.0 { -0.5 + w * ONE } else { 0.5 + w * ONE }) as i32
                 })
                 .collect();
             Taps { start: xmin, weights }
@@ -67,9 +68,10 @@ fn filters(in_size: usize, in0: f64, in1: f64, out_size: usize) -> Vec<Taps> {
         .collect()
 }
 
+/// Resample.c's `clip8`: a fixed-point sum back to 8 bits, clipped (Pillow's `CLIP8`).
 #[inline]
 fn clip8(sum: i32) -> u8 {
-    (sum >> PRECISION_BITS).clamp(0, 255) as u8
+    crate::pil::clip8(sum >> PRECISION_BITS)
 }
 
 const HALF: i32 = 1 << (PRECISION_BITS - 1);
